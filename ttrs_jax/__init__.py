@@ -1,0 +1,43 @@
+"""ttrs_jax: differentiable, batched kinematics and inverse dynamics of the 3-TTRS parallel robot.
+
+Implements Itul & Pisla, "Inverse dynamics of a 3-TTRS parallel manipulator using equivalent
+lumped masses" (Lagrange equations with multipliers), in pure JAX. Single-sample functions,
+robot first; batch with ``jax.vmap`` or :mod:`ttrs_jax.batch`.
+"""
+
+from .closure import (
+    ForwardKinematics,
+    closure_residuals,
+    constraint_jacobian,
+    forward_kinematics,
+    guiding_point_jacobians,
+    pose_from_guiding_points,
+)
+from .dynamics import (
+    MIN_CONDITIONING,
+    MIN_ROD_SINE,
+    InverseDynamicsResult,
+    forward_dynamics,
+    friction_forces,
+    inverse_dynamics,
+    inverse_dynamics_detailed,
+    joint_forward_dynamics,
+    multiplier_conditioning,
+    solve_multipliers,
+)
+from .kinematics import (
+    JointState,
+    chain_inverse_kinematics,
+    chain_points,
+    guiding_point_kinematics,
+    inverse_kinematics,
+    joint_kinematics,
+    payload_weights,
+    platform_point_offsets,
+)
+from .lumped import lumped_energy, lumped_generalized_forces, lumped_point_masses
+from .robot import Robot, RobotFileError, load_robot, make_robot, paper_robot, robot_to_toml, save_robot
+from .rotations import euler_zyx_matrix, matrix_to_euler_zyx
+from .trajectories import HELIX_DURATION, paper_helix, paper_lambda, sample_trajectory, trajectory_derivatives
+
+__version__ = "0.1.0"

@@ -1,0 +1,153 @@
+"""Lagrange equations with multipliers (eq. 9): multipliers, actuator forces, inverse and forward
+dynamics of the lumped model, composed from the kinematics and lumped-mass stages.
+
+    F_j(q, qd, qdd) = Q_j + sum_k lambda_k A_kj,   j = 1..9,   Q_7 = Q_8 = Q_9 = 0      (eq. 9)
+
+The three passive rows (u1..u3) give lambda from A_u^T lambda = F_u (the paper's eq. 13), then the
+six actuated rows give Q (eq. 11-12). Pipeline, like ``mjx.inverse``:
+pose -> :func:`joint_kinematics` -> generalized forces -> :func:`solve_multipliers` -> Q.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .closure import constraint_jacobian
+from .kinematics import JointState, joint_kinematics
+from .lumped import lumped_generalized_forces
+from .robot import Robot
+
+MIN_ROD_SINE = 1e-3
+"""sin u_i below this (rod within 0.06 deg of horizontal) is a singular configuration of chain i."""
+MIN_CONDITIONING = 1e-6
+"""A multiplier-system conditioning below this is treated as singular."""
+
+
+class InverseDynamicsResult(NamedTuple):
+    """Everything the inverse dynamics computes for one sample.
+
+    actuator_forces: [6] Q1..Q6 [N], friction included.
+    multipliers: [3] lambda_k of eq. (9) [N/m].
+    generalized_forces: [9] F_j, left-hand side of eq. (9) [N, N, N m].
+    joint_state: :class:`JointState` of the nine coordinates.
+    conditioning: [] Hadamard ratio |det A_u| / prod_k |row_k(A_u)| in [0, 1] of the multiplier
+      system (0: singular, 1: orthogonal rows), A_u = A[:, 6:9].
+    valid: [] bool: reachable, every sin u_i >= MIN_ROD_SINE and conditioning >= MIN_CONDITIONING.
+      Where False, the other fields are finite but meaningless.
+    """
+
+    actuator_forces: jax.Array
+    multipliers: jax.Array
+    generalized_forces: jax.Array
+    joint_state: JointState
+    conditioning: jax.Array
+    valid: jax.Array
+
+
+def multiplier_conditioning(constraint_jac) -> jax.Array:
+    """Hadamard ratio of A_u = A[:, 6:9]: |det A_u| / prod of its row norms, in [0, 1]."""
+    a_u = constraint_jac[:, 6:]
+    norms = jnp.sqrt(jnp.maximum(jnp.sum(a_u * a_u, axis=1), jnp.finfo(a_u.dtype).tiny))
+    return jnp.abs(jnp.linalg.det(a_u)) / jnp.prod(norms)
+
+
+def solve_multipliers(constraint_jac, generalized_forces) -> tuple[jax.Array, jax.Array]:
+    """lambda [3] from the passive rows A_u^T lambda = F_u (eq. 13), and the conditioning.
+
+    NaN-free inside jit: a singular A_u is replaced by the identity (double-where), so the
+    multipliers are finite but meaningless there; the conditioning says so.
+    """
+    conditioning = multiplier_conditioning(constraint_jac)
+    ok = conditioning > jnp.finfo(constraint_jac.dtype).eps
+    a_u_t = jnp.where(ok, constraint_jac[:, 6:].T, jnp.eye(3, dtype=constraint_jac.dtype))
+    return jnp.linalg.solve(a_u_t, generalized_forces[6:]), conditioning
+
+
+def friction_forces(robot: Robot, actuator_velocities) -> jax.Array:
+    """Actuator friction [6] N: coulomb_j tanh(qd_j / v_s) + viscous_j qd_j.
+
+    tanh(qd / v_s) is the smooth stand-in for sign(qd) (v_s = robot.friction_smoothing_velocity,
+    default 1e-3 m/s): above a few v_s it equals sign(qd) to machine precision, at zero speed it is
+    zero, and it is linear in the friction coefficients (as identification needs).
+    """
+    return robot.coulomb_friction * jnp.tanh(
+        actuator_velocities / robot.friction_smoothing_velocity
+    ) + robot.viscous_friction * actuator_velocities
+
+
+def complete_inverse_dynamics(robot: Robot, state: JointState, generalized_forces):
+    """Multipliers and actuator forces from a joint state and the generalized forces F [9]."""
+    jac = constraint_jacobian(robot, state.joints)
+    multipliers, conditioning = solve_multipliers(jac, generalized_forces)
+    forces = generalized_forces[:6] - jac[:, :6].T @ multipliers
+    forces = forces + friction_forces(robot, state.joint_velocities[:6])
+    valid = (
+        state.reachable
+        & jnp.all(state.rod_sines >= MIN_ROD_SINE)
+        & (conditioning >= MIN_CONDITIONING)
+    )
+    return InverseDynamicsResult(forces, multipliers, generalized_forces, state, conditioning, valid)
+
+
+def inverse_dynamics_detailed(robot: Robot, pose, pose_dot, pose_ddot) -> InverseDynamicsResult:
+    """Lumped-mass inverse dynamics of one sample with all intermediate results (eq. 2-13)."""
+    state = joint_kinematics(robot, pose, pose_dot, pose_ddot)
+    forces = lumped_generalized_forces(
+        robot, state.joints, state.joint_velocities, state.joint_accelerations
+    )
+    return complete_inverse_dynamics(robot, state, forces)
+
+
+def inverse_dynamics(robot: Robot, pose, pose_dot, pose_ddot) -> jax.Array:
+    """Actuator forces Q1..Q6 [6] N for pose, pose_dot, pose_ddot [6] each (lumped model).
+
+    pose = (X, Y, Z [m], psi, theta, phi [rad], Z-Y-X Euler); derivatives are plain time
+    derivatives of those six numbers. Single sample; batch with ``jax.vmap``. Check
+    :func:`inverse_dynamics_detailed` ``.valid`` when poses may leave the workspace.
+    """
+    return inverse_dynamics_detailed(robot, pose, pose_dot, pose_ddot).actuator_forces
+
+
+def joint_forward_dynamics(robot: Robot, joints, joint_velocities, actuator_forces):
+    """Joint accelerations [9] and multipliers [3] from the KKT system of eq. (9):
+
+        [ M  -A^T ] [qdd   ]   [ (Q - friction, 0, 0, 0) - h ]
+        [ A   0   ] [lambda] = [ -dA/dt qd                   ]
+
+    with M = dF/dqdd and h = F(q, qd, 0) from the lumped model. ``joint_velocities`` must satisfy
+    the velocity constraint A qd = 0 (as those from :func:`joint_kinematics` do).
+    """
+
+    def forces(qdd):
+        return lumped_generalized_forces(robot, joints, joint_velocities, qdd)
+
+    zeros = jnp.zeros_like(joint_velocities)
+    bias = forces(zeros)
+    mass_matrix = jax.jacfwd(forces)(zeros)
+    _, jac_dot_qd = jax.jvp(
+        lambda q: constraint_jacobian(robot, q) @ joint_velocities, (joints,), (joint_velocities,)
+    )
+    a = constraint_jacobian(robot, joints)
+    applied = actuator_forces - friction_forces(robot, joint_velocities[:6])
+    kkt = jnp.block([[mass_matrix, -a.T], [a, jnp.zeros((3, 3), dtype=a.dtype)]])
+    rhs = jnp.concatenate([jnp.concatenate([applied, jnp.zeros(3, dtype=a.dtype)]) - bias, -jac_dot_qd])
+    sol = jnp.linalg.solve(kkt, rhs)
+    return sol[:9], sol[9:]
+
+
+def forward_dynamics(robot: Robot, pose, pose_dot, actuator_forces) -> jax.Array:
+    """Platform acceleration pose_ddot [6] produced by actuator forces Q [6] N at (pose, pose_dot).
+
+    Solves the joint-space KKT system (:func:`joint_forward_dynamics`), then maps the actuated
+    joint accelerations back through the kinematics: qdd_a = J_a pose_ddot + (dJ_a/dt) pose_dot.
+    """
+    zeros = jnp.zeros_like(pose)
+    state = joint_kinematics(robot, pose, pose_dot, zeros)
+    joint_acc, _ = joint_forward_dynamics(robot, state.joints, state.joint_velocities, actuator_forces)
+    jac_actuated = jax.jacfwd(
+        lambda pd: joint_kinematics(robot, pose, pd, zeros).joint_velocities[:6]
+    )(pose_dot)
+    return jnp.linalg.solve(jac_actuated, joint_acc[:6] - state.joint_accelerations[:6])
