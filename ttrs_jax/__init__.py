@@ -21,9 +21,12 @@ from .dynamics import (
     friction_forces,
     inverse_dynamics,
     inverse_dynamics_detailed,
+    inverse_dynamics_from_joints,
+    joint_state_from_actuated,
     joint_forward_dynamics,
     multiplier_conditioning,
     solve_multipliers,
+    complete_inverse_dynamics,
 )
 from .kinematics import (
     JointState,

@@ -101,6 +101,45 @@ def inverse_dynamics_detailed(robot: Robot, pose, pose_dot, pose_ddot) -> Invers
     return complete_inverse_dynamics(robot, state, forces)
 
 
+def joint_state_from_actuated(robot: Robot, joints, actuated_velocities, actuated_accelerations):
+    """:class:`JointState` from all nine joints [9] (e.g. from :func:`forward_kinematics`) and the
+    actuated joints' velocities and accelerations [6] each.
+
+    The passive rates follow from the constraints: A_u ud = -A_a qd_a and
+    A_u udd = -(A_a qdd_a + dA/dt qd). A singular A_u gives finite, meaningless rates (double-where);
+    the conditioning in the result of :func:`inverse_dynamics_from_joints` flags it.
+    """
+    jac = constraint_jacobian(robot, joints)
+    a_u = jac[:, 6:]
+    ok = multiplier_conditioning(jac) > jnp.finfo(jac.dtype).eps
+    a_u = jnp.where(ok, a_u, jnp.eye(3, dtype=jac.dtype))
+    ud = -jnp.linalg.solve(a_u, jac[:, :6] @ actuated_velocities)
+    qd = jnp.concatenate([actuated_velocities, ud])
+    _, jac_dot_qd = jax.jvp(lambda q: constraint_jacobian(robot, q) @ qd, (joints,), (qd,))
+    udd = -jnp.linalg.solve(a_u, jac[:, :6] @ actuated_accelerations + jac_dot_qd)
+    u = joints[6:]
+    return JointState(
+        joints=joints,
+        joint_velocities=qd,
+        joint_accelerations=jnp.concatenate([actuated_accelerations, udd]),
+        rod_cosines=jnp.cos(u),
+        rod_sines=jnp.sin(u),
+        reachable=jnp.asarray(True),
+    )
+
+
+def inverse_dynamics_from_joints(
+    robot: Robot, joints, actuated_velocities, actuated_accelerations
+) -> InverseDynamicsResult:
+    """Lumped-model inverse dynamics in joint space (no pose needed): joints [9] (q1..q6, u1..u3),
+    actuated velocities and accelerations [6] -> result with Q [6] N. For logs of joint positions."""
+    state = joint_state_from_actuated(robot, joints, actuated_velocities, actuated_accelerations)
+    forces = lumped_generalized_forces(
+        robot, state.joints, state.joint_velocities, state.joint_accelerations
+    )
+    return complete_inverse_dynamics(robot, state, forces)
+
+
 def inverse_dynamics(robot: Robot, pose, pose_dot, pose_ddot) -> jax.Array:
     """Actuator forces Q1..Q6 [6] N for pose, pose_dot, pose_ddot [6] each (lumped model).
 
