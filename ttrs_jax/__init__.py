@@ -37,8 +37,17 @@ from .kinematics import (
     joint_kinematics,
     payload_weights,
     platform_point_offsets,
+    rod_vectors,
 )
 from .lumped import lumped_energy, lumped_generalized_forces, lumped_point_masses
+from .rigid_bodies import (
+    RigidBodyInertias,
+    rigid_body_generalized_forces,
+    rigid_body_inverse_dynamics,
+    rigid_body_inverse_dynamics_detailed,
+    slender_bodies,
+    thick_bodies,
+)
 from .robot import Robot, RobotFileError, load_robot, make_robot, paper_robot, robot_to_toml, save_robot
 from .rotations import euler_zyx_matrix, matrix_to_euler_zyx
 from .trajectories import HELIX_DURATION, paper_helix, paper_lambda, sample_trajectory, trajectory_derivatives

@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .kinematics import chain_axes, chain_points, payload_weights, platform_point_offsets
+from .kinematics import chain_points, payload_weights, platform_point_offsets, rod_vectors
 from .robot import Robot
 from .rotations import matrix_to_euler_zyx, triad
 
@@ -37,10 +37,7 @@ def guiding_point_jacobians(robot: Robot, joints) -> jax.Array:
 
     w_i = dlhat_i/du_i = (sin u_i cos d_i, sin u_i sin d_i, cos u_i) (ERRATA: the print's "1 w_i").
     """
-    e, n = chain_axes(robot)
-    u = joints[6:]
-    k = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], dtype=e.dtype), e.shape)
-    w = jnp.sin(u)[:, None] * e + jnp.cos(u)[:, None] * k
+    _, n, k, _, w = rod_vectors(robot, joints)
     return jnp.stack([n, k, robot.rod_length * w], axis=2)
 
 

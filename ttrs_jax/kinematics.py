@@ -127,6 +127,15 @@ def inverse_kinematics(robot: Robot, pose) -> jax.Array:
     return joint_kinematics(robot, pose, zeros, zeros).joints
 
 
+def rod_vectors(robot: Robot, joints):
+    """Unit vectors of each chain, rows of [3, 3] arrays: e_i, n_i, k, the rod direction
+    lhat_i = -cos u_i e_i + sin u_i k and its derivative w_i = dlhat_i/du_i = sin u_i e_i + cos u_i k."""
+    e, n = chain_axes(robot)
+    k = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], dtype=e.dtype), e.shape)
+    c, s = jnp.cos(joints[6:])[:, None], jnp.sin(joints[6:])[:, None]
+    return e, n, k, -c * e + s * k, s * e + c * k
+
+
 def chain_points(robot: Robot, joints) -> tuple[jax.Array, jax.Array]:
     """Rod joints C_i and guiding points A_i, rows of [3, 3] each, from joints [9] (eq. 1)."""
     e, n = chain_axes(robot)

@@ -15,7 +15,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .kinematics import chain_axes, chain_points, payload_weights
+from .kinematics import chain_axes, chain_points, payload_weights, rod_vectors
 from .robot import Robot
 
 
@@ -28,12 +28,9 @@ def lumped_generalized_forces(robot: Robot, joints, joint_velocities, joint_acce
     platform centroid and the payload move with weighted sums of the a_A (o = sum_i w_i A_i).
     Reproduces eq. (11)-(13) (ERRATA applied) for the symmetric robot.
     """
-    e, n = chain_axes(robot)
-    k = jnp.broadcast_to(jnp.array([0.0, 0.0, 1.0], dtype=e.dtype), e.shape)
-    u, ud = joints[6:], joint_velocities[6:]
+    _, n, k, lhat, w = rod_vectors(robot, joints)
+    ud = joint_velocities[6:]
     qdd_h, qdd_v, udd = joint_accelerations[:3], joint_accelerations[3:6], joint_accelerations[6:]
-    c, s = jnp.cos(u)[:, None], jnp.sin(u)[:, None]
-    lhat, w = -c * e + s * k, s * e + c * k
     length = robot.rod_length
     g = robot.gravity * k
 
