@@ -1,0 +1,252 @@
+"""Lumped-mass dynamics: autodiff Lagrangian, the paper's closed form (11)-(13), energy balance,
+inverse -> forward round trips, linearity in the masses, the continuous-mass model."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import asymmetric_robot, frictionless, wobble
+
+import ttrs_jax as tj
+
+ROBOTS = {"paper": tj.paper_robot(), "asymmetric": frictionless(asymmetric_robot())}
+TRAJECTORIES = {"helix": tj.paper_helix, "wobble": wobble}
+SAMPLES = [(traj, t) for traj in TRAJECTORIES for t in (0.3, 1.2, 2.9, 4.4)]
+
+
+def state_at(robot, traj, t):
+    return tj.joint_kinematics(robot, *tj.trajectory_derivatives(TRAJECTORIES[traj], t))
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_generalized_forces_equal_autodiff_euler_lagrange(name):
+    robot = ROBOTS[name]
+    s = state_at(robot, "wobble", 0.7)
+    q, qd, qdd = s.joints, s.joint_velocities, s.joint_accelerations
+
+    def lagrangian(q, qd):
+        kinetic, potential = tj.lumped_energy(robot, q, qd)
+        return kinetic - potential
+
+    p_of = jax.grad(lagrangian, 1)
+    euler_lagrange = (
+        jax.jacfwd(p_of, 1)(q, qd) @ qdd + jax.jacfwd(p_of, 0)(q, qd) @ qd - jax.grad(lagrangian, 0)(q, qd)
+    )
+    np.testing.assert_allclose(tj.lumped_generalized_forces(robot, q, qd, qdd), euler_lagrange, atol=1e-12)
+
+
+def paper_closed_form(robot, state):
+    """The paper's eq. (11)-(13), ERRATA applied, written out literally (symmetric robot only)."""
+    r = jax.tree_util.tree_map(np.asarray, robot)
+    m_h, m_v, mb, big_m, m, g, l = (
+        r.horizontal_slider_masses, r.vertical_slider_masses, r.rod_mass, r.platform_mass,
+        r.payload_mass, r.gravity, r.rod_length,
+    )
+    q, qd, qdd = (np.asarray(x) for x in (state.joints, state.joint_velocities, state.joint_accelerations))
+    d = r.base_angles
+    su, cu = np.sin(q[6:]), np.cos(q[6:])
+    ud, udd = qd[6:], qdd[6:]
+    cd, sd = np.cos(d), np.sin(d)
+    vdot = np.stack(  # the paper's vdot_i (second row's sign corrected)
+        [
+            udd * l * su * cd + ud**2 * l * cu * cd - qdd[:3] * sd,
+            udd * l * su * sd + ud**2 * l * cu * sd + qdd[:3] * cd,
+            udd * l * cu - ud**2 * l * su + qdd[3:6],
+        ],
+        axis=1,
+    )
+    vsum = vdot.sum(axis=0)
+    dv_dq = np.stack([-sd, cd, 0 * sd], axis=1)
+    dv_du = np.stack([l * su * cd, l * su * sd, l * cu], axis=1)
+    plat = m / 9 + big_m / 12
+    lhs11 = (m_h + m_v + mb + big_m / 12) * qdd[:3] + plat * dv_dq @ vsum
+    lhs12 = (
+        (m_v + mb + big_m / 12) * qdd[3:6]
+        + (mb / 2 + big_m / 12) * (l * udd * cu - l * ud**2 * su)
+        + plat * vsum[2]
+        + (m_v + mb + m / 3 + big_m / 3) * g
+    )
+    lhs13 = (
+        (mb / 3 + big_m / 12) * l**2 * udd
+        + (mb / 2 + big_m / 12) * l * qdd[3:6] * cu
+        + plat * dv_du @ vsum
+        + (mb / 2 + m / 3 + big_m / 3) * g * l * cu
+    )
+    a = np.asarray(jax.jacfwd(tj.closure_residuals, 1)(robot, state.joints))
+    lam = np.linalg.solve(a[:, 6:].T, lhs13)  # eq. (13)
+    return np.concatenate([lhs11, lhs12]) - a[:, :6].T @ lam  # eq. (11)-(12)
+
+
+@pytest.mark.parametrize("traj,t", SAMPLES)
+def test_lumped_model_reproduces_paper_closed_form(traj, t):
+    robot = tj.paper_robot()
+    s = state_at(robot, traj, t)
+    q_lib = tj.inverse_dynamics(robot, *tj.trajectory_derivatives(TRAJECTORIES[traj], t))
+    np.testing.assert_allclose(q_lib, paper_closed_form(robot, s), atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("traj", TRAJECTORIES)
+def test_energy_balance_actuator_power_equals_energy_rate(name, traj):
+    robot = ROBOTS[name]
+    fn = TRAJECTORIES[traj]
+
+    def energy(t):
+        s = tj.joint_kinematics(robot, *tj.trajectory_derivatives(fn, t))
+        kinetic, potential = tj.lumped_energy(robot, s.joints, s.joint_velocities)
+        return kinetic + potential
+
+    for t in (0.4, 1.3, 2.2, 3.7):
+        pose, pose_dot, pose_ddot = tj.trajectory_derivatives(fn, t)
+        forces = tj.inverse_dynamics(robot, pose, pose_dot, pose_ddot)
+        qd = tj.joint_kinematics(robot, pose, pose_dot, pose_ddot).joint_velocities[:6]
+        power = float(forces @ qd)
+        rate = float(jax.grad(energy)(jnp.asarray(t)))
+        assert abs(power - rate) < 1e-10 * max(1.0, abs(rate)), (t, power, rate)
+
+
+@pytest.mark.parametrize("name", ["paper", "asymmetric"])
+def test_inverse_then_forward_dynamics_round_trip(name):
+    robot = asymmetric_robot() if name == "asymmetric" else tj.paper_robot()  # friction included
+    for t in (0.5, 2.0):
+        pose, pose_dot, pose_ddot = tj.trajectory_derivatives(wobble, t)
+        forces = tj.inverse_dynamics(robot, pose, pose_dot, pose_ddot)
+        np.testing.assert_allclose(tj.forward_dynamics(robot, pose, pose_dot, forces), pose_ddot, atol=1e-9)
+        s = tj.joint_kinematics(robot, pose, pose_dot, pose_ddot)
+        qdd, lam = tj.joint_forward_dynamics(robot, s.joints, s.joint_velocities, forces)
+        np.testing.assert_allclose(qdd, s.joint_accelerations, atol=1e-9)
+        detailed = tj.inverse_dynamics_detailed(robot, pose, pose_dot, pose_ddot)
+        np.testing.assert_allclose(lam, detailed.multipliers, rtol=1e-9, atol=1e-9)
+        # Joint-space entry point (as identification uses it) gives the same forces.
+        from_joints = tj.inverse_dynamics_from_joints(
+            robot, s.joints, s.joint_velocities[:6], s.joint_accelerations[:6]
+        )
+        np.testing.assert_allclose(from_joints.actuator_forces, forces, atol=1e-10)
+
+
+PARAMETERS = ("horizontal_slider_masses", "vertical_slider_masses", "rod_mass", "platform_mass",
+              "payload_mass", "coulomb_friction", "viscous_friction")
+
+
+def test_forces_are_linear_in_mass_and_friction_parameters():
+    base = asymmetric_robot()
+    pose, pose_dot, pose_ddot = tj.trajectory_derivatives(wobble, 0.9)
+
+    def forces(values):
+        return tj.inverse_dynamics(base.replace(**dict(zip(PARAMETERS, values, strict=True))), pose, pose_dot, pose_ddot)
+
+    theta = [getattr(base, p) for p in PARAMETERS]
+    rng = np.random.default_rng(0)
+    other = [jnp.asarray(rng.uniform(0, 2, np.shape(v))) for v in theta]
+    zero = [jnp.zeros_like(v) for v in theta]
+    np.testing.assert_allclose(forces(zero), 0.0, atol=1e-14)  # every term carries a parameter
+    summed = [a + 2.5 * b for a, b in zip(theta, other, strict=True)]
+    np.testing.assert_allclose(forces(summed), forces(theta) + 2.5 * forces(other), atol=1e-11)
+    # The regressor (Jacobian w.r.t. the parameters) reproduces Q = Y theta exactly.
+    jac = jax.jacfwd(forces)(theta)
+    y_theta = sum(jnp.tensordot(j, v, axes=np.ndim(v)) for j, v in zip(jac, theta, strict=True))
+    np.testing.assert_allclose(y_theta, forces(theta), atol=1e-12)
+
+
+def test_friction_model_and_its_smoothing():
+    robot = asymmetric_robot()
+    qd = jnp.array([0.5, -0.2, 1e-6, 0.0, -1.0, 0.01])
+    f = tj.friction_forces(robot, qd)
+    expected = robot.coulomb_friction * np.tanh(np.asarray(qd) / 1e-3) + robot.viscous_friction * qd
+    np.testing.assert_allclose(f, expected, atol=1e-14)
+    assert abs(float(f[3])) == 0.0
+    fast = np.array([0, 4])  # well above the smoothing velocity: exactly sign(qd)
+    np.testing.assert_allclose(f[fast], robot.coulomb_friction[fast] * np.sign(qd[fast])
+                               + robot.viscous_friction[fast] * qd[fast], atol=1e-12)
+
+
+def test_slender_rigid_bodies_equal_lumped_model_and_thick_bodies_differ():
+    for robot in ROBOTS.values():
+        for traj, t in SAMPLES[::2]:
+            args = tj.trajectory_derivatives(TRAJECTORIES[traj], t)
+            lumped = tj.inverse_dynamics(robot, *args)
+            slender = tj.rigid_body_inverse_dynamics(robot, tj.slender_bodies(robot), *args)
+            np.testing.assert_allclose(slender, lumped, atol=1e-10)
+            thick = tj.rigid_body_inverse_dynamics(robot, tj.thick_bodies(robot, 0.02, 0.02), *args)
+            assert 1e-6 < float(jnp.max(jnp.abs(thick - lumped))) < 0.1
+
+
+def test_rigid_body_energy_balance_with_offset_payload():
+    robot = tj.paper_robot()
+    bodies = tj.thick_bodies(robot, 0.015, 0.01)
+    inertia = jnp.array([[2e-3, 3e-4, -1e-4], [3e-4, 1.5e-3, 2e-4], [-1e-4, 2e-4, 1e-3]])
+    bodies = type(bodies)(**{**bodies.__dict__, "payload_com": jnp.array([0.01, -0.02, 0.03]),
+                             "payload_inertia": inertia})
+
+    def energy(t):
+        pose, pose_dot, _ = tj.trajectory_derivatives(wobble, t)
+        s = tj.joint_kinematics(robot, pose, pose_dot, jnp.zeros(6))
+        # Sliders (translating) + rods (translating C_i, rotating about n_i) + platform bodies.
+        n = tj.kinematics.chain_axes(robot)[1]
+        _, _, k, lhat, w = tj.rod_vectors(robot, s.joints)
+        qd = s.joint_velocities
+        v_c = qd[:3, None] * n + qd[3:6, None] * k
+        v_rod = v_c + bodies.rod_com * qd[6:, None] * w
+        rod_frames = jnp.stack([lhat, n, jnp.cross(lhat, n)], axis=2)
+        omega_body = jnp.einsum("cji,cj->ci", rod_frames, qd[6:, None] * n)
+        kinetic = 0.5 * jnp.sum(robot.horizontal_slider_masses * qd[:3] ** 2)
+        kinetic += 0.5 * jnp.sum(robot.vertical_slider_masses * jnp.sum(v_c**2, axis=1))
+        kinetic += 0.5 * bodies.rod_mass * jnp.sum(v_rod**2)
+        kinetic += 0.5 * jnp.sum(omega_body * (omega_body @ bodies.rod_inertia.T))
+        c, _ = tj.chain_points(robot, s.joints)
+        potential = robot.gravity * (jnp.sum(robot.vertical_slider_masses * c[:, 2])
+                                     + bodies.rod_mass * jnp.sum(c[:, 2] + bodies.rod_com * lhat[:, 2]))
+        rot = tj.euler_zyx_matrix(pose[3:])
+        from ttrs_jax.rotations import angular_velocity_acceleration
+
+        omega, _ = angular_velocity_acceleration(pose[3:], pose_dot[3:], jnp.zeros(3))
+        for mass, com, inert in ((bodies.platform_mass, bodies.platform_com, bodies.platform_inertia),
+                                 (bodies.payload_mass, bodies.payload_com, bodies.payload_inertia)):
+            v = pose_dot[:3] + jnp.cross(omega, rot @ com)
+            kinetic += 0.5 * mass * v @ v + 0.5 * omega @ (rot @ inert @ rot.T) @ omega
+            potential += robot.gravity * mass * (pose[2] + (rot @ com)[2])
+        return kinetic + potential
+
+    for t in (0.3, 1.1, 2.5):
+        pose, pose_dot, pose_ddot = tj.trajectory_derivatives(wobble, t)
+        forces = tj.rigid_body_inverse_dynamics(robot, bodies, pose, pose_dot, pose_ddot)
+        qd = tj.joint_kinematics(robot, pose, pose_dot, pose_ddot).joint_velocities[:6]
+        rate = float(jax.grad(energy)(jnp.asarray(t)))
+        assert abs(float(forces @ qd) - rate) < 1e-10 * max(1.0, abs(rate))
+
+
+def test_transformations_compose_jit_vmap_grad():
+    robot = tj.paper_robot()
+    times = jnp.linspace(0.0, float(tj.HELIX_DURATION), 7)
+    poses, dots, ddots = tj.sample_trajectory(tj.paper_helix, times)
+    batched = jax.jit(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0)))(robot, poses, dots, ddots)
+    for i in range(7):
+        np.testing.assert_allclose(batched[i], tj.inverse_dynamics(robot, poses[i], dots[i], ddots[i]), atol=1e-12)
+    grads = jax.jacfwd(tj.inverse_dynamics)(robot, poses[3], dots[3], ddots[3])
+    rev = jax.jacrev(tj.inverse_dynamics)(robot, poses[3], dots[3], ddots[3])
+    for a, b in zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(rev), strict=True):
+        np.testing.assert_allclose(a, b, atol=1e-10)
+    h = 1e-6
+    fd = (tj.inverse_dynamics(robot.replace(rod_length=0.3 + h), poses[3], dots[3], ddots[3])
+          - tj.inverse_dynamics(robot.replace(rod_length=0.3 - h), poses[3], dots[3], ddots[3])) / (2 * h)
+    np.testing.assert_allclose(grads.rod_length, fd, rtol=1e-5, atol=1e-7)
+
+
+def test_float32_without_x64(tmp_path):
+    """The library keeps float32 end to end when x64 is off (a fresh interpreter)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, jax.numpy as jnp, numpy as np, ttrs_jax as tj\n"
+        "assert not jax.config.jax_enable_x64\n"
+        "r = tj.paper_robot()\n"
+        "p, pd, pdd = tj.trajectory_derivatives(tj.paper_helix, jnp.float32(1.0))\n"
+        "q = jax.jit(tj.inverse_dynamics)(r, p, pd, pdd)\n"
+        "assert q.dtype == jnp.float32, q.dtype\n"
+        "print(' '.join(repr(float(v)) for v in q))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    q32 = np.array([float(v) for v in out.stdout.split()])
+    q64 = tj.inverse_dynamics(tj.paper_robot(), *tj.trajectory_derivatives(tj.paper_helix, 1.0))
+    np.testing.assert_allclose(q32, q64, atol=1e-4 * 14)
