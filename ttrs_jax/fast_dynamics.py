@@ -217,10 +217,10 @@ def inverse_dynamics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> FastResult:
     )
     joints = [ch["q_h"] for ch in chains] + [ch["q_v"] for ch in chains]
     return FastResult(
-        actuator_forces=jnp.stack(forces),
-        actuated_joints=jnp.stack(joints),
-        actuated_velocities=jnp.stack(velocities),
-        rod_sines=jnp.stack(sines),
+        actuator_forces=tuple(forces),
+        actuated_joints=tuple(joints),
+        actuated_velocities=tuple(velocities),
+        rod_sines=tuple(sines),
         conditioning=conditioning,
         valid=valid,
     )

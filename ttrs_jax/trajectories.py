@@ -17,7 +17,9 @@ def paper_lambda(t) -> jax.Array:
     Accelerate (2 t^2 / pi), cruise at 2 rad/s, decelerate; lambda goes from 0 to 2 pi with zero
     speed at both ends. Outside [0, 3 pi / 2] it is held at its end values.
     """
-    t = jnp.clip(t, 0.0, HELIX_DURATION)
+    # Hold the end values outside the interval; jnp.where (not jnp.clip, whose derivative is 1/2
+    # at the bounds) keeps the exact one-sided derivatives at t = 0 and t = 3 pi / 2.
+    t = jnp.where(t < 0.0, 0.0, jnp.where(t > HELIX_DURATION, HELIX_DURATION, t))
     half_pi = jnp.pi / 2
     accelerate = 2.0 / jnp.pi * t**2
     cruise = 2.0 * (t - half_pi) + half_pi

@@ -1,0 +1,121 @@
+"""The ``ttrs simulate`` command: outputs, CSV inputs, and clean failures on bad input."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import ttrs_jax as tj
+from ttrs_jax.cli import main
+
+
+def read(path):
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+    return header, np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+
+
+def test_simulate_helix_writes_csv_plot_and_summary(tmp_path, capsys):
+    out, plot = tmp_path / "forces.csv", tmp_path / "helix.png"
+    assert main(["simulate", "--trajectory", "helix", "--rate", "50", "--out", str(out), "--plot", str(plot)]) == 0
+    header, data = read(out)
+    assert header == ["t"] + [f"Q{j}" for j in range(1, 7)] + [f"q{j}" for j in range(1, 7)] + ["u1", "u2", "u3"]
+    assert data.shape == (236, 16)  # 0 .. 3 pi / 2 s at 50 Hz
+    t = data[:, 0]
+    poses, dots, ddots = tj.sample_trajectory(tj.paper_helix, t)
+    import jax
+
+    expected = jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(tj.paper_robot(), poses, dots, ddots)
+    np.testing.assert_allclose(data[:, 1:7], expected, rtol=1e-8, atol=1e-8)
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    text = capsys.readouterr().out
+    assert "peak |Q|" in text and "Q6" in text
+
+
+def write_pose_csv(path, t, poses, derivatives=()):
+    names = ["t", "X", "Y", "Z", "psi", "theta", "phi"]
+    cols = [t[:, None], poses]
+    for prefix, values in derivatives:
+        names += [prefix + n for n in names[1:7]]
+        cols.append(values)
+    np.savetxt(path, np.hstack(cols), delimiter=",", header=",".join(names), comments="")
+
+
+def test_csv_trajectory_with_and_without_derivative_columns(tmp_path):
+    from helpers import wobble
+
+    t = np.linspace(0.0, 1.0, 401)
+    poses, dots, ddots = (np.asarray(a) for a in tj.sample_trajectory(wobble, t))
+    exact = tmp_path / "exact.csv"
+    write_pose_csv(exact, t, poses, [("d", dots), ("dd", ddots)])
+    spline = tmp_path / "spline.csv"
+    write_pose_csv(spline, t, poses)
+    results = {}
+    for src in (exact, spline):
+        out = tmp_path / (src.stem + "_out.csv")
+        assert main(["simulate", "--trajectory", str(src), "--out", str(out)]) == 0
+        results[src.stem] = read(out)[1][:, 1:7]
+    import jax
+
+    truth = jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(tj.paper_robot(), poses, dots, ddots)
+    np.testing.assert_allclose(results["exact"], truth, atol=1e-8)
+    # Cubic-spline derivatives: accurate inside, a little less at the ends (not-a-knot).
+    inner = slice(10, -10)
+    np.testing.assert_allclose(results["spline"][inner], np.asarray(truth)[inner], atol=5e-3)
+
+
+def bad_cases(tmp_path):
+    t = np.linspace(0, 1, 20)
+    poses = np.tile([0.0, 0.0, 0.5, 0.0, 0.0, 0.0], (20, 1))
+    cases = {}
+    p = tmp_path / "missing.csv"
+    np.savetxt(p, np.hstack([t[:, None], poses[:, :5]]), delimiter=",", header="t,X,Y,Z,psi,theta", comments="")
+    cases["missing"] = (p, "missing column(s) phi")
+    p = tmp_path / "nan.csv"
+    bad = poses.copy()
+    bad[7, 2] = np.nan
+    write_pose_csv(p, t, bad)
+    cases["nan"] = (p, "line 9, column Z")
+    p = tmp_path / "time.csv"
+    tt = t.copy()
+    tt[5] = tt[4]
+    write_pose_csv(p, tt, poses)
+    cases["time"] = (p, "time is not increasing at line 7")
+    p = tmp_path / "reach.csv"
+    far = poses.copy()
+    far[12, 0] = 0.6
+    write_pose_csv(p, t, far)
+    cases["reach"] = (p, "sample 12")
+    p = tmp_path / "text.csv"
+    p.write_text("t,X,Y,Z,psi,theta,phi\n0,a,0,0.5,0,0,0\n")
+    cases["text"] = (p, "not a number")
+    cases["absent"] = (tmp_path / "absent.csv", "no such file")
+    return cases
+
+
+@pytest.mark.parametrize("case", ["missing", "nan", "time", "reach", "text", "absent"])
+def test_bad_input_gives_one_line_error_and_no_output(tmp_path, capsys, case):
+    path, message = bad_cases(tmp_path)[case]
+    out, plot = tmp_path / "out.csv", tmp_path / "out.png"
+    code = main(["simulate", "--trajectory", str(path), "--out", str(out), "--plot", str(plot)])
+    err = capsys.readouterr().err.strip()
+    assert code == 1
+    assert err.startswith("ttrs: error:") and "\n" not in err and message in err, err
+    assert not out.exists() and not plot.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+
+
+def test_out_of_reach_message_names_rod(tmp_path, capsys):
+    path, _ = bad_cases(tmp_path)["reach"]
+    assert main(["simulate", "--trajectory", str(path)]) == 1
+    assert "out of reach of rod 1" in capsys.readouterr().err
+
+
+def test_bad_robot_file_and_console_script(tmp_path):
+    robot = tmp_path / "robot.toml"
+    robot.write_text("g = 9.81\n")
+    proc = subprocess.run([sys.executable, "-m", "ttrs_jax.cli", "simulate", "--robot", str(robot)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 1
+    assert proc.stderr.strip() == f"ttrs: error: {robot}: missing key geometry.base_radius"
