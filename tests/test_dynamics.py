@@ -250,3 +250,21 @@ def test_float32_without_x64(tmp_path):
     q32 = np.array([float(v) for v in out.stdout.split()])
     q64 = tj.inverse_dynamics(tj.paper_robot(), *tj.trajectory_derivatives(tj.paper_helix, 1.0))
     np.testing.assert_allclose(q32, q64, atol=1e-4 * 14)
+
+
+def test_simulating_feedforward_forces_reproduces_the_trajectory():
+    """Forward dynamics integrated (RK4) under the inverse-dynamics forces of a motion follows it."""
+    robot = asymmetric_robot()
+
+    def feedforward(t, pose, pose_dot):
+        return tj.inverse_dynamics(robot, *tj.trajectory_derivatives(wobble, t))
+
+    p0, pd0, _ = tj.trajectory_derivatives(wobble, 0.0)
+    errors = []
+    for dt, n in ((2e-3, 250), (1e-3, 500)):  # 0.5 s each
+        times, poses, dots = jax.jit(lambda dt=dt, n=n: tj.simulate(robot, feedforward, p0, pd0, dt, n))()
+        expected, expected_dots, _ = tj.sample_trajectory(wobble, times)
+        errors.append(float(jnp.max(jnp.abs(poses - expected))))
+        assert float(jnp.max(jnp.abs(dots - expected_dots))) < 1e-4
+    assert errors[1] < 1e-7
+    assert errors[0] / errors[1] > 10  # at least fourth-order convergence (16x per halving)

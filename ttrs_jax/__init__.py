@@ -17,16 +17,16 @@ from .dynamics import (
     MIN_CONDITIONING,
     MIN_ROD_SINE,
     InverseDynamicsResult,
+    complete_inverse_dynamics,
     forward_dynamics,
     friction_forces,
     inverse_dynamics,
     inverse_dynamics_detailed,
     inverse_dynamics_from_joints,
-    joint_state_from_actuated,
     joint_forward_dynamics,
+    joint_state_from_actuated,
     multiplier_conditioning,
     solve_multipliers,
-    complete_inverse_dynamics,
 )
 from .kinematics import (
     JointState,
@@ -48,8 +48,23 @@ from .rigid_bodies import (
     slender_bodies,
     thick_bodies,
 )
-from .robot import Robot, RobotFileError, load_robot, make_robot, paper_robot, robot_to_toml, save_robot
+from .robot import (
+    Robot,
+    RobotFileError,
+    load_robot,
+    make_robot,
+    paper_robot,
+    robot_to_toml,
+    save_robot,
+)
 from .rotations import euler_zyx_matrix, matrix_to_euler_zyx
-from .trajectories import HELIX_DURATION, paper_helix, paper_lambda, sample_trajectory, trajectory_derivatives
+from .simulation import simulate
+from .trajectories import (
+    HELIX_DURATION,
+    paper_helix,
+    paper_lambda,
+    sample_trajectory,
+    trajectory_derivatives,
+)
 
 __version__ = "0.1.0"

@@ -76,7 +76,8 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
                 values[i] = float(row[j])
             except ValueError:
                 if name in required:
-                    raise InputError(f"{path}: line {line}, column {name}: not a number ({row[j]!r})") from None
+                    msg = f"{path}: line {line}, column {name}: not a number ({row[j]!r})"
+                    raise InputError(msg) from None
                 values[i] = np.nan
         if name in required:
             bad = np.flatnonzero(~np.isfinite(values))
@@ -95,7 +96,9 @@ def check_times(path, t: np.ndarray, min_samples: int = 2) -> None:
     if bad.size:
         i = bad[0]
         what = "duplicated" if steps[i] == 0 else "decreasing"
-        raise InputError(f"{path}: time is not increasing at line {i + 3} ({what}: t = {t[i + 1]} after {t[i]})")
+        raise InputError(
+            f"{path}: time is not increasing at line {i + 3} ({what}: t = {t[i + 1]} after {t[i]})"
+        )
 
 
 def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.10g") -> None:
