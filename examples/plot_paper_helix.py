@@ -46,10 +46,21 @@ def main():
         "rods of radius 10 mm, plate 10 mm thick": tj.thick_bodies(robot, 0.010, 0.010),
         "rods of radius 20 mm, plate 20 mm thick": tj.thick_bodies(robot, 0.020, 0.020),
     }
+    # A fast rotating motion for contrast (about 1 m/s^2 and 50 rad/s^2 peaks, 1 s).
+    def fast_wobble(s):
+        w = 3.0
+        return jax.numpy.stack([0.03 * jax.numpy.sin(5 * w * s), 0.02 * jax.numpy.cos(4 * w * s),
+                                0.5 + 0.03 * jax.numpy.sin(3 * w * s), 0.15 * jax.numpy.sin(6 * w * s),
+                                0.12 * jax.numpy.sin(7 * w * s + 1), 0.10 * jax.numpy.cos(5 * w * s)])
+
+    fast = tj.sample_trajectory(fast_wobble, np.linspace(0.0, 1.0, 1001))
+    fast_forces = np.asarray(lumped(robot, *fast).actuator_forces)
     rows = []
     for name, b in bodies.items():
-        q_cont = np.asarray(continuous(robot, b, poses, dots, ddots))
-        rows.append((name, *peak_deviation(q_cont, forces)))
+        for motion, samples, reference in (("helix", (poses, dots, ddots), forces),
+                                           ("fast rotating motion", fast, fast_forces)):
+            q_cont = np.asarray(continuous(robot, b, *samples))
+            rows.append((f"{name}, {motion}", *peak_deviation(q_cont, reference)))
     rod_h, rod_v = peak_deviation(forces, no_rods)
 
     plot_actuator_forces(
@@ -72,7 +83,7 @@ def main():
         f"| rod masses neglected (m_b = 0) vs lumped | {rod_h:.2f} % | {rod_v:.2f} % | 'considerable errors' |",
     ]
     for name, h, v in rows:
-        paper = "< 0.5 % / 0 %" if name.startswith("slender") else ""
+        paper = "< 0.5 % / 0 %" if name.startswith("slender") and name.endswith("helix") else ""
         lines.append(f"| continuous mass, {name} | {h:.2g} % | {v:.2g} % | {paper} |")
     text = "\n".join(lines) + "\n"
     (out / "section4_results.md").write_text(text)

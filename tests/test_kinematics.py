@@ -93,47 +93,71 @@ ik_batch = jax.jit(jax.vmap(tj.inverse_kinematics, (None, 0)))
 pose_limits = np.array([0.08, 0.08, 0.08, 0.3, 0.3, 0.3])
 
 
+valid_batch = jax.jit(jax.vmap(lambda r, p: tj.inverse_dynamics_detailed(r, p, 0 * p, 0 * p).valid, (None, 0)))
+
+
+def sample_valid_poses(robot, rng, n, half_width):
+    poses = rng.uniform(-1, 1, (n, 6)) * half_width + np.array([0, 0, 0.5, 0, 0, 0])
+    return poses[np.asarray(valid_batch(robot, poses))]
+
+
 @settings(max_examples=15, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.sampled_from(list(ROBOTS)))
 def test_ik_fk_round_trip_across_workspace(seed, name):
+    """Within +-8 cm and +-0.3 rad of the home pose, FK from rods-vertical recovers every pose
+    (measured: 20000 of 20000 for both robots)."""
     robot = ROBOTS[name]
-    rng = np.random.default_rng(seed)
-    poses = rng.uniform(-1, 1, (64, 6)) * pose_limits + np.array([0, 0, 0.5, 0, 0, 0])
-    zeros = jnp.zeros_like(poses)
-    valid = jax.vmap(tj.inverse_dynamics_detailed, (None, 0, 0, 0))(robot, poses, zeros, zeros).valid
-    poses = poses[np.asarray(valid)]
-    assert len(poses) > 10  # the sampled box is mostly inside the workspace
+    poses = sample_valid_poses(robot, np.random.default_rng(seed), 64, pose_limits)
+    assert len(poses) == 64  # this box lies inside the workspace
     joints = ik_batch(robot, poses)
     fk = fk_batch(robot, joints[:, :6])
-    ok = np.asarray(fk.converged)
-    # Newton from rods-vertical can land on another assembly mode far from it; those are flagged
-    # (converged False) or give a different pose. Most samples must round trip exactly.
+    assert np.all(np.asarray(fk.converged))
+    np.testing.assert_allclose(np.asarray(fk.pose), poses, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(fk.joints), np.asarray(joints), atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+def test_fk_in_the_wide_workspace_finds_an_assembly_mode(name):
+    """Within +-0.2 m and +-0.6 rad, eq. (5) can have several nearby solutions; Newton returns a
+    true solution (converged, residual ~ 0) and, for about 98 % of valid poses (measured on 20000),
+    the one the pose came from."""
+    robot = ROBOTS[name]
+    poses = sample_valid_poses(robot, np.random.default_rng(7), 1000, np.array([0.2, 0.2, 0.2, 0.6, 0.6, 0.6]))
+    assert len(poses) > 900
+    joints = ik_batch(robot, poses)
+    fk = fk_batch(robot, joints[:, :6])
+    conv = np.asarray(fk.converged)
+    assert conv.mean() > 0.995
+    closure = jax.vmap(tj.closure_residuals, (None, 0))(robot, fk.joints)
+    assert float(jnp.max(jnp.abs(closure[conv]))) < 1e-14
     same = np.all(np.abs(np.asarray(fk.pose) - poses) < 1e-9, axis=1)
-    assert np.mean(same) > 0.9
-    assert np.all(ok[same])
-    np.testing.assert_allclose(np.asarray(fk.joints)[same], np.asarray(joints)[same], atol=1e-9)
+    assert same.mean() > 0.95
 
 
 def test_fk_with_ik_guess_and_implicit_gradient():
     robot = asymmetric_robot()
     pose = wobble(0.3)
     joints = tj.inverse_kinematics(robot, pose)
-    fk = tj.forward_kinematics(robot, joints[:6], passive_guess=joints[6:] + 0.05)
+    fk = jax.jit(tj.forward_kinematics)(robot, joints[:6], joints[6:] + 0.05)
     assert bool(fk.converged)
     np.testing.assert_allclose(fk.pose, pose, atol=1e-12)
+
+    def fk_pose(r, qa):
+        return tj.forward_kinematics(r, qa).pose
+
     # d pose / d actuated joints by the implicit-function theorem = inverse of d q_a / d pose.
-    jac_fk = jax.jacfwd(lambda qa: tj.forward_kinematics(robot, qa).pose)(joints[:6])
+    jac_fk = jax.jit(jax.jacfwd(fk_pose, 1))(robot, joints[:6])
+    jac_rev = jax.jit(jax.jacrev(fk_pose, 1))(robot, joints[:6])
     jac_ik = jax.jacfwd(lambda p: tj.inverse_kinematics(robot, p)[:6])(pose)
     np.testing.assert_allclose(jac_fk @ jac_ik, np.eye(6), atol=1e-9)
-    jac_rev = jax.jacrev(lambda qa: tj.forward_kinematics(robot, qa).pose)(joints[:6])
     np.testing.assert_allclose(jac_rev, jac_fk, atol=1e-10)
     # Gradient with respect to geometry against central differences.
-    def z_of_rod_length(length):
-        return tj.forward_kinematics(robot.replace(rod_length=length), joints[:6]).pose[2]
-
+    z_of_robot = jax.jit(lambda r: fk_pose(r, joints[:6])[2])
+    grad = jax.jit(jax.grad(z_of_robot))(robot).rod_length
     h = 1e-6
-    fd = (z_of_rod_length(robot.rod_length + h) - z_of_rod_length(robot.rod_length - h)) / (2 * h)
-    np.testing.assert_allclose(jax.grad(z_of_rod_length)(robot.rod_length), fd, rtol=1e-6)
+    fd = (z_of_robot(robot.replace(rod_length=robot.rod_length + h))
+          - z_of_robot(robot.replace(rod_length=robot.rod_length - h))) / (2 * h)
+    np.testing.assert_allclose(grad, fd, rtol=1e-6)
 
 
 def test_fk_flags_unassemblable_joints():

@@ -98,6 +98,11 @@ def forward_kinematics(
     passive_guess: [3] start for u1..u3 [rad] (default: rods vertical, pi/2). The result is
     differentiable by the implicit-function theorem (``jax.lax.custom_root``), so gradients do
     not flow through the iterations. ``iterations`` is static; check ``converged``.
+
+    Eq. (5) can have several solutions (assembly modes), some close together near parallel
+    singularities; Newton returns the one its guess leads to. Within +-8 cm and +-0.3 rad of the
+    home pose the default guess recovers every pose; when tracking a motion, pass the previous
+    sample's u as ``passive_guess``.
     """
     actuated_joints = jnp.asarray(actuated_joints)
     dtype = actuated_joints.dtype
