@@ -113,7 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     subparsers = parser.add_subparsers(dest="command", required=True)
     _register_simulate(subparsers)
     for ep in sorted(entry_points(group="ttrs.commands"), key=lambda e: e.name):
-        ep.load()(subparsers)
+        try:
+            register = ep.load()
+        except Exception as e:  # a broken plugin must not take `ttrs simulate` down with it
+            msg = f"ttrs: warning: command {ep.name!r} unavailable ({type(e).__name__}: {e})"
+            print(msg, file=sys.stderr)
+            continue
+        register(subparsers)
     return parser
 
 
