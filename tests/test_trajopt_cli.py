@@ -1,0 +1,107 @@
+"""``ttrs optimize timing`` end to end: output columns and grid, agreement with ``ttrs simulate``
+on its own output, waypoint paths, and failures that exit non-zero without writing anything."""
+
+import numpy as np
+import pytest
+
+import ttrs_jax.cli as cli
+from trajopt.cli import register
+from ttrs_jax.io import read_csv_columns
+
+COLUMNS = ("t,X,Y,Z,psi,theta,phi,dX,dY,dZ,dpsi,dtheta,dphi,ddX,ddY,ddZ,ddpsi,ddtheta,ddphi,"
+           "Q1,Q2,Q3,Q4,Q5,Q6").split(",")
+T = 4.71238898038469
+
+
+class _EntryPoint:
+    name = "optimize"
+
+    @staticmethod
+    def load():
+        return register
+
+
+@pytest.fixture
+def ttrs(monkeypatch):
+    """``ttrs`` main with ``optimize`` plugged in as its entry point would."""
+    monkeypatch.setattr(cli, "entry_points", lambda group: [_EntryPoint()])
+    return cli.main
+
+
+def test_timing_helix_writes_the_trajectory_and_compares_with_the_paper(ttrs, tmp_path, capsys):
+    out, plot = tmp_path / "timing.csv", tmp_path / "timing.png"
+    rc = ttrs(["optimize", "timing", "--path", "helix", "--duration", str(T), "--actuators",
+               "1,2,3", "--nodes", "40", "--out", str(out), "--plot", str(plot)])
+    printed = capsys.readouterr().out
+    assert rc == 0
+    assert "paper's lambda(t) profile" in printed and "difference" in printed
+    header = out.read_text().splitlines()[0].split(",")
+    assert header == COLUMNS
+    cols = read_csv_columns(out, COLUMNS)
+    t = cols["t"]
+    assert t[0] == 0 and t[-1] == pytest.approx(T, abs=1e-9)
+    np.testing.assert_allclose(np.diff(t)[:-1], 1e-3, atol=1e-9)
+    forces = np.column_stack([cols[f"Q{j}"] for j in range(1, 7)])
+    optimised = float(printed.split("solver's points")[1].split()[0])
+    paper = float(printed.split("profile")[1].split()[0])
+    assert np.abs(forces[:, :3]).max() == pytest.approx(optimised, rel=2e-3)
+    assert optimised < 0.9 * paper
+    assert plot.stat().st_size > 10_000
+    # The simulator reproduces the forces from the written motion (its own derivative columns).
+    sim = tmp_path / "sim.csv"
+    assert ttrs(["simulate", "--trajectory", str(out), "--out", str(sim)]) == 0
+    simulated = read_csv_columns(sim, [f"Q{j}" for j in range(1, 7)])
+    for j in range(1, 7):
+        np.testing.assert_allclose(simulated[f"Q{j}"], cols[f"Q{j}"], atol=1e-7)
+
+
+def test_timing_of_a_waypoint_path_and_minimum_time(ttrs, tmp_path, capsys):
+    i = np.arange(5)
+    waypoints = np.column_stack([np.linspace(0.1, -0.05, 5), np.linspace(0.0, 0.08, 5),
+                                 0.5 + 0.02 * np.sin(i), 0.05 * np.cos(i), np.linspace(0, 0.1, 5),
+                                 np.zeros(5)])
+    path = tmp_path / "path.csv"
+    path.write_text("X,Y,Z,psi,theta,phi\n" + "\n".join(",".join(map(str, r)) for r in waypoints))
+    out = tmp_path / "fast.csv"
+    rc = ttrs(["optimize", "timing", "--path", str(path), "--max-force", "20,20,20,30,30,30",
+               "--actuators", "1,2,3,4,5,6", "--nodes", "40", "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "minimum duration" in printed
+    cols = read_csv_columns(out, COLUMNS)
+    forces = np.column_stack([cols[f"Q{j}"] for j in range(1, 7)])
+    limits = np.array([20, 20, 20, 30, 30, 30])
+    assert np.all(np.abs(forces) <= limits)  # between the nodes too (limits tightened)
+    assert np.any(np.abs(forces) >= limits * (1 - 1e-3))  # some limit is reached
+    np.testing.assert_allclose([cols[c][-1] for c in ("X", "Y", "Z")], waypoints[-1, :3], atol=1e-9)
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--max-force", "2,2,2"], "admit no motion"),
+    (["--duration", "1.0", "--max-force", "5,5,5"], "too short"),
+    (["--duration", "-1"], "duration must be > 0"),
+    (["--duration", "4", "--actuators", "1,9"], "actuators"),
+    ([], "give --duration"),
+])
+def test_failures_exit_non_zero_and_write_nothing(ttrs, tmp_path, capsys, argv, message):
+    out = tmp_path / "timing.csv"
+    rc = ttrs(["optimize", "timing", "--nodes", "40", "--out", str(out)] + argv)
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith("ttrs: error:") and message in err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_free_trajectory_command(ttrs, tmp_path, capsys):
+    out = tmp_path / "free.csv"
+    argv = ["optimize", "free", "--start", "0.04,-0.03,0.5,0,0,0", "--end=-0.04,0.03,0.52,0.05,0,0",
+            "--duration", "0.6", "--stroke-min=-0.15,-0.15,-0.15,0.15,0.15,0.15",
+            "--stroke-max", "0.15,0.15,0.15,0.3,0.3,0.3", "--max-velocity", "0.25",
+            "--control-points", "10", "--samples", "40", "--out", str(out)]
+    assert ttrs(argv) == 0
+    printed = capsys.readouterr().out
+    assert "straight-line baseline" in printed and "velocity" in printed
+    cols = read_csv_columns(out, COLUMNS)
+    assert cols["t"][-1] == pytest.approx(0.6) and np.allclose(np.diff(cols["t"]), 1e-3)
+    out.unlink()
+    assert ttrs(argv[:-2] + ["--max-velocity", "0.02", "--out", str(out)]) == 1
+    assert "ttrs: error: free trajectory: IPOPT" in capsys.readouterr().err
+    assert not out.exists()

@@ -1,0 +1,302 @@
+"""``ttrs optimize``: trajectory optimisation commands (plugged into ``ttrs`` by entry point).
+
+``ttrs optimize timing``: time scaling of a fixed path (the paper's helix or a spline through
+CSV waypoints) minimising the peak actuator force for a duration, or the duration for force
+limits. ``ttrs optimize free``: a free rest-to-rest trajectory between poses minimising the peak
+force under workspace, singularity, stroke and velocity limits. Nothing is written unless the
+solver succeeds.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ttrs_jax.io import InputError, write_csv
+
+POSE_COLUMNS = ("X", "Y", "Z", "psi", "theta", "phi")
+
+
+def _numbers(text: str, name: str, kind=float) -> list:
+    try:
+        values = [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"{name}: expected comma-separated numbers, got {text!r}") from None
+    if not values:
+        raise InputError(f"{name}: no values in {text!r}")
+    return values
+
+
+def _load_path(spec: str):
+    from .paths import HelixPath, read_waypoints
+
+    return (HelixPath(), "helix") if spec == "helix" else (read_waypoints(spec), spec)
+
+
+def trajectory_columns(traj) -> dict:
+    """The timing CSV columns: t, pose, its first and second derivatives, Q1..Q6."""
+    columns = {"t": traj.t}
+    for prefix, values in (("", traj.poses), ("d", traj.pose_dots), ("dd", traj.pose_ddots)):
+        columns.update({prefix + c: values[:, j] + 0.0 for j, c in enumerate(POSE_COLUMNS)})  # no -0
+    columns.update({f"Q{j + 1}": traj.forces[:, j] for j in range(6)})
+    return columns
+
+
+def _timing(args) -> int:
+    import ttrs_jax as tj
+
+    from .sampling import sample_paper_profile, sample_solution, solve_within_limits
+    from .timing import minimize_peak, minimize_time
+
+    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+    path, source = _load_path(args.path)
+    actuators = _numbers(args.actuators, "--actuators", int)
+    weights = _numbers(args.weights, "--weights") if args.weights else None
+    limits = _numbers(args.max_force, "--max-force") if args.max_force else None
+    if args.rate <= 0:
+        raise InputError(f"--rate must be > 0, got {args.rate}")
+    if args.nodes < 2:
+        raise InputError(f"--nodes must be >= 2, got {args.nodes}")
+    names = ",".join(f"Q{j}" for j in actuators)
+    used = limits
+    if args.duration is not None:
+        print(f"minimum-peak time scaling of {source}: T = {args.duration:.6g} s, "
+              f"actuators {names}, {args.nodes} intervals")
+
+        def solve(lim):
+            return minimize_peak(robot, path, args.duration, actuators, weights, lim, args.nodes,
+                                 args.hessian)
+
+        if limits is None:
+            sol = solve(None)
+            traj = sample_solution(robot, path, sol, args.rate)
+        else:
+            sol, traj, used = solve_within_limits(solve, robot, path, actuators, limits, args.rate)
+    elif limits is not None:
+        sol, traj, used = solve_within_limits(
+            lambda lim: minimize_time(robot, path, lim, actuators, args.nodes, args.hessian),
+            robot, path, actuators, limits, args.rate)
+        weights = None
+        print(f"minimum-time time scaling of {source}: |Q_j| <= {limits} N on {names}, "
+              f"{args.nodes} intervals; minimum duration T = {sol.duration:.6g} s")
+    else:
+        raise InputError("give --duration (minimum peak) or --max-force (minimum time)")
+    if used is not None and np.any(np.asarray(used) != np.asarray(limits)):
+        print(f"(limits given to the solver lowered to {np.round(used, 6).tolist()} N so that "
+              "the forces between the nodes respect them)")
+    duration = float(traj.t[-1])
+    base = sample_paper_profile(robot, path, duration, args.rate)
+    print(f"IPOPT: {sol.status}, {sol.iterations} iterations, {sol.solve_time:.3g} s"
+          + ("" if sol.convex else " (friction: non-convex, local optimum)"))
+    unit = "N" if weights is None else "N/w"
+    sampled = traj.peak(actuators, weights)
+    print(f"peak max |Q_j|{'' if weights is None else '/w_j'} on {names} [{unit}]:")
+    print(f"  optimised, at the solver's points  {sol.peak:12.6f}")
+    print(f"  optimised, {args.rate:g} Hz output       {sampled:12.6f}   "
+          f"(difference {sampled - sol.peak:+.3e})")
+    paper = base.peak(actuators, weights)
+    print(f"  paper's lambda(t) profile          {paper:12.6f}   "
+          f"(optimised is {100 * (sampled - paper) / paper:+.2f} %)")
+    if limits is not None:
+        excess = np.max(np.abs(traj.forces[:, np.asarray(actuators) - 1]) - np.asarray(limits))
+        print(f"  largest |Q_j| - Q_max_j on the output: {excess:+.3e} N")
+    print("actuator  optimised peak |Q| [N]  paper's profile [N]")
+    for j in range(6):
+        print(f"Q{j + 1:<8d}{np.max(np.abs(traj.forces[:, j])):>22.4f}"
+              f"{np.max(np.abs(base.forces[:, j])):>21.4f}")
+    if args.out:
+        write_csv(args.out, trajectory_columns(traj))
+    if args.plot:
+        from .plotting import plot_timing
+
+        plot_timing(args.plot, traj, base, actuators, title=f"time scaling of {source}, "
+                    f"T = {duration:.4g} s")
+    for out in (args.out, args.plot):
+        if out:
+            print(f"wrote {out}")
+    return 0
+
+
+def _free(args) -> int:
+    import ttrs_jax as tj
+
+    from .free import FreeLimits, optimize_free
+
+    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+
+    def pose(text, name):
+        v = _numbers(text, name)
+        if len(v) != 6:
+            raise InputError(f"{name}: a pose needs 6 numbers X,Y,Z,psi,theta,phi, got {len(v)}")
+        return v
+
+    def six(text, name):
+        if text is None:
+            return None
+        v = _numbers(text, name)
+        if len(v) == 1:
+            v = v * 6
+        if len(v) != 6:
+            raise InputError(f"{name}: give 1 or 6 values, got {len(v)}")
+        return v
+
+    if args.rate <= 0:
+        raise InputError(f"--rate must be > 0, got {args.rate}")
+    actuators = _numbers(args.actuators, "--actuators", int)
+    weights = _numbers(args.weights, "--weights") if args.weights else None
+    limits = FreeLimits(six(args.stroke_min, "--stroke-min"), six(args.stroke_max, "--stroke-max"),
+                        six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
+                        args.min_conditioning)
+    sol = optimize_free(robot, pose(args.start, "--start"), pose(args.end, "--end"),
+                        args.duration, [pose(v, "--via") for v in args.via or ()], actuators,
+                        weights, limits, args.control_points, args.samples, args.rate)
+    names = ",".join(f"Q{j}" for j in actuators)
+    print(f"free trajectory over T = {args.duration:.6g} s, {args.control_points} control points, "
+          f"{args.samples} collocation times")
+    print(f"IPOPT: {sol.status}, {sol.iterations} iterations in {sol.rounds} round(s), "
+          f"{sol.solve_time:.3g} s")
+    base = sol.baseline.peak(actuators, weights)
+    print(f"peak max |Q_j|{'' if weights is None else '/w_j'} on {names}:")
+    print(f"  optimised, at the collocation times  {sol.peak:12.6f}")
+    print(f"  optimised, {args.rate:g} Hz output         {sol.dense_peak:12.6f}   "
+          f"(difference {sol.dense_peak - sol.peak:+.3e})")
+    print(f"  straight-line baseline               {base:12.6f}")
+    print("smallest slack of each limit on the output (>= 0: respected):")
+    for name, slack in sol.margins.items():
+        print(f"  {name:<13s}{slack:+.4g}")
+    if args.out:
+        write_csv(args.out, trajectory_columns(sol.trajectory))
+    if args.plot:
+        from .plotting import plot_timing
+
+        plot_timing(args.plot, sol.trajectory, sol.baseline, actuators,
+                    title=f"free trajectory, T = {args.duration:.4g} s",
+                    baseline_label="straight-line baseline", show_speed=False)
+    for out in (args.out, args.plot):
+        if out:
+            print(f"wrote {out}")
+    return 0
+
+
+def _excite(args) -> int:
+    import ttrs_jax as tj
+
+    from .excitation import optimize_excitation
+    from .free import FreeLimits
+
+    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+    pose = _numbers(args.pose, "--pose")
+    if len(pose) != 6:
+        raise InputError(f"--pose: a pose needs 6 numbers X,Y,Z,psi,theta,phi, got {len(pose)}")
+
+    def six(text, name):
+        if text is None:
+            return None
+        v = _numbers(text, name)
+        v = v * 6 if len(v) == 1 else v
+        if len(v) != 6:
+            raise InputError(f"{name}: give 1 or 6 values, got {len(v)}")
+        return v
+
+    limits = FreeLimits(six(args.stroke_min, "--stroke-min"), six(args.stroke_max, "--stroke-max"),
+                        six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
+                        args.min_conditioning)
+    sol, cond, cond_start = optimize_excitation(
+        robot, pose, args.duration, limits, tuple(range(1, 7)), six(args.max_force, "--max-force"),
+        (), args.control_points, args.samples, args.rate, args.max_iter)
+    print(f"exciting trajectory at {pose} over T = {args.duration:.6g} s: IPOPT {sol.status}, "
+          f"{sol.iterations} iterations in {sol.rounds} round(s), {sol.solve_time:.3g} s")
+    print(f"condition number of the scaled regressor (output): {cond:.5g} "
+          f"(start trajectory {cond_start:.5g})")
+    print("smallest slack of each limit on the output (>= 0: respected):")
+    for name, slack in sol.margins.items():
+        print(f"  {name:<13s}{slack:+.4g}")
+    if args.out:
+        write_csv(args.out, trajectory_columns(sol.trajectory))
+        print(f"wrote {args.out}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``ttrs optimize`` (entry point of the ``ttrs.commands`` group)."""
+    p = subparsers.add_parser("optimize", help="trajectory optimisation (CasADi/IPOPT)",
+                              description="Trajectory optimisation of the 3-TTRS.")
+    sub = p.add_subparsers(dest="optimize_command", required=True)
+    t = sub.add_parser(
+        "timing",
+        help="time scaling of a fixed path: minimum peak force or minimum time",
+        description="Rest-to-rest time scaling s(t) of a fixed path that minimises the peak "
+        "|Q_j|/w_j over the chosen actuators for a duration (--duration), or the duration for "
+        "force limits (--max-force alone). Convex (TOPP-RA variables), solved by IPOPT. Output "
+        "CSV every 1/rate s from 0 to T (T itself the last sample): "
+        "t,X..phi,dX..dphi,ddX..ddphi,Q1..Q6.",
+    )
+    t.add_argument("--path", default="helix",
+                   help="'helix' (the paper's one-turn helix) or a CSV of waypoints "
+                   "X,Y,Z,psi,theta,phi (not-a-knot cubic spline at uniform s)")
+    t.add_argument("--duration", type=float, help="duration T [s]: minimise the peak force")
+    t.add_argument("--actuators", default="1,2,3", help="actuators, e.g. 1,2,3 (default 1,2,3)")
+    t.add_argument("--weights", help="weights w_j for the actuators (default 1)")
+    t.add_argument("--max-force", help="force limits Q_max_j [N] for the actuators; alone: "
+                   "minimise the duration; with --duration: also enforce them")
+    t.add_argument("--nodes", type=int, default=200, help="intervals of the path (default 200)")
+    t.add_argument("--hessian", choices=("exact", "limited-memory"), default="exact",
+                   help="IPOPT Hessian (default exact)")
+    t.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    t.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
+    t.add_argument("--out", help="output CSV")
+    t.add_argument("--plot", help="output figure (PNG): optimised forces against the paper's profile")
+    t.set_defaults(func=_timing)
+
+    f = sub.add_parser(
+        "free",
+        help="free rest-to-rest trajectory between poses minimising the peak force",
+        description="Rest-to-rest quintic B-spline trajectory start -> vias -> end over a "
+        "duration minimising the peak |Q_j|/w_j, with a workspace margin (min rod sine), a "
+        "singularity margin (min conditioning), stroke and velocity limits, all checked on the "
+        "output. Same CSV columns as 'timing'.",
+    )
+    f.add_argument("--start", required=True, help="start pose X,Y,Z,psi,theta,phi")
+    f.add_argument("--end", required=True,
+                   help="end pose X,Y,Z,psi,theta,phi (write --end=-0.1,... for a leading minus)")
+    f.add_argument("--via", action="append", help="via pose (repeatable), at equal time steps")
+    f.add_argument("--duration", type=float, required=True, help="duration T [s]")
+    f.add_argument("--actuators", default="1,2,3", help="actuators, e.g. 1,2,3 (default 1,2,3)")
+    f.add_argument("--weights", help="weights w_j for the actuators (default 1)")
+    f.add_argument("--stroke-min", help="lower joint limits q1..q6 [m] (1 or 6 values)")
+    f.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
+    f.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
+    f.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+    f.add_argument("--min-conditioning", type=float, default=0.05,
+                   help="singularity margin of the multiplier system (default 0.05)")
+    f.add_argument("--control-points", type=int, default=12, help="B-spline control points (default 12)")
+    f.add_argument("--samples", type=int, default=80, help="collocation times (default 80)")
+    f.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    f.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
+    f.add_argument("--out", help="output CSV")
+    f.add_argument("--plot", help="output figure (PNG): optimised forces against the baseline")
+    f.set_defaults(func=_free)
+
+    x = sub.add_parser(
+        "excite",
+        help="exciting trajectory for identification (minimum regressor condition number)",
+        description="Rest-to-rest loop at a pose minimising the condition number of the "
+        "identification regressor (masses and friction, scaled by their nominal values), under "
+        "the limits of 'free' and optional force limits on Q1..Q6. Same CSV columns as 'timing' "
+        "(run it through 'ttrs simulate' for a log to identify from).",
+    )
+    x.add_argument("--pose", default="0,0,0.5,0,0,0", help="pose X,Y,Z,psi,theta,phi (default home)")
+    x.add_argument("--duration", type=float, required=True, help="duration T [s]")
+    x.add_argument("--max-force", help="force limits |Q1..Q6| [N] (1 or 6 values)")
+    x.add_argument("--stroke-min", help="lower joint limits q1..q6 [m] (1 or 6 values)")
+    x.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
+    x.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
+    x.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+    x.add_argument("--min-conditioning", type=float, default=0.05,
+                   help="singularity margin of the multiplier system (default 0.05)")
+    x.add_argument("--control-points", type=int, default=14, help="B-spline control points (default 14)")
+    x.add_argument("--samples", type=int, default=60, help="collocation times (default 60)")
+    x.add_argument("--max-iter", type=int, default=80, help="IPOPT iterations per round (default 80)")
+    x.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    x.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
+    x.add_argument("--out", help="output CSV")
+    x.set_defaults(func=_excite)

@@ -1,0 +1,435 @@
+"""Free rest-to-rest trajectory between poses minimising the peak actuator force (IPOPT).
+
+The pose is a clamped quintic B-spline in tau = t / T with K control points [K, 6]. The first
+three and the last three control points equal the start and end poses, so the motion starts and
+ends at rest (zero velocity and acceleration); the K - 6 interior ones are free. Via poses are
+linear equality constraints at tau = i / (n_via + 1).
+
+At M collocation times the constraints are, from one jitted, vectorised JAX function of the free
+control points (:func:`ttrs_jax.inverse_dynamics_detailed` on all samples at once):
+
+- |Q_j| / w_j <= z on the chosen actuators (epigraph of the peak, the objective z);
+- stroke limits q_min_j <= q_j <= q_max_j (actuated joints q1..q6 [m]);
+- workspace validity with a margin: sin u_i >= min_rod_sine (the rods stay away from
+  horizontal, which is both the reach boundary and the leg singularity);
+- singularity margin: conditioning of the multiplier system >= min_conditioning;
+- optional velocity limits |qdot_j| <= v_max_j [m/s].
+
+CasADi sees this function through a ``casadi.Callback`` whose Jacobian (``jax.jacfwd``, jitted)
+has the B-spline's block sparsity declared; the Hessian is limited-memory (a Callback has none).
+After the solve every limit is checked on a dense re-sampling; a limit violated between the
+collocation times is tightened by the excess and the problem re-solved (warm), a few rounds at
+most, and a trajectory that still violates a limit raises :class:`TimingError`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ttrs_jax.dynamics import inverse_dynamics_detailed
+from ttrs_jax.io import InputError
+
+from .sampling import SampledTrajectory, sample_times
+from .timing import TimingError, _check_actuators
+
+DEGREE = 5
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeLimits:
+    """Limits of a free trajectory. Arrays are [6] per actuator (None: no limit).
+
+    stroke_min, stroke_max: actuated joint positions q1..q6 [m]. max_velocity: |qdot_j| [m/s].
+    min_rod_sine: workspace margin, sin u_i >= this (default 0.1, rods >= 5.7 deg from
+    horizontal). min_conditioning: singularity margin of the multiplier system (default 0.05).
+    """
+
+    stroke_min: np.ndarray | None = None
+    stroke_max: np.ndarray | None = None
+    max_velocity: np.ndarray | None = None
+    min_rod_sine: float = 0.1
+    min_conditioning: float = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class FreeSolution:
+    """Result of :func:`optimize_free`.
+
+    peak: max |Q_j| / w_j at the collocation times. dense_peak: the same on ``trajectory``.
+    control_points: [K, 6]. duration [s]. status, iterations (all rounds), solve_time [s].
+    rounds: solves (1 + tightenings). margins: {limit: smallest slack on the dense sampling}
+    (>= 0 means respected; in the limit's units). trajectory, baseline: dense
+    :class:`SampledTrajectory` of the optimum and of the initial guess (straight segments
+    through the poses, same B-spline and duration).
+    """
+
+    peak: float
+    dense_peak: float
+    control_points: np.ndarray
+    duration: float
+    status: str
+    iterations: int
+    solve_time: float
+    rounds: int
+    margins: dict
+    trajectory: SampledTrajectory
+    baseline: SampledTrajectory
+
+
+def bspline_basis(n_control: int, tau) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Clamped uniform quintic B-spline basis on [0, 1] and its first two derivatives in tau,
+    each [len(tau), n_control]."""
+    from scipy.interpolate import BSpline
+
+    tau = np.asarray(tau, dtype=float)
+    inner = np.linspace(0.0, 1.0, n_control - DEGREE + 1)[1:-1]
+    knots = np.concatenate([np.zeros(DEGREE + 1), inner, np.ones(DEGREE + 1)])
+    basis = np.zeros((3, tau.size, n_control))
+    for i in range(n_control):
+        coef = np.zeros(n_control)
+        coef[i] = 1.0
+        spline = BSpline(knots, coef, DEGREE)
+        for d in range(3):
+            basis[d, :, i] = spline(tau, nu=d)
+    return basis[0], basis[1], basis[2]
+
+
+def _greville(n_control: int) -> np.ndarray:
+    inner = np.linspace(0.0, 1.0, n_control - DEGREE + 1)[1:-1]
+    knots = np.concatenate([np.zeros(DEGREE + 1), inner, np.ones(DEGREE + 1)])
+    return np.array([knots[i + 1:i + DEGREE + 1].mean() for i in range(n_control)])
+
+
+def _motion(robot, control_points, basis, duration):
+    b0, b1, b2 = basis
+    return (b0 @ control_points, b1 @ control_points / duration,
+            b2 @ control_points / duration**2)
+
+
+def _quantities(robot, control_points, basis, duration):
+    """Dynamics of the spline at the basis' samples: (poses, pose_dots, pose_ddots, result)."""
+    poses, dots, ddots = _motion(robot, control_points, basis, duration)
+    result = jax.vmap(inverse_dynamics_detailed, (None, 0, 0, 0))(robot, poses, dots, ddots)
+    return poses, dots, ddots, result
+
+
+_quantities_jit = jax.jit(_quantities)
+
+
+def _constraint_vector(robot, free, fixed_start, fixed_end, basis, duration, selected, inv_w):
+    """[Q_sel / w (M*na), q1..q6 (M*6), qdot (M*6), sin u (M*3), conditioning (M)]: blocks
+    quantity by quantity, each component-major (all samples of component 0, then 1, ...)."""
+    points = jnp.concatenate([fixed_start, free.reshape(-1, 6), fixed_end])
+    _, _, _, res = _quantities(robot, points, basis, duration)
+    forces = res.actuator_forces[:, selected] * inv_w
+    state = res.joint_state
+    return jnp.concatenate([forces.T.ravel(), state.joints[:, :6].T.ravel(),
+                            state.joint_velocities[:, :6].T.ravel(), state.rod_sines.T.ravel(),
+                            res.conditioning])
+
+
+_constraint_jit = jax.jit(_constraint_vector)
+_constraint_jacobian = jax.jit(jax.jacfwd(_constraint_vector, argnums=1))
+
+
+def _jax_callback(fun, jac, n_in, n_out, sparsity):
+    """A casadi.Callback y = fun(x) with its Jacobian jac(x) [n_out, n_in] (both JAX, jitted)
+    of declared sparsity."""
+    import casadi as ca
+
+    rows, cols = (np.asarray(v) for v in sparsity.get_triplet())
+
+    class Jacobian(ca.Callback):
+        def __init__(self, name, opts):
+            ca.Callback.__init__(self)
+            self.construct(name, opts)
+
+        def get_n_in(self):
+            return 2
+
+        def get_n_out(self):
+            return 1
+
+        def get_sparsity_in(self, i):
+            return ca.Sparsity.dense(n_in if i == 0 else n_out, 1)
+
+        def get_sparsity_out(self, i):
+            return sparsity
+
+        def eval(self, arg):
+            dense = np.asarray(jac(jnp.asarray(np.asarray(arg[0]).ravel())))
+            return [ca.DM(sparsity, dense[rows, cols])]
+
+    class Function(ca.Callback):
+        def __init__(self, name):
+            ca.Callback.__init__(self)
+            self.jacobians = []  # keep the Python objects alive as long as CasADi uses them
+            self.construct(name, {"enable_fd": False})
+
+        def get_n_in(self):
+            return 1
+
+        def get_n_out(self):
+            return 1
+
+        def get_sparsity_in(self, i):
+            return ca.Sparsity.dense(n_in, 1)
+
+        def get_sparsity_out(self, i):
+            return ca.Sparsity.dense(n_out, 1)
+
+        def eval(self, arg):
+            return [ca.DM(np.asarray(fun(jnp.asarray(np.asarray(arg[0]).ravel()))))]
+
+        def has_jacobian(self):
+            return True
+
+        def get_jacobian(self, name, inames, onames, opts):
+            j = Jacobian(name, opts)
+            self.jacobians.append(j)
+            return j
+
+    return Function("ttrs_free_constraints")
+
+
+def _limit_vectors(limits: FreeLimits):
+    def vec(v, default):
+        if v is None:
+            return np.full(6, default)
+        v = np.asarray(v, dtype=float).reshape(-1)
+        if v.size != 6 or not np.all(np.isfinite(v)):
+            raise InputError(f"joint limits need 6 finite values, got {v.tolist()}")
+        return v
+
+    lo, hi = vec(limits.stroke_min, -np.inf), vec(limits.stroke_max, np.inf)
+    vmax = vec(limits.max_velocity, np.inf)
+    if np.any(lo >= hi):
+        raise InputError(f"stroke limits: min must be < max, got {lo.tolist()} / {hi.tolist()}")
+    if np.any(vmax <= 0):
+        raise InputError(f"velocity limits must be > 0, got {vmax.tolist()}")
+    return lo, hi, vmax
+
+
+def _margins(traj_result, lo, hi, vmax, limits: FreeLimits):
+    """{limit: (per-component smallest slack [c], sample index of each [c])} of a dense
+    sampling; slack >= 0 where the limit holds (units of the limit)."""
+    state = traj_result.joint_state
+    q = np.asarray(state.joints)[:, :6]
+    qd = np.asarray(state.joint_velocities)[:, :6]
+    checks = {
+        "stroke_min": q - lo, "stroke_max": hi - q, "velocity": vmax - np.abs(qd),
+        "rod_sine": np.asarray(state.rod_sines) - limits.min_rod_sine,
+        "conditioning": np.asarray(traj_result.conditioning)[:, None] - limits.min_conditioning,
+    }
+    out = {}
+    for name, slack in checks.items():
+        flat = np.where(np.isfinite(slack), slack, np.inf)
+        out[name] = (flat.min(axis=0), flat.argmin(axis=0))
+    return out
+
+
+def optimize_free(robot, start, end, duration: float, vias: Sequence = (),
+                  actuators: Sequence[int] = (1, 2, 3), weights=None,
+                  limits: FreeLimits | None = None, control_points: int = 12, samples: int = 80,
+                  rate: float = 1000.0, max_iter: int = 500, rounds: int = 4) -> FreeSolution:
+    """Rest-to-rest trajectory start -> (vias) -> end over ``duration`` [s] minimising the peak
+    max |Q_j| / w_j, subject to ``limits`` (:class:`FreeLimits`); see the module docstring.
+
+    start, end, vias: poses [6]. control_points: K >= 7 + number of vias. samples: collocation
+    times M. Raises :class:`TimingError` when IPOPT fails or a limit cannot be met on the dense
+    sampling, :class:`InputError` for bad arguments (e.g. start or end outside the limits).
+    """
+    return _optimize_spline(robot, start, end, duration, vias, actuators, weights, limits,
+                            control_points, samples, rate, max_iter, rounds, "peak")
+
+
+def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limits,
+                     control_points, samples, rate, max_iter, rounds, objective,
+                     force_limits=None, guess_points=None) -> FreeSolution:
+    """The B-spline NLP behind :func:`optimize_free` (objective "peak") and
+    :func:`trajopt.excitation.optimize_excitation` (objective "condition": log condition
+    number of the scaled regressor, with |Q_j| <= force_limits_j on ``actuators``)."""
+    import casadi as ca
+
+    limits = limits or FreeLimits()
+    duration = float(duration)
+    if not np.isfinite(duration) or duration <= 0:
+        raise InputError(f"duration must be > 0, got {duration}")
+    actuators, weights = _check_actuators(actuators, weights, "weights")
+    weights = np.ones(len(actuators)) if weights is None else weights
+    start, end = (np.asarray(v, dtype=float).reshape(6) for v in (start, end))
+    vias = [np.asarray(v, dtype=float).reshape(6) for v in vias]
+    k = int(control_points)
+    if k < 7 + len(vias):
+        raise InputError(f"control points must be >= {7 + len(vias)}, got {k}")
+    lo, hi, vmax = _limit_vectors(limits)
+    dtype = jnp.asarray(robot.gravity).dtype
+
+    tau = np.linspace(0.0, 1.0, samples)  # the ends too: the end pose holds a static load
+    basis = tuple(jnp.asarray(v, dtype=dtype) for v in bspline_basis(k, tau))
+    dense_t = sample_times(duration, rate)
+    dense_basis = tuple(jnp.asarray(v, dtype=dtype) for v in bspline_basis(k, dense_t / duration))
+
+    # Initial guess: control points on straight segments through the poses (at Greville points).
+    knots_tau = np.linspace(0.0, 1.0, len(vias) + 2)
+    poses = np.vstack([start] + vias + [end])
+    guess = np.column_stack([np.interp(_greville(k), knots_tau, poses[:, j]) for j in range(6)])
+    guess[:3], guess[-3:] = start, end
+    if guess_points is not None:
+        guess[3:k - 3] = np.asarray(guess_points, dtype=float)[3:k - 3]
+
+    def dense(points):
+        return _quantities_jit(robot, jnp.asarray(points, dtype=dtype), dense_basis,
+                               jnp.asarray(duration, dtype=dtype))
+
+    base_out = dense(guess)
+    for name, idx in (("start", 0), ("end", -1)):
+        res = jax.tree_util.tree_map(lambda v, i=idx: np.asarray(v)[i], base_out[3])
+        q = np.asarray(res.joint_state.joints)[:6]
+        if not bool(res.valid) or np.any(np.asarray(res.joint_state.rod_sines) < limits.min_rod_sine):
+            raise InputError(f"{name} pose is outside the workspace margin (sin u = "
+                             f"{np.round(np.asarray(res.joint_state.rod_sines), 4).tolist()})")
+        if np.any(q < lo) or np.any(q > hi):
+            raise InputError(f"{name} pose violates the stroke limits (q = {np.round(q, 4).tolist()})")
+
+    selected = jnp.asarray(np.asarray(actuators) - 1)
+    inv_w = jnp.asarray(1.0 / weights, dtype=dtype)
+    fs, fe = jnp.asarray(guess[:3], dtype=dtype), jnp.asarray(guess[-3:], dtype=dtype)
+    dur = jnp.asarray(duration, dtype=dtype)
+
+    def fun(free):
+        return _constraint_jit(robot, free.astype(dtype), fs, fe, basis, dur, selected, inv_w)
+
+    def jac(free):
+        return _constraint_jacobian(robot, free.astype(dtype), fs, fe, basis, dur, selected, inv_w)
+
+    na, m = len(actuators), samples
+    n_free = (k - 6) * 6
+    blocks = [na, 6, 6, 3, 1]
+    n_out = m * sum(blocks)
+    support = (np.abs(np.asarray(basis[0])) + np.abs(np.asarray(basis[1]))
+               + np.abs(np.asarray(basis[2])))[:, 3:k - 3] > 0  # [M, K - 6]
+    sample_of_row = np.concatenate([np.tile(np.arange(m), nb) for nb in blocks])
+    dep = support[sample_of_row]  # [n_out, K - 6]
+    dep = np.repeat(dep, 6, axis=1)  # every coordinate of a control point
+    r, c = np.nonzero(dep)
+    sparsity = ca.Sparsity.triplet(n_out, n_free, r.tolist(), c.tolist())
+    callback = _jax_callback(fun, jac, n_free, n_out, sparsity)
+
+    peak = objective == "peak"
+    x = ca.MX.sym("x", n_free + (1 if peak else 0))
+    free = x[:n_free]
+    y = callback(free)
+    nf = m * na
+    if peak:
+        z = x[n_free]
+        f = z
+        g_parts = [y[:nf] - z, y[:nf] + z, y[nf:]]
+    else:
+        from .excitation import condition_callback
+
+        cond_cb = condition_callback(robot, fs, fe, basis, dur, n_free)
+        f = cond_cb(free)
+        g_parts = [y]
+        q_max = (np.full(na, np.inf) if force_limits is None
+                 else np.asarray(force_limits, dtype=float).reshape(na))
+    b0_full = bspline_basis(k, np.arange(1, len(vias) + 1) / (len(vias) + 1))[0]
+    via_rows = None
+    if vias:
+        # pose(tau_i) = B0[tau_i] P: linear in the free points (row-major [K - 6, 6] layout).
+        a_free = np.kron(b0_full[:, 3:k - 3], np.eye(6)).reshape(len(vias), 6, n_free)
+        a_free = a_free.reshape(len(vias) * 6, n_free)
+        rhs = (np.vstack(vias) - b0_full[:, :3] @ guess[:3] - b0_full[:, -3:] @ guess[-3:]).ravel()
+        via_rows = ca.mtimes(ca.DM(a_free), free)
+        g_parts.append(via_rows)
+    g = ca.vertcat(*g_parts)
+    opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
+            "ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": max_iter,
+            "ipopt.tol": 1e-8 if peak else 1e-6, "ipopt.bound_relax_factor": 0.0}
+    solver = ca.nlpsol("ttrs_free", "ipopt", {"x": x, "f": f, "g": g}, opts)
+
+    def bounds(tighten):
+        stroke_lo, stroke_hi = lo + tighten["stroke_min"], hi - tighten["stroke_max"]
+        speed = vmax - tighten["velocity"]
+        sine = np.full(3, limits.min_rod_sine) + tighten["rod_sine"]
+        if peak:
+            force_lo, force_hi = [np.full(nf, -np.inf), np.zeros(nf)], [np.zeros(nf), np.full(nf, np.inf)]
+        else:
+            q_eff = q_max - tighten["force"]
+            force_lo, force_hi = [np.repeat(-q_eff, m)], [np.repeat(q_eff, m)]
+        lbg = np.concatenate(force_lo + [np.repeat(stroke_lo, m), np.repeat(-speed, m),
+                                         np.repeat(sine, m),
+                                         np.full(m, limits.min_conditioning + tighten["conditioning"][0])])
+        ubg = np.concatenate(force_hi + [np.repeat(stroke_hi, m), np.repeat(speed, m),
+                                         np.full(4 * m, np.inf)])
+        if vias:
+            lbg, ubg = np.concatenate([lbg, rhs]), np.concatenate([ubg, rhs])
+        return lbg, ubg
+
+    tighten = {"stroke_min": np.zeros(6), "stroke_max": np.zeros(6), "velocity": np.zeros(6),
+               "rod_sine": np.zeros(3), "conditioning": np.zeros(1), "force": np.zeros(na)}
+    y0 = np.asarray(fun(jnp.asarray(guess[3:k - 3].ravel())))
+    x0 = np.concatenate([guess[3:k - 3].ravel()] + ([[float(np.max(np.abs(y0[:nf])))]] if peak else []))
+    lbx = np.r_[np.full(n_free, -np.inf), [0.0] if peak else []]
+    iterations, elapsed, status = 0, 0.0, ""
+    for round_ in range(1, rounds + 1):
+        done = round_
+        lbg, ubg = bounds(tighten)
+        t0 = time.perf_counter()
+        sol = solver(x0=x0, lbg=lbg, ubg=ubg, lbx=lbx, ubx=np.full(lbx.size, np.inf))
+        elapsed += time.perf_counter() - t0
+        stats = solver.stats()
+        iterations += int(stats["iter_count"])
+        status = str(stats["return_status"])
+        # A non-convex excitation search may stop at its iteration limit: its point is kept
+        # if it is feasible (checked below on the dense sampling, like every solution).
+        g_val = np.asarray(sol["g"]).ravel()
+        violation = float(np.max(np.r_[lbg - g_val, g_val - ubg, 0.0]))
+        stopped = not peak and status == "Maximum_Iterations_Exceeded" and violation < 1e-6
+        if not stats["success"] and not stopped:
+            raise TimingError(f"free trajectory: IPOPT ended with {status} after {iterations} "
+                              "iterations (limits too tight for the duration, or poses too far?)")
+        x0 = np.asarray(sol["x"]).ravel()
+        points = np.vstack([guess[:3], x0[:n_free].reshape(-1, 6), guess[-3:]])
+        out = dense(points)
+        margins = _margins(out[3], lo, hi, vmax, limits)
+        if not peak and np.any(np.isfinite(q_max)):
+            forces_dense = np.abs(np.asarray(out[3].actuator_forces))[:, np.asarray(actuators) - 1]
+            slack = np.where(np.isfinite(q_max), q_max - forces_dense, np.inf)
+            margins["force"] = (slack.min(axis=0), slack.argmin(axis=0))
+        violated = {n: v for n, v in margins.items() if np.any(v[0] < 0)}
+        if not violated and bool(np.all(np.asarray(out[3].valid))):
+            break
+        for name, (slack, _) in violated.items():
+            tighten[name] += 1.5 * np.maximum(-slack, 0.0)  # excess between the collocation times
+    else:
+        name, (slack, where) = next(iter(violated.items()))
+        c = int(np.argmin(slack))
+        raise TimingError(f"free trajectory: {name} limit violated by {-slack[c]:.3g} at t = "
+                          f"{dense_t[where[c]]:.4g} s (component {c + 1}) after {rounds} rounds")
+
+    def sampled(o):
+        poses_, dots, ddots, res = (jax.tree_util.tree_map(np.asarray, v) for v in o)
+        tt = dense_t
+        return SampledTrajectory(tt, tt / duration, np.full(tt.size, 1 / duration),
+                                 np.zeros(tt.size), np.asarray(poses_, float), np.asarray(dots, float),
+                                 np.asarray(ddots, float), np.asarray(res.actuator_forces, float))
+
+    traj, baseline = sampled(out), sampled(base_out)
+    if peak:
+        value = float(x0[-1])
+    else:
+        value = float(np.max(np.abs(np.asarray(fun(jnp.asarray(x0)))[:nf])))
+    return FreeSolution(
+        peak=value, dense_peak=traj.peak(actuators, weights), control_points=points,
+        duration=duration, status=status, iterations=iterations, solve_time=elapsed,
+        rounds=done, margins={n: float(v[0].min()) for n, v in margins.items()},
+        trajectory=traj,
+        baseline=baseline,
+    )
