@@ -5,6 +5,13 @@ lumped masses" (Lagrange equations with multipliers), in pure JAX. Single-sample
 robot first; batch with ``jax.vmap`` or :mod:`ttrs_jax.batch`.
 """
 
+from .batch import (
+    BatchResult,
+    batch_inverse_dynamics,
+    batch_inverse_dynamics_detailed,
+    map_chunked,
+    use_all_cpu_cores,
+)
 from .closure import (
     ForwardKinematics,
     closure_residuals,
@@ -28,6 +35,7 @@ from .dynamics import (
     multiplier_conditioning,
     solve_multipliers,
 )
+from .fast_dynamics import FastResult, fast_inverse_dynamics, inverse_dynamics_soa
 from .kinematics import (
     JointState,
     chain_inverse_kinematics,
@@ -65,6 +73,12 @@ from .trajectories import (
     paper_lambda,
     sample_trajectory,
     trajectory_derivatives,
+)
+from .trajectory_metrics import (
+    TrajectoryMetrics,
+    metrics_columns,
+    parametric_trajectory_metrics,
+    trajectory_metrics,
 )
 
 __version__ = "0.1.0"

@@ -14,13 +14,15 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .kinematics import chain_points, payload_weights, platform_point_offsets, rod_vectors
 from .robot import Robot
 from .rotations import matrix_to_euler_zyx, triad
 
-_PAIR_A = jnp.array([0, 1, 2])
-_PAIR_B = jnp.array([1, 2, 0])
+# numpy, not jnp: no JAX backend start at import (device-count settings must stay possible)
+_PAIR_A = np.array([0, 1, 2])
+_PAIR_B = np.array([1, 2, 0])
 
 
 def closure_residuals(robot: Robot, joints) -> jax.Array:

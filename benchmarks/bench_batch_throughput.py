@@ -1,0 +1,261 @@
+# ruff: noqa: B023, E501  (benchmark scripts: lambdas timed at once; long table lines)
+"""Throughput, scaling, memory and gradient cost of ttrs_jax's batch inverse dynamics, against
+peers computing the same lumped model in the same run on the same machine.
+
+    python benchmarks/bench_batch_throughput.py [--sizes 1e3,1e4,1e5,1e6] [--devices N]
+        [--max-peer-size 1e6] [--skip workload,gradient,chunks] [--json out.json]
+
+``--devices N`` sets the number of JAX CPU devices through
+``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before JAX starts (an ``XLA_FLAGS``
+already in the environment wins); the default is JAX's default, one CPU device, which is how
+users run it (XLA threads already use the cores). Rows:
+
+- jax fast f64 / f32: ``ttrs_jax.batch_inverse_dynamics`` end to end (host NumPy in, host NumPy
+  out, chunked and sharded over all devices), closed-form SoA formulation;
+- jax vmap reference f64: ``vmap(inverse_dynamics)`` through the same batching (method="reference");
+- numpy: the same equations as vectorised NumPy (``jaxpr_peers.numpy_inverse_dynamics``);
+- casadi C: the same equations in CasADi SX, generated C, gcc -O3 -march=native, C loop on
+  1 thread and on all cores (OpenMP) (``casadi_peer.py``).
+
+Times are the best of a few repeats of the wall clock after a warm-up (compilation excluded).
+Other jobs may share the machine: the 1-minute load average is recorded with every row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import os
+import signal
+import sys
+
+
+def _parse():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--sizes", default="1e3,1e4,1e5,1e6")
+    p.add_argument("--devices", type=int, default=None, help="JAX CPU host devices (default: JAX's, one)")
+    p.add_argument("--max-peer-size", type=float, default=1e6, help="largest N for the NumPy/CasADi peers")
+    p.add_argument("--max-reference-size", type=float, default=1e5, help="largest N for the vmap reference")
+    p.add_argument("--skip", default="", help="comma list of: peers,workload,gradient,chunks")
+    p.add_argument("--workload", default="10000x1000", help="reference workload n_traj x n_samples")
+    p.add_argument("--json", help="write all results to this JSON file")
+    return p.parse_args()
+
+
+faulthandler.register(signal.SIGUSR1)  # kill -USR1 <pid> prints where a long run is
+ARGS = _parse() if __name__ == "__main__" else None
+if ARGS is not None and ARGS.devices and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
+    count = ARGS.devices
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={count}").strip()
+
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import textwrap  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+jax.config.update("jax_enable_x64", True)
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from bench_common import machine_description, random_samples  # noqa: E402
+
+import ttrs_jax as tj  # noqa: E402
+from ttrs_jax.batch import batch_inverse_dynamics  # noqa: E402
+
+
+def best_time(fn, repeats=3, min_time=0.5):
+    """Best wall time of fn() over ``repeats`` runs (each run repeated until min_time)."""
+    fn()  # warm-up / compile
+    best = float("inf")
+    for _ in range(repeats):
+        count, t0 = 0, time.perf_counter()
+        while True:
+            fn()
+            count += 1
+            dt = time.perf_counter() - t0
+            if dt >= min_time or count >= 1000:
+                break
+        best = min(best, dt / count)
+    return best
+
+
+def throughput(sizes, max_peer, max_ref, with_peers):
+    robot64 = tj.paper_robot()
+    robot32 = robot64.astype(jnp.float32)
+    rows = []
+    bins = None
+    numpy_peer = None
+    if with_peers:
+        import casadi_peer
+        from jaxpr_peers import numpy_inverse_dynamics
+
+        bins = casadi_peer.build(robot64)
+        numpy_peer = numpy_inverse_dynamics(robot64)
+    cores = len(os.sched_getaffinity(0))
+    for n in sizes:
+        poses, dots, ddots = random_samples(n)
+        row = {"N": n}
+        ref = batch_inverse_dynamics(robot64, poses, dots, ddots)
+        row["jax_fast_f64"] = n / best_time(lambda: batch_inverse_dynamics(robot64, poses, dots, ddots))
+        q32 = batch_inverse_dynamics(robot32, poses, dots, ddots)
+        row["f32_max_rel_err"] = float(np.max(np.abs(q32 - ref)) / np.max(np.abs(ref)))
+        row["jax_fast_f32"] = n / best_time(lambda: batch_inverse_dynamics(robot32, poses, dots, ddots))
+        if n <= max_ref:
+            row["jax_vmap_reference_f64"] = n / best_time(
+                lambda: batch_inverse_dynamics(robot64, poses, dots, ddots, method="reference"))
+        if with_peers and n <= max_peer:
+            q = numpy_peer(poses, dots, ddots)
+            row["numpy_max_abs_diff"] = float(np.max(np.abs(q - ref)))
+            row["numpy"] = n / best_time(lambda: numpy_peer(poses, dots, ddots), repeats=2, min_time=0.2)
+            x = np.concatenate([poses, dots, ddots], axis=1)
+            reps = max(3, int(2e6 // n))
+            rate1, q = casadi_peer.run(bins["serial"], x, 1, reps=reps)
+            row["casadi_c_1thread"] = rate1
+            row["casadi_max_abs_diff"] = float(np.max(np.abs(q - ref)))
+            row["casadi_c_openmp_all"] = casadi_peer.run(bins["openmp"], x, cores, reps=reps)[0]
+        row["loadavg"] = os.getloadavg()[0]
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+def chunk_scaling(n=1_000_000):
+    robot = tj.paper_robot()
+    poses, dots, ddots = random_samples(n)
+    rows = []
+    for log2 in range(10, 20, 1):
+        c = 1 << log2
+        rate = n / best_time(lambda: batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=c), repeats=2)
+        rows.append({"chunk_size": c, "N": n, "evals_per_s": rate, "loadavg": os.getloadavg()[0]})
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+WORKLOAD = textwrap.dedent("""
+    import json, sys, time
+
+    def peak_rss_mib():  # VmHWM: this process's peak resident memory (ru_maxrss survives exec)
+        for line in open("/proc/self/status"):
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+
+    import jax, jax.numpy as jnp, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    import ttrs_jax as tj
+    from ttrs_jax.trajectory_metrics import parametric_trajectory_metrics
+
+    def family(t, p):  # helix with time scale, height offset, roll and pitch wobble
+        pose = tj.paper_helix(t * p[0])
+        return pose.at[2].add(p[1]).at[4].add(p[2] * jnp.sin(2 * t)).at[5].add(p[3] * jnp.cos(3 * t))
+
+    n_traj, n_samples = int(sys.argv[1]), int(sys.argv[2])
+    rng = np.random.default_rng(0)
+    params = np.column_stack([rng.uniform(0.8, 1.2, n_traj), rng.uniform(-0.05, 0.05, n_traj),
+                              rng.uniform(0, 0.2, n_traj), rng.uniform(0, 0.2, n_traj)])
+    times = np.linspace(0.0, float(tj.HELIX_DURATION) / 1.2, n_samples)
+    parametric_trajectory_metrics(tj.paper_robot(), family, times, params[:200])  # compile (same chunk shape)
+    rss0 = peak_rss_mib()
+    t0 = time.perf_counter()
+    m = parametric_trajectory_metrics(tj.paper_robot(), family, times, params)
+    dt = time.perf_counter() - t0
+    rss = peak_rss_mib()
+    print(json.dumps({"n_traj": n_traj, "n_samples": n_samples, "seconds": dt,
+                      "samples_per_s": n_traj * n_samples / dt, "valid_trajectories": int(m.all_valid.sum()),
+                      "peak_rss_mib": rss, "peak_rss_after_compile_mib": rss0,
+                      "devices": len(jax.devices())}))
+""")
+
+
+def reference_workload(spec):
+    n_traj, n_samples = (int(x) for x in spec.split("x"))
+    rows = []
+    for nt in (max(1, n_traj // 10), n_traj):  # memory must not grow with N
+        out = subprocess.run([sys.executable, "-c", WORKLOAD, str(nt), str(n_samples)], capture_output=True,
+                             text=True, env=os.environ.copy())
+        if out.returncode:
+            raise RuntimeError(out.stderr[-2000:])
+        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
+        rows[-1]["loadavg"] = os.getloadavg()[0]
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+def gradient_cost(n_traj=100, n_samples=1000):
+    """Reverse-mode gradient of sum of squared forces over a batch, as a ratio to the forward
+    cost: w.r.t. the robot's parameters (masses, geometry) and w.r.t. trajectory parameters."""
+    from ttrs_jax.fast_dynamics import inverse_dynamics_soa
+    from ttrs_jax.trajectories import trajectory_derivatives
+
+    robot = tj.paper_robot()
+    times = jnp.linspace(0.0, float(tj.HELIX_DURATION) / 1.2, n_samples)
+    rng = np.random.default_rng(1)
+    params = jnp.asarray(np.column_stack([rng.uniform(0.8, 1.2, n_traj), rng.uniform(-0.05, 0.05, n_traj)]))
+
+    def family(t, p):
+        return tj.paper_helix(t * p[0]).at[2].add(p[1])
+
+    def loss(robot, params):
+        def one(p):
+            return jax.vmap(lambda t: trajectory_derivatives(family, t, p))(times)
+
+        poses, dots, ddots = (a.reshape(-1, 6).T for a in jax.vmap(one)(params))
+        forces = inverse_dynamics_soa(robot, poses, dots, ddots).actuator_forces
+        return sum(jnp.sum(q * q) for q in forces)
+
+    fwd = jax.jit(loss)
+    g_robot = jax.jit(jax.value_and_grad(loss, argnums=0))
+    g_params = jax.jit(jax.value_and_grad(loss, argnums=1))
+    t_f = best_time(lambda: jax.block_until_ready(fwd(robot, params)))
+    t_r = best_time(lambda: jax.block_until_ready(g_robot(robot, params)))
+    t_p = best_time(lambda: jax.block_until_ready(g_params(robot, params)))
+    row = {"samples": n_traj * n_samples, "forward_s": t_f, "grad_robot_s": t_r, "grad_params_s": t_p,
+           "ratio_robot": t_r / t_f, "ratio_params": t_p / t_f, "loadavg": os.getloadavg()[0],
+           "note": "single device, one jit (forward includes trajectory derivatives by forward-mode AD)"}
+    print(json.dumps(row), flush=True)
+    return row
+
+
+def main():
+    args = ARGS
+    skip = set(filter(None, args.skip.split(",")))
+    results = {"machine": machine_description(), "argv": sys.argv[1:], "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    print(json.dumps(results["machine"]), flush=True)
+    sizes = [int(float(s)) for s in args.sizes.split(",")]
+    results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip)
+    if "chunks" not in skip:
+        results["chunks"] = chunk_scaling()
+    if "gradient" not in skip:
+        results["gradient"] = gradient_cost()
+    if "workload" not in skip:
+        results["workload"] = reference_workload(args.workload)
+    results["machine_end"] = {"loadavg_1min": os.getloadavg()[0]}
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+    print_table(results)
+
+
+def print_table(results):
+    print("\n| N | jax fast f64 | jax fast f32 | jax vmap ref f64 | numpy | casadi C 1 thr | casadi C all cores |"
+          " jax f64 / casadi 1 thr | jax f64 / casadi all | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+
+    def m(x):
+        return "" if x is None else f"{x / 1e6:.3f}"
+
+    for r in results["throughput"]:
+        c1, ca = r.get("casadi_c_1thread"), r.get("casadi_c_openmp_all")
+        ratio1 = f"{r['jax_fast_f64'] / c1:.2f}" if c1 else ""
+        ratioa = f"{r['jax_fast_f64'] / ca:.2f}" if ca else ""
+        print(f"| {r['N']:.0e} | {m(r['jax_fast_f64'])} | {m(r['jax_fast_f32'])} | {m(r.get('jax_vmap_reference_f64'))}"
+              f" | {m(r.get('numpy'))} | {m(c1)} | {m(ca)} | {ratio1} | {ratioa} | {r['loadavg']:.1f} |")
+    print("(M evaluations/s)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,357 @@
+"""Batch evaluation: the closed-form SoA dynamics against the reference, chunking and padding,
+sharding over host devices (subprocess), float32 accuracy, per-trajectory metrics against plain
+NumPy, and the ``ttrs batch`` command."""
+
+import argparse
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ttrs_jax as tj
+from ttrs_jax import batch_cli
+from ttrs_jax.batch import batch_inverse_dynamics, batch_inverse_dynamics_detailed, map_chunked
+from ttrs_jax.fast_dynamics import fast_inverse_dynamics, inverse_dynamics_soa
+from ttrs_jax.io import InputError
+from ttrs_jax.trajectory_metrics import (
+    metrics_columns,
+    parametric_trajectory_metrics,
+    trajectory_metrics,
+)
+
+
+def _robot():
+    """An asymmetric robot with friction, so every term of the model matters."""
+    return tj.make_robot(
+        base_radius=0.15, rod_length=0.3, platform_radius=0.1,
+        base_angles_deg=(2.0, 121.0, 238.0), platform_angles_deg=(-3.0, 118.0, 245.0),
+        horizontal_slider_masses=(0.5, 0.6, 0.4), vertical_slider_masses=(0.5, 0.45, 0.55),
+        rod_mass=0.2, platform_mass=1.0, payload_mass=1.3,
+        coulomb_friction=(1.0, 0.5, 2.0, 1.5, 0.2, 0.8), viscous_friction=(3.0, 1.0, 0.0, 2.0, 0.5, 1.5),
+        friction_smoothing_velocity=0.01,
+    )
+
+
+def _samples(n, seed=0):
+    rng = np.random.default_rng(seed)
+    poses = np.column_stack([
+        rng.uniform(-0.08, 0.08, n), rng.uniform(-0.08, 0.08, n), rng.uniform(0.35, 0.6, n),
+        rng.uniform(-0.3, 0.3, (n, 3)),
+    ])
+    return poses, rng.normal(size=(n, 6)), 5.0 * rng.normal(size=(n, 6))
+
+
+_REFERENCE = jax.jit(jax.vmap(tj.inverse_dynamics_detailed, (None, 0, 0, 0)))
+
+
+def test_fast_dynamics_equals_reference_float64():
+    robot = _robot()
+    poses, dots, ddots = _samples(500)
+    ref = _REFERENCE(robot, poses, dots, ddots)
+    assert bool(np.all(ref.valid))
+    fast = jax.jit(inverse_dynamics_soa)(robot, poses.T, dots.T, ddots.T)
+    np.testing.assert_allclose(np.stack(fast.actuator_forces, 1), ref.actuator_forces, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.stack(fast.actuated_joints, 1), ref.joint_state.joints[:, :6], atol=1e-14)
+    np.testing.assert_allclose(np.stack(fast.actuated_velocities, 1),
+                               ref.joint_state.joint_velocities[:, :6], atol=1e-12)
+    np.testing.assert_allclose(np.stack(fast.rod_sines, 1), ref.joint_state.rod_sines, atol=1e-14)
+    np.testing.assert_allclose(fast.conditioning, ref.conditioning, atol=1e-13)
+    np.testing.assert_array_equal(fast.valid, ref.valid)
+    # The array-of-structs wrapper, unbatched (scalar components) too.
+    np.testing.assert_allclose(fast_inverse_dynamics(robot, poses, dots, ddots), ref.actuator_forces, atol=1e-10)
+    np.testing.assert_allclose(fast_inverse_dynamics(robot, poses[3], dots[3], ddots[3]),
+                               ref.actuator_forces[3], atol=1e-10)
+
+
+def test_fast_dynamics_nan_free_outside_workspace_and_gradients():
+    robot = _robot()
+    rng = np.random.default_rng(3)
+    poses = rng.normal(size=(400, 6)) * [0.3, 0.3, 0.3, 1.0, 1.0, 1.0] + [0, 0, 0.3, 0, 0, 0]
+    dots, ddots = rng.normal(size=(400, 6)), rng.normal(size=(400, 6))
+    fast = inverse_dynamics_soa(robot, poses.T, dots.T, ddots.T)
+    ref = _REFERENCE(robot, poses, dots, ddots)
+    assert np.all(np.isfinite(np.stack(fast.actuator_forces)))
+    assert 0.1 < np.mean(ref.valid) < 0.9  # both kinds present
+    np.testing.assert_array_equal(fast.valid, ref.valid)
+    ok = np.asarray(ref.valid)
+    np.testing.assert_allclose(np.stack(fast.actuator_forces, 1)[ok], ref.actuator_forces[ok], atol=1e-9)
+
+    weights = jnp.asarray(ok, dtype=float)  # invalid samples: finite gradients, left out of the comparison
+
+    def loss(robot, poses):
+        forces = inverse_dynamics_soa(robot, poses.T, dots.T, ddots.T).actuator_forces
+        return sum(jnp.sum(weights * q**2) for q in forces)
+
+    def reference_loss(robot):
+        forces = jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(robot, poses, dots, ddots)
+        return jnp.sum(weights[:, None] * forces**2)
+
+    g_robot, g_poses = jax.jit(jax.grad(loss, argnums=(0, 1)))(robot, jnp.asarray(poses))
+    assert all(np.all(np.isfinite(leaf)) for leaf in jax.tree_util.tree_leaves(g_robot))
+    assert np.all(np.isfinite(g_poses)) and np.any(g_poses != 0)
+    g_ref = jax.jit(jax.grad(reference_loss))(robot)
+    for name in ("payload_mass", "rod_mass", "vertical_slider_masses", "coulomb_friction", "rod_length"):
+        np.testing.assert_allclose(getattr(g_robot, name), getattr(g_ref, name), rtol=1e-9, err_msg=name)
+
+
+@pytest.mark.parametrize("method", ["fast", "reference"])
+def test_batch_equals_vmap_with_padding(method):
+    robot = _robot()
+    poses, dots, ddots = _samples(1003, seed=1)  # 1003 = 7 full chunks of 128 + 107
+    ref = np.asarray(_REFERENCE(robot, poses, dots, ddots).actuator_forces)
+    out = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=128, method=method)
+    assert out.shape == (1003, 6) and out.dtype == np.float64
+    np.testing.assert_allclose(out, ref, rtol=0, atol=1e-10)
+    one = batch_inverse_dynamics(robot, poses[:1], dots[:1], ddots[:1], method=method)
+    np.testing.assert_allclose(one, ref[:1], atol=1e-10)
+
+
+def test_batch_detailed_and_input_checks():
+    robot = _robot()
+    poses, dots, ddots = _samples(300, seed=2)
+    poses[7] = [0.5, 0.0, 0.4, 0, 0, 0]  # out of reach
+    ref = _REFERENCE(robot, poses, dots, ddots)
+    d = batch_inverse_dynamics_detailed(robot, poses, dots, ddots, chunk_size=128)
+    np.testing.assert_array_equal(d.valid, ref.valid)
+    assert not d.valid[7] and d.valid.sum() == 299
+    np.testing.assert_allclose(d.actuated_joints, ref.joint_state.joints[:, :6], atol=1e-14)
+    np.testing.assert_allclose(d.conditioning, ref.conditioning, atol=1e-13)
+    with pytest.raises(ValueError, match="shape"):
+        batch_inverse_dynamics(robot, poses[:, :5], dots, ddots)
+    with pytest.raises(ValueError, match="same length"):
+        batch_inverse_dynamics(robot, poses[:10], dots, ddots)
+
+
+def test_map_chunked_progress_and_memmap(tmp_path):
+    x = np.lib.format.open_memmap(tmp_path / "x.npy", mode="w+", dtype=np.float64, shape=(1000, 2))
+    x[:] = np.arange(2000).reshape(1000, 2)
+    done = []
+    out = map_chunked(lambda a: (a[:, 0] * 2, a[:, 1]), (x,), chunk_size=300, progress=done.append)
+    np.testing.assert_array_equal(out[:, 0], 2 * np.asarray(x[:, 0]))
+    np.testing.assert_array_equal(out[:, 1], x[:, 1])
+    assert done == [300, 300, 300, 100]
+
+
+def test_float32_accuracy_against_float64():
+    """float32 forces agree with float64 to about 1e-5 of the force scale (measured ~1e-6)."""
+    robot = _robot()
+    poses, dots, ddots = _samples(2000, seed=4)
+    q64 = batch_inverse_dynamics(robot, poses, dots, ddots)
+    q32 = batch_inverse_dynamics(robot.astype(jnp.float32), poses, dots, ddots)
+    assert q32.dtype == np.float32
+    scale = np.max(np.abs(q64))
+    err = np.max(np.abs(q32 - q64)) / scale
+    assert err < 1e-4, err
+    assert err > 1e-9  # really computed in float32
+
+
+# --- per-trajectory metrics -----------------------------------------------------------------
+
+def _family(t, p):
+    """A family around the paper's helix: time scale p0, height offset p1, roll wobble p2,
+    x offset p3 (large offsets leave the workspace)."""
+    pose = tj.paper_helix(t * p[0])
+    return pose.at[0].add(p[3]).at[2].add(p[1]).at[5].add(p[2] * jnp.sin(3 * t))
+
+
+_TIMES = np.linspace(0.0, float(tj.HELIX_DURATION) / 1.3, 40)
+_PARAMS = np.array([[1.0, 0.0, 0.0, 0.0], [1.3, 0.05, 0.1, 0.0], [0.9, -0.05, 0.2, 0.02],
+                    [1.1, 0.0, 0.05, 0.2], [1.2, 0.02, 0.15, -0.01]])
+
+
+@pytest.fixture(scope="module")
+def sampled():
+    return tuple(np.asarray(a) for a in jax.vmap(lambda p: tj.sample_trajectory(_family, _TIMES, p))(_PARAMS))
+
+
+def _numpy_metrics(robot, poses, dots, ddots):
+    r = _REFERENCE(robot, poses.reshape(-1, 6), dots.reshape(-1, 6), ddots.reshape(-1, 6))
+    n, s = poses.shape[:2]
+    q = np.asarray(r.actuator_forces).reshape(n, s, 6)
+    joints = np.asarray(r.joint_state.joints)[:, :6].reshape(n, s, 6)
+    vel = np.asarray(r.joint_state.joint_velocities)[:, :6].reshape(n, s, 6)
+    valid = np.asarray(r.valid).reshape(n, s)
+    cond = np.asarray(r.conditioning).reshape(n, s).min(1)
+    sines = np.asarray(r.joint_state.rod_sines).reshape(n, s, 3).min((1, 2))
+    first = np.array([np.flatnonzero(~v)[0] if (~v).any() else -1 for v in valid])
+    out = {k: [] for k in ("peak_force", "rms_force", "peak_power", "stroke_range", "stroke_min")}
+    for i in range(n):  # over the valid samples of each trajectory
+        qi, ji, vi = q[i][valid[i]], joints[i][valid[i]], vel[i][valid[i]]
+        out["peak_force"].append(np.abs(qi).max(0))
+        out["rms_force"].append(np.sqrt((qi**2).mean(0)))
+        out["peak_power"].append(np.abs(qi * vi).max(0))
+        out["stroke_range"].append(ji.max(0) - ji.min(0))
+        out["stroke_min"].append(ji.min(0))
+    return dict(**{k: np.array(v) for k, v in out.items()}, valid_samples=valid.sum(1),
+                all_valid=valid.all(1), first_invalid=first,
+                min_conditioning=cond, min_rod_sine=sines, singularity_margin=np.minimum(cond, sines))
+
+
+def test_trajectory_metrics_against_numpy(sampled):
+    robot = _robot()
+    expected = _numpy_metrics(robot, *sampled)
+    assert not expected["all_valid"][3] and expected["all_valid"][[0, 1, 2, 4]].all()
+    assert 0 < expected["valid_samples"][3] < len(_TIMES)
+    got = trajectory_metrics(robot, *sampled, chunk_size=90)  # 2 trajectories per chunk, 5 = 2+2+1
+    for name, value in expected.items():
+        np.testing.assert_allclose(getattr(got, name), value, rtol=1e-12, atol=1e-11, err_msg=name)
+    par = parametric_trajectory_metrics(robot, _family, _TIMES, _PARAMS, chunk_size=90)
+    for name, value in expected.items():
+        np.testing.assert_allclose(getattr(par, name), value, rtol=1e-12, atol=1e-11, err_msg=name)
+    cols = metrics_columns(got)
+    assert len(cols) == 7 + 6 * 6 and all(len(v) == 5 for v in cols.values())
+
+
+# --- sharding over host devices (subprocess: the device count is fixed at JAX start) ----------
+
+_SHARDING_SCRIPT = textwrap.dedent("""
+    import jax, numpy as np
+    jax.config.update("jax_enable_x64", True)
+    import ttrs_jax as tj
+    from ttrs_jax.batch import batch_inverse_dynamics
+    assert len(jax.devices()) == 4, jax.devices()
+    rng = np.random.default_rng(0)
+    n = 1001  # not divisible by 4 nor by the chunk
+    poses = np.column_stack([rng.uniform(-.08, .08, (n, 2)), rng.uniform(.35, .6, n), rng.uniform(-.3, .3, (n, 3))])
+    dots, ddots = rng.normal(size=(n, 6)), rng.normal(size=(n, 6))
+    robot = tj.paper_robot()
+    sharded = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250)  # 252 per chunk, 63 per device
+    single = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250, devices=jax.devices()[:1])
+    ref = np.asarray(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(robot, poses, dots, ddots))
+    print("max_diff", np.max(np.abs(sharded - single)), np.max(np.abs(sharded - ref)))
+""")
+
+
+def _run(script, **env):
+    full_env = dict(os.environ, **env)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=full_env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stdout
+
+
+def test_sharding_over_four_host_devices_equals_single_device():
+    out = _run(_SHARDING_SCRIPT, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    line = next(x for x in out.splitlines() if x.startswith("max_diff")).split()
+    assert float(line[1]) <= 1e-12 and float(line[2]) <= 1e-10, out
+
+
+def test_use_all_cpu_cores_reports_truthfully():
+    script = textwrap.dedent("""
+        import jax
+        from ttrs_jax.batch import use_all_cpu_cores
+        ok = use_all_cpu_cores(3)
+        print(ok, len(jax.devices()))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    ok, n = out.stdout.split()
+    assert (ok, n) == ("True", "3"), out.stdout  # importing ttrs_jax must not start the backend
+    # An explicit XLA_FLAGS device count wins and is reported as not changed.
+    out = _run(script, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    assert out.split() == ["False", "2"]
+
+
+# --- ttrs batch -------------------------------------------------------------------------------
+
+def _parser():
+    parser = argparse.ArgumentParser(prog="ttrs")
+    batch_cli.register(parser.add_subparsers(dest="command", required=True))
+    return parser
+
+
+def _cli(*argv):
+    args = _parser().parse_args(["batch", *map(str, argv)])
+    return args.func(args)
+
+
+def test_cli_batch_writes_metrics(tmp_path, sampled, capsys):
+    poses, dots, ddots = sampled
+    np.savez(tmp_path / "d.npz", poses=poses, pose_dots=dots, pose_ddots=ddots)
+    np.savez(tmp_path / "s.npz", t=_TIMES, poses=poses)  # derivatives by spline
+    robot_file = tmp_path / "robot.toml"
+    tj.save_robot(_robot(), robot_file)
+    robot = tj.load_robot(robot_file)  # v_s is not in the robot file
+    assert _cli(tmp_path / "d.npz", "--out", tmp_path / "d.csv", "--robot", robot_file, "--chunk-size", 90) == 0
+    text = capsys.readouterr().out
+    assert "5 trajectories, 4 valid" in text and "wrote" in text
+    table = np.genfromtxt(tmp_path / "d.csv", delimiter=",", names=True)
+    expected = trajectory_metrics(robot, *sampled)
+    assert table.shape == (5,)
+    np.testing.assert_allclose(table["peak_Q3"], expected.peak_force[:, 2], rtol=1e-9)
+    np.testing.assert_array_equal(table["all_valid"], expected.all_valid.astype(int))
+    assert _cli(tmp_path / "s.npz", "--out", tmp_path / "s.csv", "--robot", robot_file) == 0
+    spline = np.genfromtxt(tmp_path / "s.csv", delimiter=",", names=True)
+    # Cubic-spline derivatives of 40 samples: peak forces within a few percent of the exact ones.
+    ok = expected.all_valid
+    np.testing.assert_allclose(spline["rms_Q4"][ok], expected.rms_force[ok, 3], rtol=0.03)
+    np.testing.assert_allclose(spline["stroke_q1"], expected.stroke_range[:, 0], rtol=1e-9)
+
+
+def test_cli_batch_single_trajectory_and_per_trajectory_times(tmp_path, sampled):
+    poses = sampled[0]
+    np.savez(tmp_path / "one.npz", t=_TIMES, poses=poses[0])
+    assert _cli(tmp_path / "one.npz", "--out", tmp_path / "one.csv") == 0
+    assert np.genfromtxt(tmp_path / "one.csv", delimiter=",", names=True).size == 1
+    np.savez(tmp_path / "tt.npz", t=np.stack([_TIMES] * 5), poses=poses)
+    assert _cli(tmp_path / "tt.npz", "--out", tmp_path / "tt.csv") == 0
+    assert np.genfromtxt(tmp_path / "tt.csv", delimiter=",", names=True).size == 5
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("missing", "no such file"),
+        ("garbage", "not a readable .npz"),
+        ("no_poses", "missing key 'poses'"),
+        ("unknown_key", "unknown key"),
+        ("bad_shape", "poses must have shape"),
+        ("nan", "not finite at trajectory 1, sample 2"),
+        ("no_t", "'t' is required"),
+        ("decreasing_t", "time is not increasing"),
+        ("t_shape", "t must have shape"),
+        ("dots_shape", "pose_dots has shape"),
+        ("strings", "real numeric"),
+        ("chunk", "--chunk-size"),
+    ],
+)
+def test_cli_batch_bad_input(tmp_path, case, message):
+    path = tmp_path / "in.npz"
+    t = np.linspace(0, 1, 10)
+    poses = np.tile([0.0, 0.0, 0.45, 0, 0, 0], (2, 10, 1))
+    extra = []
+    if case == "garbage":
+        path.write_text("not an archive")
+    elif case == "no_poses":
+        np.savez(path, t=t)
+    elif case == "unknown_key":
+        np.savez(path, t=t, poses=poses, pose=poses)
+    elif case == "bad_shape":
+        np.savez(path, t=t, poses=poses[..., :5])
+    elif case == "nan":
+        bad = poses.copy()
+        bad[1, 2, 3] = np.nan
+        np.savez(path, t=t, poses=bad)
+    elif case == "no_t":
+        np.savez(path, poses=poses, pose_dots=poses)
+    elif case == "decreasing_t":
+        np.savez(path, t=t[::-1], poses=poses)
+    elif case == "t_shape":
+        np.savez(path, t=t[:5], poses=poses)
+    elif case == "dots_shape":
+        np.savez(path, t=t, poses=poses, pose_dots=poses[:1])
+    elif case == "strings":
+        np.savez(path, t=t, poses=np.array([["a"] * 6] * 10))
+    elif case == "chunk":
+        np.savez(path, t=t, poses=poses)
+        extra = ["--chunk-size", "0"]
+    out = tmp_path / "out.csv"
+    with pytest.raises(InputError) as err:
+        _cli(path, "--out", out, *extra)
+    assert message in str(err.value) and "\n" not in str(err.value)
+    assert not out.exists() and not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())

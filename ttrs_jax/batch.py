@@ -1,0 +1,316 @@
+"""Batch evaluation: the one place where batching, chunking and sharding live.
+
+:func:`map_chunked` streams a batch of N items through every local device in fixed-size chunks:
+each chunk is padded to a multiple of the device count, split across the devices with
+``jax.sharding`` (a 1-D mesh, axis ``"batch"``), computed by one compiled function, and copied
+back into a preallocated host array while the next chunk is already running. Peak memory is
+therefore the output plus a few chunks, independent of N; the inputs may be NumPy memory maps.
+
+:func:`batch_inverse_dynamics` applies it to the lumped inverse dynamics (eq. 2-13), by default
+through the closed-form structure-of-arrays formulation :mod:`ttrs_jax.fast_dynamics` (same
+numbers as ``vmap(inverse_dynamics)`` to round-off, about 1e-13 N in float64).
+
+All cores on a CPU
+------------------
+Nothing is needed by default: XLA's CPU backend splits every large elementwise loop of the
+closed-form formulation over its thread pool, so one CPU device already keeps all cores busy
+(measured 1.4-1.8 of 2 cores, and the same throughput as two host devices; see
+``benchmarks/results.md``). Sharding over several host devices is available and tested: call
+:func:`use_all_cpu_cores` before the first JAX computation of the process, or set the
+environment before Python starts::
+
+    XLA_FLAGS=--xla_force_host_platform_device_count=$(nproc) python my_script.py
+
+On GPUs nothing is needed either: every local GPU is used.
+
+Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
+with float64 to about 3e-7 of the largest force (measured in ``tests/test_batch.py`` and
+``benchmarks/results.md``) and run about 1.7x faster. The inputs are cast to the robot's dtype.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+DEFAULT_CHUNK_SIZE = 1 << 14
+"""Samples per chunk (all devices together): big enough to amortise dispatch (see
+``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory."""
+
+_MIN_BUCKET = 64
+
+
+def usable_cores() -> int:
+    """Number of CPU cores this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+def use_all_cpu_cores(count: int | None = None) -> bool:
+    """Give JAX one CPU device per core (default :func:`usable_cores`), so that
+    :func:`map_chunked` shards over all of them. Returns True when it took effect.
+
+    Must run before the first JAX computation of the process (``import jax`` and
+    ``import ttrs_jax`` are fine): it sets ``jax_num_cpu_devices``. Does nothing, returning
+    False, when the backend is already initialised or when ``XLA_FLAGS`` already sets
+    ``--xla_force_host_platform_device_count`` (the user's choice wins). GPUs are unaffected.
+    Entry points call it (``ttrs batch``); library functions never do.
+    """
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
+        return False
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, int(count or usable_cores())))
+    except (RuntimeError, AttributeError, KeyError):  # backend already up, or an old JAX
+        return False
+    return True
+
+
+def local_mesh(devices: Sequence[Any] | None = None):
+    """A 1-D ``jax.sharding.Mesh`` over ``devices`` (default every local device), axis ``"batch"``."""
+    import jax
+
+    devices = list(jax.local_devices() if devices is None else devices)
+    return jax.sharding.Mesh(np.array(devices), ("batch",))
+
+
+_COMPILED: dict[Any, Any] = {}
+
+
+def _compiled(fn, mesh, n_replicated: int, n_batched: int):
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    key = (fn, tuple(d.id for d in mesh.devices.flat), n_replicated, n_batched)
+    if key not in _COMPILED:
+        rep = NamedSharding(mesh, PartitionSpec())
+        data = NamedSharding(mesh, PartitionSpec("batch"))
+        _COMPILED[key] = (
+            jax.jit(fn, in_shardings=(rep,) * n_replicated + (data,) * n_batched, out_shardings=data),
+            rep,
+            data,
+        )
+    return _COMPILED[key]
+
+
+def _chunk_length(n: int, chunk_size: int, n_devices: int) -> int:
+    """Chunk length: a multiple of the device count, at most ~chunk_size, and for small N the next
+    power of two >= N (so varying small N reuse a few compilations)."""
+    bucket = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
+    length = min(max(1, int(chunk_size)), bucket)
+    return -(-length // n_devices) * n_devices
+
+
+def map_chunked(
+    fn: Callable,
+    batched: Sequence[Any],
+    replicated: Sequence[Any] = (),
+    *,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    devices: Sequence[Any] | None = None,
+    dtype: Any = None,
+    progress: Callable[[int], None] | None = None,
+):
+    """``fn(*replicated, *batched_chunk)`` over chunks of the leading axis of ``batched``, streamed
+    through all local devices; returns the outputs (a pytree) as NumPy arrays of leading length N.
+
+    fn: a pure function whose every output has the chunk's leading axis (e.g. a ``vmap``); it
+      is jitted once per chunk shape and mesh (reuse the same function object to hit the cache).
+      An output that is a plain tuple of [chunk] arrays comes back as one [N, k] array.
+    batched: arrays (NumPy, memory maps or JAX) with a common leading length N >= 1.
+    replicated: pytrees passed whole to every device (e.g. the robot).
+    chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
+      count. The last chunk is padded by repeating the last item; padded results are dropped.
+    dtype: cast floating inputs to it on the host (default: keep).
+    progress: called with the number of items finished after each chunk.
+    """
+    import jax
+
+    if not batched:
+        raise ValueError("map_chunked needs at least one batched array")
+    n = int(np.shape(batched[0])[0])
+    for b in batched:
+        if int(np.shape(b)[0]) != n:
+            raise ValueError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
+    if n < 1:
+        raise ValueError("empty batch")
+    mesh = local_mesh(devices)
+    n_dev = mesh.devices.size
+    length = _chunk_length(n, chunk_size, n_dev)
+    jitted, rep, data = _compiled(fn, mesh, len(replicated), len(batched))
+    replicated = jax.device_put(tuple(replicated), rep)
+
+    def host_chunk(b, start):
+        stop = min(start + length, n)
+        a = np.asarray(b[start:stop])
+        if dtype is not None and np.issubdtype(a.dtype, np.floating):
+            a = a.astype(dtype, copy=False)
+        if stop - start < length:
+            a = np.concatenate([a, np.repeat(a[-1:], length - (stop - start), axis=0)])
+        return a
+
+    def launch(start):
+        chunk = [jax.device_put(host_chunk(b, start), data) for b in batched]
+        return start, jitted(*replicated, *chunk)
+
+    probe = [host_chunk(b, 0) for b in batched]
+    shapes = jax.eval_shape(fn, *replicated, *(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe))
+    # A plain tuple of [chunk] arrays in the output is a set of columns: assembled on the host
+    # into one [N, k] array (cheaper than stacking inside XLA, see fast_dynamics).
+    leaves, treedef = jax.tree_util.tree_flatten(shapes, is_leaf=_is_columns)
+
+    def allocate(s):
+        if _is_columns(s):
+            return np.empty((n, len(s)) + tuple(s[0].shape[1:]), dtype=s[0].dtype)
+        return np.empty((n,) + tuple(s.shape[1:]), dtype=s.dtype)
+
+    outputs = [allocate(s) for s in leaves]
+
+    def collect(pending):
+        start, result = pending
+        stop = min(start + length, n)
+        leaves = jax.tree_util.tree_flatten(result, is_leaf=_is_columns)[0]
+        for out, leaf in zip(outputs, leaves, strict=True):
+            if _is_columns(leaf):
+                for j, column in enumerate(leaf):
+                    out[start:stop, j] = np.asarray(column)[: stop - start]
+            else:
+                out[start:stop] = np.asarray(leaf)[: stop - start]
+        if progress is not None:
+            progress(stop - start)
+
+    pending = None
+    for start in range(0, n, length):
+        current = launch(start)  # dispatched asynchronously: overlaps the copy-back of the previous
+        if pending is not None:
+            collect(pending)
+        pending = current
+    collect(pending)
+    return jax.tree_util.tree_unflatten(treedef, outputs)
+
+
+def _is_columns(x) -> bool:
+    return type(x) is tuple and len(x) > 0 and all(hasattr(c, "shape") for c in x)
+
+
+class BatchResult(NamedTuple):
+    """Per-sample results of :func:`batch_inverse_dynamics_detailed` (NumPy, leading axis N).
+
+    actuator_forces: [N, 6] Q1..Q6 [N]. actuated_joints: [N, 6] q1..q6 [m].
+    actuated_velocities: [N, 6] [m/s]. rod_sines: [N, 3]. conditioning: [N]. valid: [N] bool.
+    """
+
+    actuator_forces: np.ndarray
+    actuated_joints: np.ndarray
+    actuated_velocities: np.ndarray
+    rod_sines: np.ndarray
+    conditioning: np.ndarray
+    valid: np.ndarray
+
+
+def _fast_chunk(robot, poses, pose_dots, pose_ddots):
+    from .fast_dynamics import inverse_dynamics_soa
+
+    r = inverse_dynamics_soa(robot, poses.T, pose_dots.T, pose_ddots.T)
+    return BatchResult(*r)  # tuples of columns, assembled on the host
+
+
+def _reference_chunk(robot, poses, pose_dots, pose_ddots):
+    import jax
+
+    from .dynamics import inverse_dynamics_detailed
+
+    r = jax.vmap(inverse_dynamics_detailed, (None, 0, 0, 0))(robot, poses, pose_dots, pose_ddots)
+    s = r.joint_state
+    return BatchResult(r.actuator_forces, s.joints[:, :6], s.joint_velocities[:, :6],
+                       s.rod_sines, r.conditioning, r.valid)
+
+
+def _forces_only(chunk_fn):
+    def fn(robot, poses, pose_dots, pose_ddots):
+        return chunk_fn(robot, poses, pose_dots, pose_ddots).actuator_forces
+
+    return fn
+
+
+_METHODS = {"fast": _fast_chunk, "reference": _reference_chunk}
+_FORCES = {name: _forces_only(f) for name, f in _METHODS.items()}
+
+
+def _check_inputs(poses, pose_dots, pose_ddots):
+    for name, a in (("poses", poses), ("pose_dots", pose_dots), ("pose_ddots", pose_ddots)):
+        if len(np.shape(a)) != 2 or np.shape(a)[1] != 6:
+            raise ValueError(f"{name} must have shape (N, 6), got {np.shape(a)}")
+    if not np.shape(poses)[0] == np.shape(pose_dots)[0] == np.shape(pose_ddots)[0]:
+        raise ValueError("poses, pose_dots and pose_ddots must have the same length")
+
+
+def _devices_for(method: str, devices):
+    """Devices for ``method``. The reference (batched LAPACK solves) is run on one device when
+    the devices are several CPU host devices: there it was seen to hang (jax 0.10.2)."""
+    if method not in _METHODS:
+        raise ValueError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
+    if method == "reference" and devices is None:
+        import jax
+
+        local = jax.local_devices()
+        if len(local) > 1 and local[0].platform == "cpu":
+            return local[:1]
+    return devices
+
+
+def _robot_dtype(robot):
+    return np.asarray(robot.rod_length).dtype
+
+
+def batch_inverse_dynamics(
+    robot,
+    poses,
+    pose_dots,
+    pose_ddots,
+    *,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    method: str = "fast",
+    devices: Sequence[Any] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> np.ndarray:
+    """Actuator forces Q1..Q6 [N, 6] (N, newtons) for poses, pose_dots, pose_ddots [N, 6].
+
+    Chunked and sharded over every local device (:func:`map_chunked`); memory is the output
+    plus a few chunks. ``method="fast"`` (default) uses :mod:`ttrs_jax.fast_dynamics`,
+    ``"reference"`` uses ``vmap(inverse_dynamics)`` (on one device when the devices are several
+    CPU host devices, where its batched LAPACK calls were seen to hang); both agree to
+    round-off. Computes in the
+    robot's dtype. Returns a NumPy array; for gradients differentiate the JAX functions themselves.
+    Check validity with :func:`batch_inverse_dynamics_detailed`.
+    """
+    _check_inputs(poses, pose_dots, pose_ddots)
+    devices = _devices_for(method, devices)
+    return map_chunked(_FORCES[method], (poses, pose_dots, pose_ddots), (robot,),
+                       chunk_size=chunk_size, devices=devices, dtype=_robot_dtype(robot),
+                       progress=progress)
+
+
+def batch_inverse_dynamics_detailed(
+    robot,
+    poses,
+    pose_dots,
+    pose_ddots,
+    *,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    method: str = "fast",
+    devices: Sequence[Any] | None = None,
+    progress: Callable[[int], None] | None = None,
+) -> BatchResult:
+    """Like :func:`batch_inverse_dynamics`, returning a :class:`BatchResult` (forces, actuated
+    joints and velocities, rod sines, conditioning, validity of every sample)."""
+    _check_inputs(poses, pose_dots, pose_ddots)
+    devices = _devices_for(method, devices)
+    return map_chunked(_METHODS[method], (poses, pose_dots, pose_ddots), (robot,),
+                       chunk_size=chunk_size, devices=devices, dtype=_robot_dtype(robot),
+                       progress=progress)

@@ -1,0 +1,192 @@
+"""``ttrs batch``: per-trajectory metrics of many trajectories stored in an .npz file.
+
+Input keys of TRAJ.npz (``numpy.savez``; SI units, poses X, Y, Z [m], psi, theta, phi [rad]):
+
+  poses       [n_traj, n_samples, 6] (or [n_samples, 6] for one trajectory), required.
+  t           [n_samples] shared times, or [n_traj, n_samples] per trajectory [s]; strictly
+              increasing. Required unless both derivatives are given.
+  pose_dots   same shape as poses, optional: first time derivatives.
+  pose_ddots  same shape as poses, optional: second time derivatives.
+
+A missing derivative is computed from ``t`` by a not-a-knot cubic spline through the samples (as
+``ttrs simulate``; needs n_samples >= 4), a few trajectories at a time. Output: a CSV with one row
+per trajectory (columns of :func:`ttrs_jax.trajectory_metrics.metrics_columns`), written
+atomically, and a summary of the worst trajectories on stdout. Bad input: one-line error, exit 1,
+no output file.
+"""
+
+from __future__ import annotations
+
+import sys
+import zipfile
+
+import numpy as np
+
+from .io import InputError, check_times
+
+_KEYS = ("t", "poses", "pose_dots", "pose_ddots")
+_SPLINE_BLOCK = 256  # trajectories per spline evaluation (bounds the host memory)
+
+
+class _SplineDerivative:
+    """Lazy [n_traj, n_samples, 6] array of spline derivatives: slices are computed on demand,
+    so :func:`ttrs_jax.batch.map_chunked` streams them chunk by chunk."""
+
+    def __init__(self, t, poses, order: int):
+        self.t, self.poses, self.order = t, poses, order
+        self.shape = poses.shape
+        self.dtype = np.dtype(np.float64)
+
+    def __getitem__(self, index):
+        from scipy.interpolate import CubicSpline
+
+        if not isinstance(index, slice):
+            raise TypeError("only slices")
+        poses = np.asarray(self.poses[index], dtype=float)
+        if self.t.ndim == 1:
+            return CubicSpline(self.t, poses, axis=1)(self.t, self.order)
+        times = self.t[index]
+        pairs = zip(times, poses, strict=True)
+        return np.stack([CubicSpline(tt, p, axis=0)(tt, self.order) for tt, p in pairs])
+
+
+def load_trajectories(path):
+    """(t or None, poses, pose_dots, pose_ddots) from an .npz file, validated (see module doc).
+
+    Derivatives not in the file are lazy spline arrays. Raises :class:`InputError`.
+    """
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
+        raise InputError(f"{path}: not a readable .npz file ({' '.join(str(e).split())})") from None
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise InputError(f"{path}: not an .npz archive (a single .npy array?)")
+    with archive:
+        unknown = sorted(set(archive.files) - set(_KEYS))
+        if unknown:
+            raise InputError(f"{path}: unknown key(s) {', '.join(unknown)} (expected {', '.join(_KEYS)})")
+        if "poses" not in archive.files:
+            raise InputError(f"{path}: missing key 'poses'")
+        try:
+            data = {k: np.asarray(archive[k]) for k in archive.files}
+        except (ValueError, OSError, zipfile.BadZipFile) as e:
+            raise InputError(f"{path}: cannot read ({' '.join(str(e).split())})") from None
+    for key, a in data.items():
+        if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+            raise InputError(f"{path}: {key} must be a real numeric array, got dtype {a.dtype}")
+        data[key] = a.astype(np.float64, copy=False)
+    poses = data["poses"]
+    if poses.ndim == 2:
+        data = {k: (v[None] if k != "t" or v.ndim == 2 else v) for k, v in data.items()}
+        poses = data["poses"]
+    if poses.ndim != 3 or poses.shape[2] != 6 or 0 in poses.shape:
+        raise InputError(f"{path}: poses must have shape (n_traj, n_samples, 6), got {data['poses'].shape}")
+    n_traj, n_samples, _ = poses.shape
+    for key in ("pose_dots", "pose_ddots"):
+        if key in data and data[key].shape != poses.shape:
+            raise InputError(f"{path}: {key} has shape {data[key].shape}, poses {poses.shape}")
+    for key in ("poses", "pose_dots", "pose_ddots"):
+        if key in data:
+            bad = np.argwhere(~np.isfinite(data[key]))
+            if bad.size:
+                i, s, c = bad[0]
+                raise InputError(f"{path}: {key} not finite at trajectory {i}, sample {s}, component {c}")
+    t = data.get("t")
+    needs_t = "pose_dots" not in data or "pose_ddots" not in data
+    if t is None and needs_t:
+        raise InputError(f"{path}: key 't' is required when pose_dots or pose_ddots is absent")
+    if t is not None:
+        if t.shape not in ((n_samples,), (n_traj, n_samples)):
+            raise InputError(
+                f"{path}: t must have shape ({n_samples},) or ({n_traj}, {n_samples}), got {t.shape}")
+        if not np.all(np.isfinite(t)):
+            raise InputError(f"{path}: t has non-finite values")
+        rows = t[None] if t.ndim == 1 else t
+        for i, row in enumerate(rows):
+            try:
+                check_times(path, row, min_samples=4 if needs_t else 1)
+            except InputError as e:
+                where = "" if t.ndim == 1 else f" (trajectory {i})"
+                raise InputError(f"{e}{where}") from None
+    pose_dots = data.get("pose_dots", None)
+    pose_ddots = data.get("pose_ddots", None)
+    if pose_dots is None:
+        pose_dots = _SplineDerivative(t, poses, 1)
+    if pose_ddots is None:
+        pose_ddots = _SplineDerivative(t, poses, 2)
+    return t, poses, pose_dots, pose_ddots
+
+
+def _progress_bar(total: int):
+    """A tqdm bar on a TTY (stderr), else a no-op; returns (update, close)."""
+    try:
+        from tqdm import tqdm
+    except ImportError:  # optional
+        return (lambda n: None), (lambda: None)
+    bar = tqdm(total=total, unit="traj", disable=not sys.stderr.isatty(), leave=False)
+    return bar.update, bar.close
+
+
+def summarize(metrics, worst: int = 5) -> str:
+    """Text summary: counts, and the trajectories with the largest peak force and the smallest
+    singularity margin."""
+    n = metrics.all_valid.shape[0]
+    n_valid = int(np.sum(metrics.all_valid))
+    peak = np.max(metrics.peak_force, axis=1)
+    lines = [f"{n} trajectories, {n_valid} valid in every sample, {n - n_valid} with invalid samples"]
+    lines.append("worst peak |Q| (over Q1..Q6):")
+    lines.append("  trajectory   peak |Q| [N]  actuator  peak power [W]  margin  valid")
+    for i in np.argsort(-peak, kind="stable")[:worst]:
+        j = int(np.argmax(metrics.peak_force[i]))
+        lines.append(f"  {i:>10d}  {peak[i]:>13.4f}  Q{j + 1:<7d}  {np.max(metrics.peak_power[i]):>14.4f}"
+                     f"  {metrics.singularity_margin[i]:6.4f}  {'yes' if metrics.all_valid[i] else 'no'}")
+    lines.append("smallest singularity margin (min of conditioning and rod sines):")
+    lines.append("  trajectory   margin  min cond  min sin u  first invalid sample")
+    for i in np.argsort(metrics.singularity_margin, kind="stable")[:worst]:
+        first = metrics.first_invalid[i]
+        lines.append(f"  {i:>10d}  {metrics.singularity_margin[i]:7.4f}  {metrics.min_conditioning[i]:8.4f}"
+                     f"  {metrics.min_rod_sine[i]:9.4f}  {'-' if first < 0 else first}")
+    return "\n".join(lines)
+
+
+def _batch(args) -> int:
+    import ttrs_jax as tj
+
+    from .io import write_csv
+    from .trajectory_metrics import metrics_columns, trajectory_metrics
+
+    if args.chunk_size is not None and args.chunk_size < 1:
+        raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+    _, poses, pose_dots, pose_ddots = load_trajectories(args.trajectories)
+    update, close = _progress_bar(poses.shape[0])
+    kwargs = {} if args.chunk_size is None else {"chunk_size": args.chunk_size}
+    try:
+        metrics = trajectory_metrics(robot, poses, pose_dots, pose_ddots, progress=update, **kwargs)
+    finally:
+        close()
+    write_csv(args.out, metrics_columns(metrics))
+    print(summarize(metrics))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def register(subparsers) -> None:
+    """Add ``ttrs batch`` to the ``ttrs`` command (entry point group ``ttrs.commands``)."""
+    p = subparsers.add_parser(
+        "batch",
+        help="per-trajectory metrics (peak/RMS forces, power, strokes, validity) of many trajectories",
+        description="Lumped inverse dynamics of every sample of every trajectory in an .npz file "
+        "(keys: poses [n_traj, n_samples, 6]; t [n_samples] or [n_traj, n_samples]; optional "
+        "pose_dots, pose_ddots of the shape of poses, else cubic-spline derivatives from t), "
+        "reduced to one CSV row of metrics per trajectory. Uses every local device (GPUs; on CPU "
+        "XLA threads use the cores).",
+    )
+    p.add_argument("trajectories", metavar="TRAJ.npz", help="trajectories (.npz, keys above)")
+    p.add_argument("--out", required=True, help="output CSV, one row per trajectory")
+    p.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="samples per chunk over all devices (default 16384)")
+    p.set_defaults(func=_batch)

@@ -1,0 +1,284 @@
+"""Closed-form, structure-of-arrays lumped inverse dynamics: the same model as
+:func:`ttrs_jax.dynamics.inverse_dynamics`, written on scalar components for speed.
+
+Every quantity is a scalar component (an array of the batch shape), so the batch is the minor
+(contiguous) axis and XLA fuses the whole pipeline into a few elementwise loops: no [3, 3]
+matrices per sample, no batched ``linalg.solve``. The 3x3 multiplier system of eq. (13) is
+solved by Cramer's rule on its sparsity pattern (row k of A_u couples only u_a and u_b of the
+closure pair (a, b)). Stages, as in :mod:`ttrs_jax.dynamics`:
+
+  pose -> guiding points A_i and their rates (eq. 2, 6-7) -> joints (eq. 3-4) and joint rates
+  -> lumped generalized forces F (eq. 8-10) -> constraint Jacobian A (eq. 9) -> lambda (eq. 13)
+  -> Q = F_a - A_a^T lambda + friction (eq. 11-12).
+
+Equal to the reference to round-off everywhere (also outside the workspace, where both are
+finite and flagged invalid): the rod angle's cosine and sine are renormalised exactly like
+``cos(arctan2(s, c))`` in the reference. Tested against it to 1e-10 N in float64.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .dynamics import MIN_CONDITIONING, MIN_ROD_SINE
+from .kinematics import _MIN_SINE_SQ, payload_weights
+from .robot import Robot
+
+_PAIRS = ((0, 1), (1, 2), (2, 0))  # closure pairs (a, b) of eq. (5)
+
+
+class FastResult(NamedTuple):
+    """Structure-of-arrays result: tuples of components, each of the batch shape (tuples, not
+    stacked arrays: see :func:`stack_components`).
+
+    actuator_forces: 6-tuple of [...] Q1..Q6 [N], friction included.
+    actuated_joints: 6-tuple of [...] q1..q6 [m].
+    actuated_velocities: 6-tuple of [...] qd1..qd6 [m/s].
+    rod_sines: 3-tuple of [...] sin u_i (clamped, as :class:`ttrs_jax.kinematics.JointState`).
+    conditioning: [...] Hadamard ratio of A_u (see :func:`ttrs_jax.dynamics.multiplier_conditioning`).
+    valid: [...] bool, same rule as :class:`ttrs_jax.dynamics.InverseDynamicsResult`.
+    """
+
+    actuator_forces: jax.Array
+    actuated_joints: jax.Array
+    actuated_velocities: jax.Array
+    rod_sines: jax.Array
+    conditioning: jax.Array
+    valid: jax.Array
+
+
+def materialize(tree, pred):
+    """``tree`` unchanged (``pred``: a traced boolean that is true), but stored to memory once.
+
+    XLA's CPU backend otherwise fuses (and recomputes) shared intermediates such as the
+    Euler-angle sines into every consumer loop: measured 204 transcendentals per sample instead
+    of 21, and 4x slower. A conditional is not fusible, and its runtime predicate (true for any
+    finite robot) keeps it from being simplified away; ``optimization_barrier`` did not help.
+    """
+    return jax.lax.cond(pred, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _constants(robot: Robot):
+    """Per-robot constants: cos/sin of the base angles, platform points p_i, payload weights."""
+    cd, sd = jnp.cos(robot.base_angles), jnp.sin(robot.base_angles)
+    px = robot.platform_radius * jnp.cos(robot.platform_angles)
+    py = robot.platform_radius * jnp.sin(robot.platform_angles)
+    return cd, sd, px, py, payload_weights(robot)
+
+
+def inverse_dynamics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> FastResult:
+    """Lumped inverse dynamics on structure-of-arrays inputs [6, ...] each (eq. 2-13).
+
+    ``pose[k]`` is the k-th pose component (X, Y, Z [m], psi, theta, phi [rad]) for the whole
+    batch; any trailing batch shape (also none) works. Pure elementwise code: NaN-free values and
+    gradients inside jit (clamped sines, double-where on the multiplier determinant).
+    Composition of :func:`chain_kinematics_soa` and :func:`dynamics_from_chains_soa`.
+    """
+    return dynamics_from_chains_soa(robot, chain_kinematics_soa(robot, pose, pose_dot, pose_ddot))
+
+
+def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict, ...]:
+    """Stage 1 (eq. 2-7): per chain i, a dict of components of the joint state and of the
+    guiding-point and rod-point accelerations, from SoA pose inputs [6, ...].
+
+    Compiled as its own XLA computation by :mod:`ttrs_jax.batch`: fused together with stage 2,
+    XLA's CPU backend recomputes the shared trigonometry in every output loop.
+    """
+    x, y, z, psi, theta, phi = (pose[k] for k in range(6))
+    dx, dy, dz, dpsi, dtheta, dphi = (pose_dot[k] for k in range(6))
+    ddx, ddy, ddz, ddpsi, ddtheta, ddphi = (pose_ddot[k] for k in range(6))
+    cz, sz = jnp.cos(psi), jnp.sin(psi)
+    cy, sy = jnp.cos(theta), jnp.sin(theta)
+    cx, sx = jnp.cos(phi), jnp.sin(phi)
+    keep = jnp.isfinite(robot.rod_length)
+    cz, sz, cy, sy, cx, sx = materialize((cz, sz, cy, sy, cx, sx), keep)
+    # Rotation R = Rz Ry Rx: only the first two columns act on the planar p_i (p_iz = 0).
+    r00, r01 = cz * cy, cz * sy * sx - sz * cx
+    r10, r11 = sz * cy, sz * sy * sx + cz * cx
+    r20, r21 = -sy, cy * sx
+    # Base-frame omega = E pose_dot[3:], eps = E pose_ddot[3:] + dE pose_dot[3:] (rotations.py).
+    omega = (-sz * dtheta + cz * cy * dphi, cz * dtheta + sz * cy * dphi, dpsi - sy * dphi)
+    eps = (
+        -sz * ddtheta + cz * cy * ddphi - cz * dpsi * dtheta + (-sz * dpsi * cy - cz * sy * dtheta) * dphi,
+        cz * ddtheta + sz * cy * ddphi - sz * dpsi * dtheta + (cz * dpsi * cy - sz * sy * dtheta) * dphi,
+        ddpsi - sy * ddphi - cy * dtheta * dphi,
+    )
+
+    length = robot.rod_length
+    base_radius = robot.base_radius
+    cd, sd, px, py, _ = _constants(robot)
+
+    chains = []
+    for i in range(3):
+        rp = (r00 * px[i] + r01 * py[i], r10 * px[i] + r11 * py[i], r20 * px[i] + r21 * py[i])
+        w_r = _cross(omega, rp)
+        e_r = _cross(eps, rp)
+        w_w_r = _cross(omega, w_r)
+        pos = (x + rp[0], y + rp[1], z + rp[2])
+        vel = (dx + w_r[0], dy + w_r[1], dz + w_r[2])
+        acc = (ddx + e_r[0] + w_w_r[0], ddy + e_r[1] + w_w_r[1], ddz + e_r[2] + w_w_r[2])
+
+        def along_e(v, i=i):
+            return v[0] * cd[i] + v[1] * sd[i]
+
+        def along_n(v, i=i):
+            return -v[0] * sd[i] + v[1] * cd[i]
+
+        # Eq. (3)-(4): joints; eq. (6)-(7) solved per chain with J = [n, k, l w].
+        cos_u = (base_radius - along_e(pos)) / length
+        sin_u = jnp.sqrt(jnp.maximum(1.0 - cos_u * cos_u, _MIN_SINE_SQ))
+        q_h = along_n(pos)
+        q_v = pos[2] - length * sin_u
+        ud = along_e(vel) / (length * sin_u)
+        qd_h = along_n(vel)
+        qd_v = vel[2] - length * cos_u * ud
+        lud2 = length * ud * ud
+        udd = (along_e(acc) - lud2 * cos_u) / (length * sin_u)
+        qdd_h = along_n(acc)
+        qdd_v = acc[2] + lud2 * sin_u - length * cos_u * udd
+        # cos(u), sin(u) of u = arctan2(sin_u, cos_u), as the reference's later stages use.
+        norm = jnp.sqrt(cos_u * cos_u + sin_u * sin_u)
+        c, s = cos_u / norm, sin_u / norm
+        # Point accelerations (ERRATA eq. 7): a_C = qdd_h n + qdd_v k, a_rod = l(udd w - ud^2 lhat).
+        a_c = (-qdd_h * sd[i], qdd_h * cd[i], qdd_v)
+        rod_h = length * (udd * s + ud * ud * c)  # along e
+        rod_z = length * (udd * c - ud * ud * s)
+        a_rod = (rod_h * cd[i], rod_h * sd[i], rod_z)
+        a_a = tuple(a_c[k] + a_rod[k] for k in range(3))
+        # Guiding point recomputed from the joints (as constraint_jacobian does, eq. 1).
+        point = (
+            base_radius * cd[i] - q_h * sd[i] - length * c * cd[i],
+            base_radius * sd[i] + q_h * cd[i] - length * c * sd[i],
+            q_v + length * s,
+        )
+        chains.append(
+            dict(q_h=q_h, q_v=q_v, qd_h=qd_h, qd_v=qd_v, qdd_h=qdd_h, c=c, s=s, cos_u=cos_u,
+                 sin_u=sin_u, a_c=a_c, a_rod=a_rod, a_a=a_a, point=point)
+        )
+    return tuple(chains)
+
+
+def dynamics_from_chains_soa(robot: Robot, chains) -> FastResult:
+    """Stage 2 (eq. 8-13): lumped forces, constraint Jacobian, multipliers by Cramer's rule and
+    actuator forces, from the output of :func:`chain_kinematics_soa`."""
+    length = robot.rod_length
+    g = robot.gravity
+    cd, sd, _, _, weights = _constants(robot)
+    m_b, m_plat, m_load = robot.rod_mass, robot.platform_mass, robot.payload_mass
+    dtype = jnp.result_type(chains[0]["q_h"])
+    mean_a = tuple((chains[0]["a_a"][k] + chains[1]["a_a"][k] + chains[2]["a_a"][k]) / 3 for k in range(3))
+    load_a = tuple(sum(weights[i] * chains[i]["a_a"][k] for i in range(3)) for k in range(3))
+    gz = (0.0, 0.0, g)
+    f_h, f_v, f_u = [], [], []
+    for i, ch in enumerate(chains):
+        # Lumped forces (lumped.py): A_i lumps + platform centroid + payload shares, C_i, rod midpoint.
+        f_a = tuple(
+            (m_b / 6 + m_plat / 12) * (ch["a_a"][k] + gz[k])
+            + (m_plat / 4) * (mean_a[k] + gz[k])
+            + (m_load * weights[i]) * (load_a[k] + gz[k])
+            for k in range(3)
+        )
+        f_c = tuple((robot.vertical_slider_masses[i] + m_b / 6) * (ch["a_c"][k] + gz[k]) for k in range(3))
+        f_mid = tuple((2 * m_b / 3) * (ch["a_c"][k] + ch["a_rod"][k] / 2 + gz[k]) for k in range(3))
+        f_ck = tuple(f_c[k] + f_mid[k] + f_a[k] for k in range(3))
+        f_h.append(robot.horizontal_slider_masses[i] * ch["qdd_h"] - f_ck[0] * sd[i] + f_ck[1] * cd[i])
+        f_v.append(f_ck[2])
+        f_w = tuple(f_mid[k] / 2 + f_a[k] for k in range(3))
+        f_u.append(length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * ch["s"] + f_w[2] * ch["c"]))
+
+    # Constraint Jacobian (eq. 9): row k of pair (a, b), d = A_b - A_a,
+    # dA_i/dq_h = n_i, dA_i/dq_v = k, dA_i/du_i = l w_i.
+    d_n_a, d_n_b, d_z, alpha, beta = [], [], [], [], []
+    for a, b in _PAIRS:
+        d = tuple(chains[b]["point"][k] - chains[a]["point"][k] for k in range(3))
+
+        def d_dot_w(i, d=d):
+            ch = chains[i]
+            return (d[0] * cd[i] + d[1] * sd[i]) * ch["s"] + d[2] * ch["c"]
+
+        d_n_a.append(2.0 * (-d[0] * sd[a] + d[1] * cd[a]))
+        d_n_b.append(2.0 * (-d[0] * sd[b] + d[1] * cd[b]))
+        d_z.append(2.0 * d[2])
+        alpha.append(2.0 * length * d_dot_w(a))  # -A_u[k, a]
+        beta.append(2.0 * length * d_dot_w(b))  # A_u[k, b]
+
+    # A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]]; conditioning = |det| / prod(row norms).
+    det = beta[0] * beta[1] * beta[2] - alpha[0] * alpha[1] * alpha[2]
+    tiny = jnp.finfo(dtype).tiny
+    row_norms = [jnp.sqrt(jnp.maximum(alpha[k] ** 2 + beta[k] ** 2, tiny)) for k in range(3)]
+    conditioning = jnp.abs(det) / (row_norms[0] * row_norms[1] * row_norms[2])
+    ok = conditioning > jnp.finfo(dtype).eps
+    safe_det = jnp.where(ok, det, 1.0)
+    # Cramer's rule for A_u^T lambda = F_u (eq. 13); identity where singular (as the reference).
+    a0, a1, a2 = alpha
+    b0, b1, b2 = beta
+    fu0, fu1, fu2 = f_u
+    lam = (
+        jnp.where(ok, (fu0 * a1 * a2 + b2 * (fu1 * b1 + a1 * fu2)) / safe_det, fu0),
+        jnp.where(ok, (a0 * a2 * fu1 + a2 * b0 * fu0 + b0 * b2 * fu2) / safe_det, fu1),
+        jnp.where(ok, (a0 * a1 * fu2 + a0 * b1 * fu1 + b0 * b1 * fu0) / safe_det, fu2),
+    )
+
+    lam = materialize(lam, jnp.isfinite(robot.rod_length))
+    # Q = F_a - A_a^T lambda: chain i is 'b' of pair i-1 and 'a' of pair i.
+    forces_h, forces_v = [], []
+    for i in range(3):
+        k_b, k_a = (i - 1) % 3, i
+        forces_h.append(f_h[i] - (d_n_b[k_b] * lam[k_b] - d_n_a[k_a] * lam[k_a]))
+        forces_v.append(f_v[i] - (d_z[k_b] * lam[k_b] - d_z[k_a] * lam[k_a]))
+    velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
+    v_s = robot.friction_smoothing_velocity
+    forces = [
+        f + robot.coulomb_friction[j] * jnp.tanh(v / v_s) + robot.viscous_friction[j] * v
+        for j, (f, v) in enumerate(zip(forces_h + forces_v, velocities, strict=True))
+    ]
+    reachable = (
+        (chains[0]["cos_u"] ** 2 < 1.0) & (chains[1]["cos_u"] ** 2 < 1.0) & (chains[2]["cos_u"] ** 2 < 1.0)
+    )
+    sines = [ch["sin_u"] for ch in chains]
+    valid = (
+        reachable
+        & (sines[0] >= MIN_ROD_SINE)
+        & (sines[1] >= MIN_ROD_SINE)
+        & (sines[2] >= MIN_ROD_SINE)
+        & (conditioning >= MIN_CONDITIONING)
+    )
+    joints = [ch["q_h"] for ch in chains] + [ch["q_v"] for ch in chains]
+    return FastResult(
+        actuator_forces=tuple(forces),
+        actuated_joints=tuple(joints),
+        actuated_velocities=tuple(velocities),
+        rod_sines=tuple(sines),
+        conditioning=conditioning,
+        valid=valid,
+    )
+
+
+def stack_components(components) -> jax.Array:
+    """[k, ...] array from a tuple of k arrays, by in-place updates.
+
+    ``jnp.stack`` of the outputs of this module makes XLA's CPU backend evaluate every component
+    inside one concatenate loop (measured 20x slower); updates of a zero buffer stay fast.
+    """
+    out = jnp.zeros((len(components),) + jnp.shape(components[0]), jnp.result_type(components[0]))
+    for j, c in enumerate(components):
+        out = out.at[j].set(c)
+    return out
+
+
+def fast_inverse_dynamics(robot: Robot, poses, pose_dots, pose_ddots) -> jax.Array:
+    """Actuator forces [..., 6] N for poses, pose_dots, pose_ddots [..., 6] (array-of-structs
+    convenience wrapper of :func:`inverse_dynamics_soa`; same numbers as ``inverse_dynamics``)."""
+
+    def soa(a):
+        return jnp.moveaxis(jnp.asarray(a), -1, 0)
+
+    result = inverse_dynamics_soa(robot, soa(poses), soa(pose_dots), soa(pose_ddots))
+    return jnp.moveaxis(stack_components(result.actuator_forces), 0, -1)
