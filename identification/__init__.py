@@ -1,0 +1,28 @@
+"""Identification of the 3-TTRS lumped-model masses and actuator friction from logs of joint
+positions and actuator forces (``ttrs identify``). Depends on :mod:`ttrs_jax`, never the reverse."""
+
+from .estimate import (
+    BaseParameters,
+    Combination,
+    Estimate,
+    ExcitationError,
+    base_parameters,
+    cramer_rao_std,
+    estimate,
+)
+from .filtering import default_cutoff, differentiate, lowpass, trim_samples
+from .log import MotionLog, read_log, validate_columns, write_log_npz
+from .pipeline import Identification, identify
+from .regressor import (
+    PARAMETER_NAMES,
+    PARAMETER_UNITS,
+    NormalEquations,
+    accumulate,
+    actuator_forces,
+    exact_regressor,
+    parameter_vector,
+    regressor,
+    robot_with_parameters,
+)
+from .report import identification_table, summary_markdown, write_report, write_robot_file
+from .synthetic import exciting_trajectory, simulate_log, true_test_robot

@@ -1,0 +1,318 @@
+"""Base parameters, ordinary and weighted least squares, Gautier's relative standard deviations,
+and a physically constrained refinement, all from per-actuator normal equations.
+
+Method (Gautier & Khalil, "Direct calculation of minimum set of inertial parameters of serial
+robots", IEEE T-RA 1990; Gautier, "Numerical calculation of the base inertial parameters of
+robots", J. Robotic Systems 1991; Gautier, "Dynamic identification of robots with power model",
+ICRA 1997; Swevers et al., IEEE Control Systems 2007):
+
+1. Base parameters: pivoted QR of the column-scaled regressor on the actual data (done on a square
+   root of its Gram matrix, which has the same R). Columns whose part independent of the columns
+   before them is below ``RANK_TOLERANCE`` of their norm are dependent: Y_D = Y_B beta, and only
+   the combinations theta_B + beta theta_D are identifiable. Every parameter taking part in such
+   a combination is reported unidentifiable, keeps its prior (input file) value, and the
+   combination is stated with its estimate.
+2. Ordinary least squares on the base parameters; per-actuator noise sigma_j^2 = RSS_j / (N - r/6)
+   from its residuals; weighted least squares with weights 1/sigma_j (twice, re-estimating sigma).
+3. Covariance (sum_j G_j / sigma_j^2)^-1, standard deviations, relative standard deviations
+   100 sigma_i / |theta_i| % (Gautier); parameters above ``POORLY_DETERMINED_RELATIVE_STD`` are named.
+4. Refinement with ``jax.scipy.optimize.minimize`` (BFGS) of the weighted residual (exactly the
+   quadratic form of the normal equations, since Q is linear in theta) with masses and friction
+   coefficients >= 0 through theta_i = c_i phi_i^2, started from the weighted LS solution, then
+   polished exactly on the active set BFGS found (checked against the KKT conditions). Only
+   needed when the LS solution has a negative mass or friction (e.g. a true zero plus noise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import jax.scipy.optimize
+import numpy as np
+import scipy.linalg
+
+from ttrs_jax.io import InputError
+
+from .regressor import N_PARAMETERS, PARAMETER_NAMES, PARAMETER_UNITS, NormalEquations
+
+RANK_TOLERANCE = 1e-4
+"""Relative size |R_kk| / |R_00| of the scaled pivoted-QR diagonal below which a column is dependent."""
+COMBINATION_TOLERANCE = 0.1
+"""An independent parameter k counts as part of a combination (and is unidentifiable) when the
+dependent parameters at their prior values move it by more than this many of its standard
+deviations: max_l |beta_kl theta_prior_l| > COMBINATION_TOLERANCE std_k."""
+POORLY_DETERMINED_RELATIVE_STD = 10.0
+"""Relative standard deviation [%] above which an identifiable parameter is named poorly determined."""
+
+
+class ExcitationError(InputError):
+    """The log does not excite the dynamics enough to identify anything."""
+
+
+@dataclasses.dataclass(frozen=True)
+class BaseParameters:
+    """independent [r] and dependent [21 - r] parameter indices (pivot order), beta [r, 21 - r]
+    in physical units (Y_D = Y_B beta: base parameter k = theta_B[k] + beta[k] . theta_D),
+    involved [21] bool (dependent; :func:`estimate` adds the independent ones in a
+    combination), scaled_diagonal [21] |R_kk|/|R_00|."""
+
+    independent: np.ndarray
+    dependent: np.ndarray
+    beta: np.ndarray
+    involved: np.ndarray
+    scaled_diagonal: np.ndarray
+
+    @property
+    def rank(self) -> int:
+        return int(self.independent.size)
+
+
+def base_parameters(gram: np.ndarray, tolerance: float = RANK_TOLERANCE) -> BaseParameters:
+    """Base parameters from the Gram matrix G = Y^T Y [21, 21] of the stacked regressor."""
+    gram = np.asarray(gram, dtype=float)
+    norms = np.sqrt(np.maximum(np.diag(gram), 0.0))
+    excited = norms > 1e-8 * max(norms.max(), 1e-300)  # else never excited
+    scale = np.where(excited, norms, 1.0)
+    scaled = gram / np.outer(scale, scale)
+    scaled[~excited, :] = 0.0
+    scaled[:, ~excited] = 0.0
+    w, v = np.linalg.eigh(scaled)
+    root = np.sqrt(np.maximum(w, 0.0))[:, None] * v.T  # root^T root = scaled
+    _, r, piv = scipy.linalg.qr(root, pivoting=True)
+    diag = np.abs(np.diag(r))
+    relative = diag / max(diag[0], 1e-300)
+    rank = int(np.sum(relative > tolerance))
+    independent, dependent = piv[:rank], piv[rank:]
+    beta_scaled = (
+        scipy.linalg.solve_triangular(r[:rank, :rank], r[:rank, rank:])
+        if rank else np.zeros((0, dependent.size))
+    )
+    beta = beta_scaled / scale[independent][:, None] * scale[dependent][None, :]
+    involved = np.zeros(N_PARAMETERS, dtype=bool)
+    involved[dependent] = True
+    scaled_diagonal = np.empty(N_PARAMETERS)
+    scaled_diagonal[piv] = relative
+    return BaseParameters(independent, dependent, beta, involved, scaled_diagonal)
+
+
+@dataclasses.dataclass(frozen=True)
+class Combination:
+    """An identified linear combination of unidentifiable parameters:
+    value = sum_k coefficients[k] * theta[names[k]], with its standard deviation."""
+
+    names: tuple[str, ...]
+    coefficients: tuple[float, ...]
+    value: float
+    std: float
+    unit: str
+
+    def text(self) -> str:
+        terms = [self.names[0]]
+        for c, n in zip(self.coefficients[1:], self.names[1:], strict=True):
+            terms.append(f"{'+' if c >= 0 else '-'} {abs(c):.6g} * {n}")
+        return f"{' '.join(terms)} = {self.value:.6g} +- {self.std:.2g} {self.unit}"
+
+
+@dataclasses.dataclass(frozen=True)
+class Estimate:
+    """Result of :func:`estimate` (all [21] arrays in the order of PARAMETER_NAMES).
+
+    theta: values for the output file (refined; prior value where unidentifiable).
+    theta_linear: weighted LS value (prior value where unidentifiable). std: standard deviations
+    (inf where unidentifiable). relative_std: 100 std / |theta| [%]. identifiable: bool.
+    combinations: identified combinations of unidentifiable parameters. noise_std [6]: sigma_j
+    from the WLS residuals [N]. residual_rms [6]: RMS residual per actuator on the fit data [N].
+    condition_number: of the column-scaled base regressor. covariance: [21, 21] (zero rows and
+    columns where unidentifiable). refinement: a sentence about the constrained refinement.
+    """
+
+    theta: np.ndarray
+    theta_linear: np.ndarray
+    std: np.ndarray
+    relative_std: np.ndarray
+    identifiable: np.ndarray
+    combinations: tuple[Combination, ...]
+    noise_std: np.ndarray
+    residual_rms: np.ndarray
+    condition_number: float
+    covariance: np.ndarray
+    base: BaseParameters
+    theta_base: np.ndarray
+    refinement: str
+
+    @property
+    def unidentifiable(self) -> tuple[str, ...]:
+        return tuple(n for n, ok in zip(PARAMETER_NAMES, self.identifiable, strict=True) if not ok)
+
+    @property
+    def poorly_determined(self) -> tuple[str, ...]:
+        return tuple(
+            n for n, ok, rel in zip(PARAMETER_NAMES, self.identifiable, self.relative_std, strict=True)
+            if ok and not rel <= POORLY_DETERMINED_RELATIVE_STD
+        )
+
+    def residual_sum_of_squares(self, normal: NormalEquations) -> np.ndarray:
+        """Per-actuator RSS [6] of the base model on another segment's normal equations."""
+        b = self.base.independent
+        t = self.theta_base
+        return normal.energy - 2 * normal.moment[:, b] @ t + np.einsum(
+            "jpq,p,q->j", normal.gram[:, b][:, :, b], t, t)
+
+    def predicted_forces(self, regressor_samples: np.ndarray) -> np.ndarray:
+        """Q [N, 6] from a regressor [N, 6, 21] with the base-parameter model."""
+        return regressor_samples[:, :, self.base.independent] @ self.theta_base
+
+
+def _weighted_solve(normal: NormalEquations, b_idx, sigma):
+    g = np.einsum("j,jpq->pq", 1.0 / sigma**2, normal.gram[:, b_idx][:, :, b_idx])
+    m = np.einsum("j,jp->p", 1.0 / sigma**2, normal.moment[:, b_idx])
+    cho = scipy.linalg.cho_factor(g)
+    return scipy.linalg.cho_solve(cho, m), g
+
+
+def _base_rss(normal, b_idx, t):
+    return normal.energy - 2 * normal.moment[:, b_idx] @ t + np.einsum(
+        "jpq,p,q->j", normal.gram[:, b_idx][:, :, b_idx], t, t)
+
+
+def _refine(theta_hat, info, positive, std, names):
+    """Minimise 0.5 (t - t_hat)^T info (t - t_hat) (= weighted RSS / 2 + const) subject to
+    t_i >= 0 where ``positive``, by t_i = c_i phi_i^2 (BFGS, jax.scipy)."""
+    scale = np.maximum(np.abs(theta_hat), np.maximum(std, 1e-12))
+    if np.all(theta_hat[positive] >= 0):
+        return theta_hat, "not needed: the weighted LS solution is physical (all values >= 0)"
+    dtype = jnp.asarray(1.0).dtype
+    c = jnp.asarray(scale, dtype)
+    pos = jnp.asarray(positive)
+    t_hat = jnp.asarray(theta_hat, dtype)
+    a = jnp.asarray(info * np.outer(scale, scale), dtype)  # cost in units of c
+
+    def to_theta(phi):
+        return jnp.where(pos, phi**2, phi) * c
+
+    def cost(phi):
+        d = (to_theta(phi) - t_hat) / c
+        return 0.5 * d @ a @ d
+
+    start = np.where(positive, np.sqrt(np.maximum(theta_hat, 1e-3 * scale) / scale), theta_hat / scale)
+    result = jax.scipy.optimize.minimize(cost, jnp.asarray(start, dtype), method="BFGS",
+                                         options={"maxiter": 500})
+    theta = np.asarray(to_theta(result.x), dtype=float)
+    # phi^2 approaches a bound slowly (zero gradient at phi = 0): polish on the active set found
+    # by BFGS, solving the quadratic exactly with those parameters at 0 (kept if still >= 0).
+    active = positive & (theta < std)
+    free = ~active
+    if active.any() and free.any():
+        polished = np.zeros_like(theta)
+        polished[free] = theta_hat[free] + np.linalg.solve(
+            info[np.ix_(free, free)], info[np.ix_(free, active)] @ theta_hat[active])
+        gradient = info @ (polished - theta_hat)  # KKT: >= 0 on the active bounds
+        if np.all(polished[positive] >= 0) and np.all(gradient[active] >= -1e-9 * np.abs(
+                gradient).max()):
+            theta = polished
+    clipped = [names[i] for i in np.flatnonzero(positive & (theta_hat < 0))]
+    return theta, (f"BFGS with theta = c phi^2 moved {', '.join(clipped)} from negative LS values "
+                   f"to >= 0 (cost increase {float(result.fun):.3g} in units of sigma^2, "
+                   f"{int(result.nit)} iterations)")
+
+
+def _excitation_error(base: BaseParameters, why: str = "") -> ExcitationError:
+    why = why or "every parameter is unobservable or confounded"
+    return ExcitationError(
+        f"log too poorly excited to identify anything: {why} (regressor rank {base.rank} of "
+        f"{N_PARAMETERS}); use a faster motion that moves every actuator"
+    )
+
+
+def estimate(normal: NormalEquations, prior_theta, tolerance: float = RANK_TOLERANCE) -> Estimate:
+    """Identify the parameters from a segment's per-actuator normal equations.
+
+    prior_theta [21]: the input robot file's values, kept for unidentifiable parameters.
+    Raises :class:`ExcitationError` when no single parameter is identifiable.
+    """
+    prior_theta = np.asarray(prior_theta, dtype=float)
+    total = normal.gram.sum(axis=0)
+    base = base_parameters(total, tolerance)
+    if base.rank == 0:
+        raise _excitation_error(base)
+    b_idx = base.independent
+    n = normal.count
+    dof = max(n - base.rank / 6.0, 1.0)
+    sigma = np.ones(6)
+    theta_b, _ = _weighted_solve(normal, b_idx, sigma)  # OLS
+    for _ in range(2):  # WLS with sigma_j from the previous residuals
+        rss = np.maximum(_base_rss(normal, b_idx, theta_b), 0.0)
+        sigma = np.sqrt(rss / dof)
+        sigma = np.maximum(sigma, 1e-12 * max(sigma.max(), 1e-300))
+        theta_b, info = _weighted_solve(normal, b_idx, sigma)
+    rss = np.maximum(_base_rss(normal, b_idx, theta_b), 0.0)
+    cov_b = scipy.linalg.inv(info)
+    cov_b = 0.5 * (cov_b + cov_b.T)
+    std_b = np.sqrt(np.maximum(np.diag(cov_b), 0.0))
+
+    d_idx = base.dependent
+    coupling = np.abs(base.beta) * np.abs(prior_theta[d_idx])[None, :]
+    in_combination = coupling > COMBINATION_TOLERANCE * std_b[:, None]
+    involved = base.involved.copy()
+    involved[b_idx[in_combination.any(axis=1)]] = True
+    base = dataclasses.replace(base, involved=involved)
+    identifiable = ~involved
+    if not identifiable.any():
+        raise _excitation_error(base)
+    positive = identifiable[b_idx]  # only physical parameters are constrained
+    # base value = theta_B + beta theta_D: with theta_D at its prior value,
+    shift = base.beta @ prior_theta[d_idx] if d_idx.size else np.zeros(b_idx.size)
+    theta_ref, refinement = _refine(theta_b - shift, info, positive, std_b,
+                                    [PARAMETER_NAMES[i] for i in b_idx])
+    theta_ref_base = theta_ref + shift
+
+    theta = prior_theta.copy()
+    theta_linear = prior_theta.copy()
+    std = np.full(N_PARAMETERS, np.inf)
+    covariance = np.zeros((N_PARAMETERS, N_PARAMETERS))
+    sel = b_idx[positive]
+    theta[sel] = theta_ref[positive]
+    theta_linear[sel] = (theta_b - shift)[positive]
+    std[sel] = std_b[positive]
+    covariance[np.ix_(sel, sel)] = cov_b[np.ix_(positive, positive)]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative = np.where(identifiable, 100.0 * std / np.abs(theta), np.inf)
+    relative = np.where(np.isnan(relative), np.inf, relative)
+    if not np.any(relative <= 100.0):
+        raise _excitation_error(base, "no parameter is determined to better than 100 %")
+
+    combinations = []
+    for k, i in enumerate(b_idx):
+        if identifiable[i]:
+            continue
+        terms = [(PARAMETER_NAMES[i], 1.0)] + [
+            (PARAMETER_NAMES[d_idx[l]], float(base.beta[k, l]))
+            for l in np.argsort(d_idx) if in_combination[k, l]
+        ]
+        combinations.append(Combination(
+            names=tuple(t[0] for t in terms), coefficients=tuple(t[1] for t in terms),
+            value=float(theta_ref_base[k]), std=float(std_b[k]), unit=PARAMETER_UNITS[i]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = float(np.sqrt(np.linalg.cond(_scaled(normal.gram.sum(axis=0), b_idx))))
+    return Estimate(
+        theta=theta, theta_linear=theta_linear, std=std, relative_std=relative,
+        identifiable=identifiable, combinations=tuple(combinations), noise_std=sigma,
+        residual_rms=np.sqrt(rss / n), condition_number=cond, covariance=covariance, base=base,
+        theta_base=theta_ref_base, refinement=refinement,
+    )
+
+
+def _scaled(gram, idx):
+    g = gram[np.ix_(idx, idx)]
+    s = np.sqrt(np.diag(g))
+    return g / np.outer(s, s)
+
+
+def cramer_rao_std(regressor_samples: np.ndarray, noise_std) -> np.ndarray:
+    """Cramer-Rao bound on the standard deviations [21] of an unbiased estimate, for Gaussian
+    force noise of std noise_std [6] (or a scalar) and the exact regressor [N, 6, 21]."""
+    sigma = np.broadcast_to(np.asarray(noise_std, dtype=float), (6,))
+    info = np.einsum("j,njp,njq->pq", 1.0 / sigma**2, regressor_samples, regressor_samples)
+    return np.sqrt(np.diag(np.linalg.inv(info)))

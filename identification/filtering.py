@@ -1,0 +1,75 @@
+"""Zero-phase low-pass filtering and differentiation of sampled joint positions.
+
+Standard practice in robot identification (Gautier & Khalil; Swevers et al., "Dynamic model
+identification for industrial robots", IEEE Control Systems 2007): positions are low-pass filtered
+forwards and backwards (no phase lag) with a Butterworth filter, then differentiated by central
+differences. The cut-off must lie well above the motion's bandwidth (so the motion passes
+unchanged) and well below the Nyquist rate (so the amplified quantisation noise of the
+differentiated encoder signal is cut):
+
+    cut-off f_c = min(0.1 f_s, 50 Hz)      (default; f_s is the sample rate)
+
+At 1 kHz this is 50 Hz: a 4th-order Butterworth applied forwards and backwards passes a 5 Hz
+motion with a gain error below 1e-8, and the acceleration noise of 1 um encoder steps is
+about 4e-3 m/s^2. Samples within ``trim_samples`` of either end carry the filter's start-up
+transient and are dropped.
+
+Derivatives use the five-point central stencils (error O(h^4): a gain error of (w h)^4 / 90, below
+1e-7 for a 10 Hz motion at 1 kHz, where the three-point stencils' (w h)^2 / 3 would bias the
+identified masses by about 1e-3 relative). The log is treated as uniformly sampled at its median
+step (the reader rejects jitter above 1 %).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.signal import butter, sosfiltfilt
+
+FILTER_ORDER = 4
+MAX_DEFAULT_CUTOFF_HZ = 50.0
+
+
+def default_cutoff(sample_rate: float) -> float:
+    """Default cut-off [Hz] for a sample rate [Hz]: min(0.1 f_s, 50 Hz)."""
+    return min(0.1 * sample_rate, MAX_DEFAULT_CUTOFF_HZ)
+
+
+def trim_samples(sample_rate: float, cutoff: float) -> int:
+    """Samples dropped at each end: three periods of the cut-off frequency (at least 5)."""
+    return max(5, int(math.ceil(3.0 * sample_rate / cutoff)))
+
+
+def lowpass(x: np.ndarray, sample_rate: float, cutoff: float) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of x [N, ...] along axis 0 (``sosfiltfilt``)."""
+    if not 0 < cutoff < 0.5 * sample_rate:
+        raise ValueError(f"cut-off {cutoff} Hz must lie in (0, {0.5 * sample_rate:g}) Hz (Nyquist)")
+    sos = butter(FILTER_ORDER, cutoff, btype="low", fs=sample_rate, output="sos")
+    return sosfiltfilt(sos, x, axis=0)
+
+
+def central_derivatives(x: np.ndarray, step: float):
+    """First and second derivatives of uniformly sampled x [N, ...] (N >= 5) along axis 0 by the
+    five-point stencils (the two samples at each end use one-sided ``np.gradient`` values)."""
+    first = np.gradient(x, step, axis=0, edge_order=2)
+    second = np.gradient(first, step, axis=0, edge_order=2)
+    m2, m1, c, p1, p2 = x[:-4], x[1:-3], x[2:-2], x[3:-1], x[4:]
+    first[2:-2] = (m2 - 8.0 * m1 + 8.0 * p1 - p2) / (12.0 * step)
+    second[2:-2] = (-m2 + 16.0 * m1 - 30.0 * c + 16.0 * p1 - p2) / (12.0 * step**2)
+    return first, second
+
+
+def differentiate(times: np.ndarray, positions: np.ndarray, cutoff: float | None = None):
+    """Filtered positions, velocities and accelerations [N, k] each, from samples [N, k].
+
+    Zero-phase low-pass at ``cutoff`` [Hz] (default :func:`default_cutoff`), then five-point
+    central differences at the median step. Returns ``(filtered, velocity, acceleration,
+    cutoff)``; the ends are NOT trimmed here (see :func:`trim_samples`).
+    """
+    step = float(np.median(np.diff(times)))
+    rate = 1.0 / step
+    cutoff = default_cutoff(rate) if cutoff is None else float(cutoff)
+    filtered = lowpass(positions, rate, cutoff)
+    velocity, acceleration = central_derivatives(filtered, step)
+    return filtered, velocity, acceleration, cutoff

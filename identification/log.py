@@ -1,0 +1,174 @@
+"""Reading and validating motion logs: joint positions and actuator forces over time.
+
+A log has the columns ``t, q1..q6, Q1..Q6`` (SI: s, m, N); extra columns are ignored, and the
+optional measured pose ``X, Y, Z, psi, theta, phi`` is kept when present (it is not used by the
+estimator). Formats: CSV (header row), NumPy ``.npz`` (one array per column name) and, when
+``pyarrow`` is importable, Parquet. Every problem raises :class:`ttrs_jax.io.InputError` with a
+one-line message naming the file, the column and the line or sample.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from pathlib import Path
+
+import numpy as np
+
+from ttrs_jax.io import InputError, check_times, read_csv_columns
+
+JOINT_COLUMNS = tuple(f"q{j}" for j in range(1, 7))
+FORCE_COLUMNS = tuple(f"Q{j}" for j in range(1, 7))
+POSE_COLUMNS = ("X", "Y", "Z", "psi", "theta", "phi")
+REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
+
+MIN_SAMPLES = 200
+"""Fewest samples accepted (the filter's end transients alone take dozens of samples)."""
+MAX_RATE_JITTER = 0.01
+"""Largest relative deviation of a sampling step from the median step (filters need uniform rate)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class MotionLog:
+    """A validated log. times [N] s, joints [N, 6] (q1..q6, m), forces [N, 6] (Q1..Q6, N),
+    poses [N, 6] or None (measured X, Y, Z [m], psi, theta, phi [rad]); source names the file."""
+
+    times: np.ndarray
+    joints: np.ndarray
+    forces: np.ndarray
+    poses: np.ndarray | None
+    source: str
+
+    @property
+    def sample_rate(self) -> float:
+        """Median sample rate [Hz]."""
+        return float(1.0 / np.median(np.diff(self.times)))
+
+    def __len__(self) -> int:
+        return int(self.times.size)
+
+
+def _read_csv_fast(path: Path) -> dict[str, np.ndarray]:
+    """Numeric CSV into columns with one C-level parse; falls back to the careful (slow) reader of
+    :mod:`ttrs_jax.io` for the exact error message when the fast parse fails."""
+    try:
+        with open(path) as f:
+            header_line = f.readline()
+            body = f.read()
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{path}: cannot read ({e})") from None
+    header = [h.strip() for h in header_line.split(",")]
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if not header_line.strip():
+        raise InputError(f"{path}: empty file")
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+    body = body.replace("\r", "").strip().replace("\n", ",")
+    try:
+        values = np.fromstring(body, sep=",") if body else np.empty(0)
+        ok = values.size % len(header) == 0 and body.count(",") + 1 == values.size
+    except ValueError:
+        ok = False
+    if not ok:  # a non-numeric cell or a ragged row: let the careful reader name it
+        wanted = [c for c in header if c in REQUIRED_COLUMNS or c in POSE_COLUMNS]
+        return read_csv_columns(path, wanted)
+    table = values.reshape(-1, len(header))
+    return {name: table[:, j] for j, name in enumerate(header)}
+
+
+def _read_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: np.asarray(data[k], dtype=float).reshape(-1) for k in data.files}
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
+
+
+def _read_parquet(path: Path) -> dict[str, np.ndarray]:
+    try:
+        import pyarrow.parquet as pq
+    except ModuleNotFoundError:
+        raise InputError(f"{path}: reading Parquet needs the optional package pyarrow") from None
+    try:
+        table = pq.read_table(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except Exception as e:  # pyarrow raises its own error types
+        raise InputError(f"{path}: cannot read as Parquet ({' '.join(str(e).split())})") from None
+    return {name: np.asarray(table[name], dtype=float) for name in table.column_names}
+
+
+def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
+    """The raw columns of a log file (.csv, .npz or .parquet), as float64 arrays."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        return _read_npz(path)
+    if suffix in (".parquet", ".pq"):
+        return _read_parquet(path)
+    return _read_csv_fast(path)
+
+
+def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> MotionLog:
+    """Check a {column: array} table and build a :class:`MotionLog`.
+
+    Errors (one line each): missing column, unequal lengths, NaN/inf (naming column and line),
+    too few samples, time not strictly increasing (duplicated or decreasing), non-uniform rate.
+    Lines are counted as in a CSV file (line 2 is the first sample).
+    """
+    missing = [c for c in REQUIRED_COLUMNS if c not in columns]
+    if missing:
+        raise InputError(f"{source}: missing column(s) {', '.join(missing)}")
+    has_pose = all(c in columns for c in POSE_COLUMNS)
+    names = list(REQUIRED_COLUMNS) + (list(POSE_COLUMNS) if has_pose else [])
+    arrays = {c: np.asarray(columns[c], dtype=float).reshape(-1) for c in names}
+    n = arrays["t"].size
+    for c in names:
+        if arrays[c].size != n:
+            raise InputError(f"{source}: column {c} has {arrays[c].size} values, t has {n}")
+        bad = np.flatnonzero(~np.isfinite(arrays[c]))
+        if bad.size:
+            raise InputError(f"{source}: line {bad[0] + 2}, column {c}: value is {arrays[c][bad[0]]}")
+    t = arrays["t"]
+    if n < MIN_SAMPLES:
+        raise InputError(f"{source}: log too short: {n} samples, at least {MIN_SAMPLES} needed")
+    check_times(source, t, min_samples=MIN_SAMPLES)
+    steps = np.diff(t)
+    median = np.median(steps)
+    jitter = np.abs(steps - median) / median
+    worst = int(np.argmax(jitter))
+    if jitter[worst] > MAX_RATE_JITTER:
+        raise InputError(
+            f"{source}: non-uniform sampling at line {worst + 3} (step {steps[worst]:.6g} s, "
+            f"median {median:.6g} s); resample the log to a constant rate"
+        )
+    stack = lambda cols: np.column_stack([arrays[c] for c in cols])  # noqa: E731
+    return MotionLog(
+        times=t,
+        joints=stack(JOINT_COLUMNS),
+        forces=stack(FORCE_COLUMNS),
+        poses=stack(POSE_COLUMNS) if has_pose else None,
+        source=source,
+    )
+
+
+def read_log(path: str | os.PathLike) -> MotionLog:
+    """Read and validate a log file (.csv, .npz, .parquet); see :func:`validate_columns`."""
+    return validate_columns(read_columns(path), str(path))
+
+
+def write_log_npz(path: str | os.PathLike, log: MotionLog) -> None:
+    """Write a log as .npz (one array per column), atomically."""
+    from ttrs_jax.io import atomic_output
+
+    cols = {"t": log.times}
+    cols.update({c: log.joints[:, j] for j, c in enumerate(JOINT_COLUMNS)})
+    cols.update({c: log.forces[:, j] for j, c in enumerate(FORCE_COLUMNS)})
+    if log.poses is not None:
+        cols.update({c: log.poses[:, j] for j, c in enumerate(POSE_COLUMNS)})
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **cols)

@@ -1,0 +1,291 @@
+"""The identification regressor Y = dQ/dtheta and its normal equations, chunk by chunk.
+
+The lumped model's actuator forces are linear in the 21 inertial and friction parameters
+
+    theta = (m_1..m_3, m_4..m_6, m_b, M, m, Fc_1..Fc_6, Fv_1..Fv_6)
+
+(horizontal and vertical sliders, rod, platform, payload [kg], Coulomb [N] and viscous
+[N s/m] friction): the generalized forces of eq. (9)-(10) are sums of m_p (ddx_p + g k) . dx_p/dq_j,
+the multipliers solve the linear system of eq. (13) with a theta-free matrix, and the friction is
+Fc tanh(qd / v_s) + Fv qd. Every term carries one parameter, so Q(theta) = Y(q, qd, qdd) theta
+with no offset (gravity enters through the masses). Y is obtained exactly by ``jax.jacfwd`` of
+:func:`ttrs_jax.inverse_dynamics_from_joints` with respect to theta.
+
+For a log, the passive angles u1..u3 come from the direct geometric model
+(:func:`ttrs_jax.forward_kinematics`) of each sample's six actuated joints. Samples are processed in
+chunks of fixed size (one compilation): within a chunk, every 64th sample is solved from the
+default guess (rods vertical), the others start from linear interpolations of solved samples and
+need only a few Newton steps (three levels, see :func:`_chunk_passive_joints`). Per actuator j,
+the normal equations
+G_j = sum Y_j^T Y_j, b_j = sum Y_j^T Q_j and Q_j^T Q_j are accumulated in float64 on the host, so
+an hour of 1 kHz log never has to sit in memory as a regressor.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import ttrs_jax as tj
+from ttrs_jax.io import InputError
+from ttrs_jax.workspace import WorkspaceError, invalid_reason
+
+# (robot field, robot-file table, robot-file key, length or None for a scalar, unit)
+PARAMETER_GROUPS = (
+    ("horizontal_slider_masses", "masses", "horizontal_sliders", 3, "kg"),
+    ("vertical_slider_masses", "masses", "vertical_sliders", 3, "kg"),
+    ("rod_mass", "masses", "rod", None, "kg"),
+    ("platform_mass", "masses", "platform", None, "kg"),
+    ("payload_mass", "masses", "payload", None, "kg"),
+    ("coulomb_friction", "friction", "coulomb", 6, "N"),
+    ("viscous_friction", "friction", "viscous", 6, "N s/m"),
+)
+
+
+def _names():
+    names, units, tables = [], [], []
+    for _, table, key, length, unit in PARAMETER_GROUPS:
+        for i in range(length or 1):
+            names.append(key if length is None else f"{key}[{i + 1}]")
+            units.append(unit)
+            tables.append(table)
+    return tuple(names), tuple(units), tuple(tables)
+
+
+PARAMETER_NAMES, PARAMETER_UNITS, PARAMETER_TABLES = _names()
+"""Keys of the 21 parameters, as in the robot file; ``[i]`` is the chain or actuator number
+(1-based), e.g. ``coulomb[4]`` is the Coulomb friction of actuator 4 (Q4)."""
+N_PARAMETERS = len(PARAMETER_NAMES)
+MID_STRIDE = 8
+COARSE_STRIDE = 8
+"""Every 64th sample of a chunk is solved from the default guess (30 Newton steps), every 8th
+from their interpolation."""
+MID_ITERATIONS = 6
+FINE_ITERATIONS = 3
+"""Newton steps from the interpolated guess (quadratic convergence from ~1e-3 rad)."""
+
+
+def parameter_vector(robot: tj.Robot) -> jax.Array:
+    """theta [21] of ``robot`` (order of :data:`PARAMETER_NAMES`)."""
+    return jnp.concatenate([jnp.reshape(getattr(robot, f), (-1,)) for f, *_ in PARAMETER_GROUPS])
+
+
+def robot_with_parameters(robot: tj.Robot, theta) -> tj.Robot:
+    """A copy of ``robot`` whose masses and friction are taken from theta [21]."""
+    changes, i = {}, 0
+    for field, _, _, length, _ in PARAMETER_GROUPS:
+        size = length or 1
+        changes[field] = theta[i] if length is None else theta[i : i + size]
+        i += size
+    return dataclasses.replace(robot, **changes)
+
+
+def actuator_forces(robot: tj.Robot, theta, joints, actuated_velocities, actuated_accelerations):
+    """Q [6] N of one sample for parameters theta [21] (geometry from ``robot``)."""
+    result = tj.inverse_dynamics_from_joints(
+        robot_with_parameters(robot, theta), joints, actuated_velocities, actuated_accelerations
+    )
+    return result.actuator_forces
+
+
+def regressor(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
+    """Y = dQ/dtheta [6, 21] of one sample (exact, forward-mode AD) and the sample's validity flag.
+
+    joints [9] (q1..q6 [m], u1..u3 [rad]); velocities and accelerations of q1..q6 [6] each.
+    """
+
+    def forces(theta):
+        result = tj.inverse_dynamics_from_joints(
+            robot_with_parameters(robot, theta), joints, actuated_velocities, actuated_accelerations
+        )
+        return result.actuator_forces, result.valid
+
+    theta = parameter_vector(robot)
+    y, valid = jax.jacfwd(forces, has_aux=True)(theta)
+    return y, valid
+
+
+def _interpolated_guess(solved, solved_index, size, dtype):
+    """Linear interpolation of u [K, 3] known at sample indices [K] onto samples 0..size-1."""
+    index = jnp.arange(size, dtype=dtype)
+    at = jnp.asarray(solved_index, dtype=dtype)
+    return jax.vmap(lambda u: jnp.interp(index, at, u), 1, 1)(solved)
+
+
+def _chunk_passive_joints(robot, positions):
+    """Forward kinematics of a chunk [C, 6] -> joints [C, 9], converged [C] (see module doc).
+
+    Three levels: every 64th sample from the default guess (30 Newton steps), every 8th from
+    the interpolation of those (MID_ITERATIONS), every sample from the interpolation of the
+    8th ones (FINE_ITERATIONS). Only the last level's convergence flag counts; a chunk where
+    that level fails anywhere (a jump in the log) is solved again from the default guess.
+    """
+    size = positions.shape[0]
+    fk = jax.vmap(tj.forward_kinematics, (None, 0, 0, None))
+    dtype = positions.dtype
+    coarse = np.unique(np.r_[np.arange(0, size, COARSE_STRIDE * MID_STRIDE), size - 1])
+    mid = np.unique(np.r_[np.arange(0, size, MID_STRIDE), size - 1])
+    default = jnp.full((coarse.size, 3), jnp.pi / 2, dtype=dtype)
+    u = fk(robot, positions[coarse], default, 30).joints[:, 6:]
+    guess = _interpolated_guess(u, coarse, size, dtype)[mid]
+    u = fk(robot, positions[mid], guess, MID_ITERATIONS).joints[:, 6:]
+    fine = fk(robot, positions, _interpolated_guess(u, mid, size, dtype), FINE_ITERATIONS)
+
+    def fallback():  # a jump in the log: solve the whole chunk from the default guess
+        start = jnp.where(fine.converged[:, None], fine.joints[:, 6:], jnp.pi / 2)
+        again = fk(robot, positions, start.astype(dtype), 30)
+        return again.joints, again.converged
+
+    return jax.lax.cond(jnp.all(fine.converged), lambda: (fine.joints, fine.converged), fallback)
+
+
+@jax.jit
+def chunk_regressor(robot, positions, velocities, accelerations, forces, mask):
+    """One chunk: regressor Y [C, 6, 21], joints [C, 9], bad [C] (mask & not (converged & valid)),
+    and the chunk's per-actuator normal equations G [6, 21, 21], b [6, 21], Q^T Q [6]."""
+    joints, converged = _chunk_passive_joints(robot, positions)
+    y, valid = jax.vmap(regressor, (None, 0, 0, 0))(robot, joints, velocities, accelerations)
+    ok = converged & valid
+    w = jnp.where(mask & ok, 1.0, 0.0).astype(y.dtype)
+    gram = jnp.einsum("c,cjp,cjq->jpq", w, y, y)
+    moment = jnp.einsum("c,cjp,cj->jp", w, y, forces)
+    energy = jnp.einsum("c,cj,cj->j", w, forces, forces)
+    return y, joints, mask & ~ok, gram, moment, energy
+
+
+@dataclasses.dataclass
+class NormalEquations:
+    """Per-actuator normal equations of a segment (float64): gram [6, 21, 21] = sum Y_j^T Y_j,
+    moment [6, 21] = sum Y_j^T Q_j, energy [6] = sum Q_j^2, count = number of samples."""
+
+    gram: np.ndarray
+    moment: np.ndarray
+    energy: np.ndarray
+    count: int
+
+    def residual_sum_of_squares(self, theta) -> np.ndarray:
+        """Per-actuator sum of squared residuals [6] for parameters theta [21]."""
+        theta = np.asarray(theta, dtype=float)
+        return self.energy - 2 * self.moment @ theta + np.einsum("jpq,p,q->j", self.gram, theta, theta)
+
+
+@jax.jit
+def _diagnose(robot, positions, velocities, accelerations):
+    """Forward kinematics and inverse dynamics of one sample (jitted: no long eager op chains)."""
+    fk = tj.forward_kinematics(robot, positions)
+    result = tj.inverse_dynamics_from_joints(robot, fk.joints, velocities, accelerations)
+    return fk, result
+
+
+def _failure(robot, times, positions, velocities, accelerations, i, source):
+    """One-line :class:`WorkspaceError` for sample i (recomputed alone for the reason)."""
+    dtype = robot.gravity.dtype
+    fk, result = _diagnose(robot, *(jnp.asarray(a[i], dtype) for a in (positions, velocities,
+                                                                         accelerations)))
+    when = f" (t = {times[i]:.6g} s)"
+    if not bool(fk.converged):
+        return WorkspaceError(
+            f"{source}: sample {i}{when}: forward kinematics did not converge (closure residual "
+            f"{float(fk.residual):.3g} m^2): joints outside the workspace or an encoder fault"
+        )
+    reason = invalid_reason(
+        np.asarray(result.joint_state.rod_cosines), np.asarray(result.joint_state.rod_sines),
+        np.asarray(result.conditioning),
+    ) or "invalid configuration"
+    return WorkspaceError(f"{source}: sample {i}{when} is {reason}")
+
+
+def accumulate(
+    robot: tj.Robot,
+    times,
+    positions,
+    velocities,
+    accelerations,
+    forces,
+    *,
+    chunk_size: int = 8192,
+    progress: bool = False,
+    source: str = "log",
+    index_offset: int = 0,
+    index_stride: int = 1,
+    keep=None,
+) -> tuple[NormalEquations, dict]:
+    """Normal equations of a segment ([N] times, [N, 6] arrays), chunk by chunk.
+
+    Raises :class:`WorkspaceError` naming the first sample (segment sample i is reported as
+    ``index_offset + i * index_stride``, its number in the original log) whose
+    forward kinematics does not converge or which is out of the workspace / singular.
+    ``keep``: optional (start, stop) range of samples whose Y, joints are returned in the dict.
+    """
+    n = int(np.shape(times)[0])
+    dtype = robot.gravity.dtype
+    gram = np.zeros((6, N_PARAMETERS, N_PARAMETERS))
+    moment = np.zeros((6, N_PARAMETERS))
+    energy = np.zeros(6)
+    kept_y, kept_joints = [], []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="sample", unit_scale=True, desc="regressor", leave=False)
+    try:
+        for start in range(0, n, chunk_size):
+            stop = min(start + chunk_size, n)
+            pad = chunk_size - (stop - start)
+
+            def take(a, start=start, stop=stop, pad=pad):
+                a = np.asarray(a[start:stop])
+                if pad:  # repeat the last sample: keeps the padded rows valid
+                    a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
+                return jnp.asarray(a, dtype=dtype)
+
+            mask = jnp.asarray(np.arange(chunk_size) < stop - start)
+            y, joints, bad, g, b, e = chunk_regressor(
+                robot, take(positions), take(velocities), take(accelerations), take(forces), mask
+            )
+            bad = np.asarray(bad)
+            if bad.any():
+                i = start + int(np.argmax(bad))
+                raise _failure(robot, np.asarray(times), positions, velocities, accelerations, i,
+                               source) from None
+            gram += np.asarray(g, dtype=float)
+            moment += np.asarray(b, dtype=float)
+            energy += np.asarray(e, dtype=float)
+            if keep is not None and start < keep[1] and stop > keep[0]:
+                lo, hi = max(start, keep[0]), min(stop, keep[1])
+                kept_y.append(np.asarray(y[lo - start : hi - start], dtype=float))
+                kept_joints.append(np.asarray(joints[lo - start : hi - start], dtype=float))
+            if bar is not None:
+                bar.update(stop - start)
+    except WorkspaceError as e:
+        if index_offset or index_stride != 1:
+            raise WorkspaceError(_renumber(str(e), index_offset, index_stride)) from None
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    extra = {}
+    if keep is not None and kept_y:
+        extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
+    return NormalEquations(gram, moment, energy, n), extra
+
+
+def _renumber(message: str, offset: int, stride: int) -> str:
+    import re
+
+    return re.sub(r"sample (\d+)", lambda m: f"sample {offset + stride * int(m.group(1))}",
+                  message, count=1)
+
+
+def exact_regressor(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
+    """Y [N, 6, 21] for exact joint states (e.g. from :func:`ttrs_jax.joint_kinematics`); for the
+    Cramer-Rao bound in tests. Raises :class:`InputError` if a sample is invalid."""
+    y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(
+        robot, joints, actuated_velocities, actuated_accelerations
+    )
+    if not bool(np.all(np.asarray(valid))):
+        raise InputError("exact_regressor: invalid sample(s)")
+    return y

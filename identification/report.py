@@ -1,0 +1,207 @@
+"""Outputs of an identification: the identified robot file with its ``[identification]`` table,
+plots (matplotlib, imported only here) and a markdown summary. Everything is written atomically:
+the report is built in a temporary folder and its files are moved into place at the end, and the
+robot file goes through :func:`ttrs_jax.save_robot` (temporary file and rename).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+import ttrs_jax as tj
+
+from .pipeline import Identification
+from .regressor import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
+
+
+def _value(x) -> str:
+    x = np.asarray(x, dtype=float)
+    def fmt(v):
+        if np.isnan(v):
+            return "nan"
+        return "inf" if v == np.inf else "-inf" if v == -np.inf else repr(float(v))
+
+    if x.ndim == 0:
+        return fmt(x)
+    return "[" + ", ".join(fmt(v) for v in x.ravel()) + "]"
+
+
+def _strings(items) -> str:
+    return "[" + ", ".join(json.dumps(s) for s in items) + "]"
+
+
+def _grouped(values) -> dict[str, dict[str, np.ndarray]]:
+    """[21] values -> {"masses": {key: value}, "friction": {key: value}} (robot-file layout)."""
+    out: dict[str, dict[str, np.ndarray]] = {"masses": {}, "friction": {}}
+    i = 0
+    for _, table, key, length, _ in PARAMETER_GROUPS:
+        size = length or 1
+        out[table][key] = values[i] if length is None else values[i : i + size]
+        i += size
+    return out
+
+
+def identification_table(result: Identification) -> str:
+    """The ``[identification]`` TOML table text (std and relative std in the robot-file layout)."""
+    est = result.estimate
+    lines = [
+        "[identification]",
+        f"source = {json.dumps(result.source)}",
+        'method = "lumped-model regressor (exact, autodiff), pivoted-QR base parameters, OLS then '
+        'per-actuator WLS, Gautier relative std, BFGS refinement with masses and friction >= 0"',
+        "note = \"unidentifiable parameters keep the input file's value; "
+        "identified_combinations states what the log determines instead\"",
+        f"samples_fit = {result.samples_fit}",
+        f"samples_validation = {result.samples_validation}",
+        f"sample_rate_hz = {_value(result.sample_rate)}",
+        f"cutoff_hz = {_value(result.cutoff)}",
+        f"decimate = {result.decimate}",
+        f"rank = {est.base.rank}",
+        f"condition_number = {_value(est.condition_number)}",
+        f"unidentifiable = {_strings(est.unidentifiable)}",
+        f"poorly_determined = {_strings(est.poorly_determined)}",
+        f"identified_combinations = {_strings(c.text() for c in est.combinations)}",
+        f"combination_values = {_value([c.value for c in est.combinations])}",
+        f"combination_std = {_value([c.std for c in est.combinations])}",
+        f"residual_rms = {_value(est.residual_rms)}",
+        f"validation_rms = {_value(result.validation_rms)}",
+        f"noise_std = {_value(est.noise_std)}",
+        f"refinement = {json.dumps(est.refinement)}",
+        "",
+    ]
+    for name, values in (("std", est.std), ("relative_std_percent", est.relative_std)):
+        for table, entries in _grouped(values).items():
+            lines.append(f"[identification.{name}.{table}]")
+            lines += [f"{key} = {_value(v)}" for key, v in entries.items()]
+            lines.append("")
+    return "\n".join(lines)
+
+
+def write_robot_file(result: Identification, path: str | os.PathLike) -> None:
+    """The identified robot file (complete schema + ``[identification]``), atomically."""
+    tj.save_robot(result.robot, path, extra_tables=identification_table(result))
+
+
+def _status(est, i) -> str:
+    name = PARAMETER_NAMES[i]
+    if not est.identifiable[i]:
+        return "unidentifiable (input value kept)"
+    if name in est.poorly_determined:
+        return "poorly determined"
+    return "identified"
+
+
+def summary_markdown(result: Identification, truth=None) -> str:
+    """A short markdown summary (``truth``: optional robot with the true values, for examples)."""
+    est = result.estimate
+    prior = np.asarray(parameter_vector(result.prior), dtype=float)
+    true = None if truth is None else np.asarray(parameter_vector(truth), dtype=float)
+    out = [
+        f"# Identification of {result.source}",
+        "",
+        f"{result.samples_fit} samples fitted, {result.samples_validation} held out; sample rate "
+        f"{result.sample_rate:.6g} Hz, filter cut-off {result.cutoff:.4g} Hz, decimation "
+        f"{result.decimate}. Base-parameter rank {est.base.rank} of {len(PARAMETER_NAMES)}, "
+        f"condition number {est.condition_number:.4g}.",
+        "",
+        "| parameter | unit | input | identified | std | rel. std [%] |"
+        + (" true |" if true is not None else "") + " status |",
+        "|---|---|---|---|---|---|" + ("---|" if true is not None else "") + "---|",
+    ]
+    for i, name in enumerate(PARAMETER_NAMES):
+        row = (f"| {name} | {PARAMETER_UNITS[i]} | {prior[i]:.5g} | {est.theta[i]:.5g} | "
+               f"{est.std[i]:.3g} | {est.relative_std[i]:.3g} |")
+        if true is not None:
+            row += f" {true[i]:.5g} |"
+        out.append(row + f" {_status(est, i)} |")
+    out += ["", "Identified combinations (unidentifiable parameters):", ""]
+    out += [f"- `{c.text()}`" for c in est.combinations] or ["- none"]
+    out += ["", "| actuator | noise std [N] | fit RMS [N] | held-out RMS [N] |", "|---|---|---|---|"]
+    for j in range(6):
+        out.append(f"| Q{j + 1} | {est.noise_std[j]:.4g} | {est.residual_rms[j]:.4g} | "
+                   f"{result.validation_rms[j]:.4g} |")
+    out += ["", f"Refinement: {est.refinement}.", ""]
+    return "\n".join(out)
+
+
+def _plots(result: Identification, folder: Path, truth=None) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+    plot = result.plot
+    if plot:
+        t, meas, pred = plot["times"], plot["measured"], plot["predicted"]
+        which = "held-out segment" if plot["held_out"] else "fit segment (no held-out data)"
+        for fname, residual in (("forces.png", False), ("residuals.png", True)):
+            fig, axes = plt.subplots(3, 2, figsize=(10, 7), sharex=True)
+            for j, ax in enumerate(axes.T.ravel()):
+                if residual:
+                    ax.plot(t, meas[:, j] - pred[:, j], lw=0.6)
+                    ax.set_ylabel(f"Q{j + 1} residual [N]")
+                else:
+                    ax.plot(t, meas[:, j], lw=0.6, label="measured")
+                    ax.plot(t, pred[:, j], lw=1.0, label="predicted")
+                    ax.set_ylabel(f"Q{j + 1} [N]")
+                ax.grid(alpha=0.3)
+            axes[0, 0].legend(fontsize=8) if not residual else None
+            for ax in axes[-1]:
+                ax.set_xlabel("t [s]")
+            fig.suptitle(("Residuals" if residual else "Measured vs predicted forces") + f": {which}")
+            fig.tight_layout()
+            fig.savefig(folder / fname, dpi=110)
+            plt.close(fig)
+            names.append(fname)
+    est = result.estimate
+    prior = np.asarray(parameter_vector(result.prior), dtype=float)
+    true = None if truth is None else np.asarray(parameter_vector(truth), dtype=float)
+    groups = (("masses [kg]", range(0, 9)), ("Coulomb friction [N]", range(9, 15)),
+              ("viscous friction [N s/m]", range(15, 21)))
+    fig, axes = plt.subplots(3, 1, figsize=(10, 9))
+    for ax, (label, idx) in zip(axes, groups, strict=True):
+        idx = list(idx)
+        x = np.arange(len(idx))
+        ok = est.identifiable[idx]
+        err = np.where(ok, 3 * est.std[idx], 0.0)
+        ax.errorbar(x[ok], est.theta[idx][ok], yerr=err[ok], fmt="o", capsize=3,
+                    label="identified +- 3 std")
+        ax.plot(x[~ok], prior[idx][~ok], "x", color="gray", label="unidentifiable (input kept)")
+        ax.plot(x, prior[idx], "_", color="k", ms=12, label="input file")
+        if true is not None:
+            ax.plot(x, true[idx], "s", mfc="none", color="C3", label="true")
+        ax.set_xticks(x, [PARAMETER_NAMES[i] for i in idx], rotation=30, fontsize=8)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8, ncol=4)
+    fig.tight_layout()
+    fig.savefig(folder / "parameters.png", dpi=110)
+    plt.close(fig)
+    names.append("parameters.png")
+    return names
+
+
+def write_report(result: Identification, folder: str | os.PathLike, truth=None) -> list[Path]:
+    """Write ``summary.md``, ``forces.png``, ``residuals.png`` and ``parameters.png`` into
+    ``folder`` (created if needed); files appear only once all of them are made."""
+    folder = Path(folder)
+    parent = folder.parent if str(folder.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(dir=parent, prefix=f".{folder.name}."))
+    try:
+        names = _plots(result, tmp, truth)
+        (tmp / "summary.md").write_text(summary_markdown(result, truth))
+        names.append("summary.md")
+        folder.mkdir(exist_ok=True)
+        for name in names:
+            os.replace(tmp / name, folder / name)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return [folder / n for n in names]

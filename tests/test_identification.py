@@ -1,0 +1,236 @@
+"""Identification of masses and friction (issue 4) on synthetic logs made by the project's own
+dynamics: 1 kHz, encoders quantised to 1 um, force noise N(0, 0.2^2) N.
+
+Oracles: the truth used to make the log, the Cramer-Rao bound from the exact regressor (true
+joint states), the pose-space inverse dynamics of ttrs_jax for held-out forces.
+"""
+
+import argparse
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.stats
+
+try:
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+
+import ttrs_jax as tj
+from identification import (
+    PARAMETER_NAMES,
+    actuator_forces,
+    cramer_rao_std,
+    exact_regressor,
+    exciting_trajectory,
+    identify,
+    parameter_vector,
+    regressor,
+    robot_with_parameters,
+    simulate_log,
+    true_test_robot,
+)
+from identification.filtering import trim_samples
+
+RATE = 1000.0
+NOISE = 0.2
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return true_test_robot()
+
+
+@pytest.fixture(scope="module")
+def exciting(truth):
+    """A 4 s exciting log, its exact joint states and the identification (input: paper robot)."""
+    times = np.arange(4000) / RATE
+    log, exact = simulate_log(truth, times, force_noise=NOISE, seed=3, return_truth=True)
+    result = identify(log, tj.paper_robot())
+    return log, exact, result
+
+
+@pytest.fixture(scope="module")
+def helix(truth):
+    times = np.arange(0.0, float(tj.HELIX_DURATION), 1.0 / RATE)
+    log = simulate_log(truth, times, trajectory=tj.paper_helix, force_noise=NOISE, seed=5)
+    return log, identify(log, tj.paper_robot())
+
+
+def test_parameter_vector_round_trip(truth):
+    theta = parameter_vector(truth)
+    assert theta.shape == (21,) and len(PARAMETER_NAMES) == 21
+    again = robot_with_parameters(tj.paper_robot(), theta)
+    np.testing.assert_array_equal(parameter_vector(again), theta)
+    np.testing.assert_array_equal(again.rod_length, truth.rod_length)
+
+
+def test_forces_are_linear_in_parameters_with_zero_offset(truth):
+    """Q(theta) = Y theta: Q(a t1 + b t2) = a Q(t1) + b Q(t2), and Q(0) = 0 even with gravity
+    (every term carries a mass or a friction coefficient); Y theta matches the pose-space
+    inverse dynamics of ttrs_jax for that robot."""
+    rng = np.random.default_rng(0)
+    t = jnp.asarray(rng.uniform(0.0, 3.0, 5))
+    poses, dposes, ddposes = tj.sample_trajectory(exciting_trajectory, t)
+    state = jax.vmap(tj.joint_kinematics, (None, 0, 0, 0))(truth, poses, dposes, ddposes)
+    args = (state.joints, state.joint_velocities[:, :6], state.joint_accelerations[:, :6])
+    q_of = jax.jit(jax.vmap(lambda th, j, v, a: actuator_forces(truth, th, j, v, a), (None, 0, 0, 0)))
+    t1, t2 = (jnp.asarray(rng.uniform(0.1, 3.0, 21)) for _ in range(2))
+    a, b = 0.7, -1.9
+    np.testing.assert_allclose(q_of(a * t1 + b * t2, *args), a * q_of(t1, *args) + b * q_of(t2, *args),
+                               rtol=1e-10, atol=1e-10)
+    assert float(jnp.max(jnp.abs(q_of(jnp.zeros(21), *args)))) < 1e-12
+    y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(truth, *args)
+    assert bool(jnp.all(valid))
+    reference = jax.jit(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0)))(
+        robot_with_parameters(truth, t1), poses, dposes, ddposes)
+    np.testing.assert_allclose(y @ t1, reference, rtol=1e-9, atol=1e-9)
+
+
+def test_exciting_motion_is_fast_valid_and_rotating(exciting):
+    _, exact, _ = exciting
+    t = jnp.arange(0.0, 4.0, 1e-3)
+    _, _, ddposes = tj.sample_trajectory(exciting_trajectory, t)
+    ddposes = np.asarray(ddposes)
+    assert np.abs(ddposes[:, :3]).max() > 5.0  # m/s^2
+    assert np.abs(ddposes[:, 3:]).max() > 30.0  # rad/s^2
+    assert np.abs(exact["qdd"]).max() > 3.0
+
+
+def _fit_slice(result, log):
+    trim = trim_samples(result.sample_rate, result.cutoff)
+    return slice(trim, trim + result.samples_fit)
+
+
+def test_estimates_within_stated_std(exciting, truth):
+    _, _, result = exciting
+    est = result.estimate
+    assert est.unidentifiable == () and est.combinations == ()
+    true = np.asarray(parameter_vector(truth))
+    z = (est.theta - true) / est.std
+    assert np.all(np.abs(z) < 4.0), dict(zip(PARAMETER_NAMES, np.round(z, 2), strict=True))
+    # joint test with the full covariance: chi^2 with 21 degrees of freedom
+    d = est.theta - true
+    chi2 = d @ np.linalg.solve(est.covariance, d)
+    assert chi2 < scipy.stats.chi2.ppf(0.999, 21)
+    # the sliders and friction are sharp, the rod / platform / payload (rotation only) are not
+    assert np.all(est.relative_std[:3] < 2.0) and np.all(est.relative_std[9:15] < 2.0)
+    assert np.all(est.relative_std[6:9] > 3 * est.relative_std[:3].max())
+
+
+def test_stated_std_match_cramer_rao_bound(exciting, truth):
+    log, exact, result = exciting
+    s = _fit_slice(result, log)
+    y = np.asarray(exact_regressor(truth, exact["joints"][s], exact["qd"][s], exact["qdd"][s]))
+    bound = cramer_rao_std(y, NOISE)
+    ratio = result.estimate.std / bound
+    assert np.all((ratio > 0.9) & (ratio < 1.1)), np.round(ratio, 3)
+
+
+def test_held_out_motion_predicted_well_under_noise(exciting, truth):
+    _, _, result = exciting
+    # residuals on the held-out segment of the log are the noise itself
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+    # a different motion, noise-free truth vs the identified robot (pose-space inverse dynamics)
+    t = jnp.arange(0.0, 2.0, 2e-3)
+    args = tj.sample_trajectory(lambda s: exciting_trajectory(s, 1.1, 0.8), t)
+    dyn = jax.jit(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0)))
+    error = np.asarray(dyn(result.robot, *args) - dyn(truth, *args))
+    # Coulomb steps at velocity reversals sit in the tanh transition: compare away from them
+    assert np.sqrt(np.mean(error**2)) < 0.25 * NOISE
+
+
+def test_pure_translation_cannot_separate_platform_and_payload(helix, truth):
+    """Paper's helix: the platform never rotates, so M and m enter only as M + m."""
+    _, result = helix
+    est = result.estimate
+    prior = tj.paper_robot()
+    assert set(est.unidentifiable) == {"platform", "payload"}
+    i_plat, i_load = PARAMETER_NAMES.index("platform"), PARAMETER_NAMES.index("payload")
+    assert est.theta[i_plat] == float(prior.platform_mass)  # input value kept, not invented
+    assert est.theta[i_load] == float(prior.payload_mass)
+    assert math.isinf(est.std[i_plat]) and math.isinf(est.std[i_load])
+    (combo,) = est.combinations
+    assert set(combo.names) == {"platform", "payload"}
+    assert abs(abs(combo.coefficients[1]) - 1.0) < 0.05
+    total = float(truth.platform_mass + truth.payload_mass)
+    assert abs(combo.value - total) < 4 * combo.std
+    # the rod shows only through its own rotation: honest large deviation, named
+    assert "rod" in est.poorly_determined
+    # what is identifiable is still right
+    true = np.asarray(parameter_vector(truth))
+    ok = est.identifiable
+    assert np.all(np.abs(est.theta[ok] - true[ok]) < 4 * est.std[ok])
+
+
+def _write_csv(path, log, drop=None, edit=None):
+    cols = {"t": log.times.copy()}
+    cols.update({f"q{j + 1}": log.joints[:, j].copy() for j in range(6)})
+    cols.update({f"Q{j + 1}": log.forces[:, j].copy() for j in range(6)})
+    if edit:
+        edit(cols)
+    if drop:
+        cols.pop(drop)
+    from ttrs_jax.io import write_csv
+
+    write_csv(path, cols, fmt="%.10g")
+
+
+def _run_cli(argv):
+    from identification.cli import register
+
+    parser = argparse.ArgumentParser(prog="ttrs")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+def test_cli_writes_loadable_robot_file_and_report(exciting, tmp_path):
+    log, _, _ = exciting
+    _write_csv(tmp_path / "log.csv", log)
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+    out, report = tmp_path / "identified.toml", tmp_path / "report"
+    assert _run_cli(["identify", str(tmp_path / "log.csv"), "--robot", str(tmp_path / "robot.toml"),
+                     "--out", str(out), "--report", str(report), "--no-progress"]) == 0
+    robot = tj.load_robot(out)
+    assert abs(float(robot.coulomb_friction[0]) - 2.0) < 0.05
+    data = tomllib.loads(out.read_text())
+    ident = data["identification"]
+    for table in ("masses", "friction"):
+        assert ident["std"][table].keys() == data[table].keys()
+        assert ident["relative_std_percent"][table].keys() == data[table].keys()
+        for key, value in data[table].items():
+            assert np.shape(ident["std"][table][key]) == np.shape(value)
+    assert ident["unidentifiable"] == [] and len(ident["residual_rms"]) == 6
+    assert ident["condition_number"] > 1
+    assert {p.name for p in report.iterdir()} == {"summary.md", "forces.png", "residuals.png",
+                                                  "parameters.png"}
+    assert "| platform |" in (report / "summary.md").read_text()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary leftovers
+
+
+def test_helix_file_states_the_combination(helix, tmp_path):
+    from identification import write_robot_file
+
+    _, result = helix
+    write_robot_file(result, tmp_path / "helix.toml")
+    tj.load_robot(tmp_path / "helix.toml")
+    ident = tomllib.loads((tmp_path / "helix.toml").read_text())["identification"]
+    assert sorted(ident["unidentifiable"]) == ["payload", "platform"]
+    assert math.isinf(ident["std"]["masses"]["platform"])
+    (text,) = ident["identified_combinations"]
+    assert "platform" in text and "payload" in text
+
+
+def test_decimation_keeps_estimates_honest(exciting, truth):
+    """Every 2nd sample: raw forces stay white, so the deviations grow by about sqrt(2)."""
+    log, _, full = exciting
+    result = identify(log, tj.paper_robot(), decimate=2)
+    est = result.estimate
+    ratio = est.std / full.estimate.std
+    assert np.all((ratio > 1.2) & (ratio < 1.65)), np.round(ratio, 3)
+    true = np.asarray(parameter_vector(truth))
+    assert np.all(np.abs(est.theta - true) < 4 * est.std)
