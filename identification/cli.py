@@ -8,10 +8,10 @@ import sys
 
 def _identify(args) -> int:
     import ttrs_jax as tj
+    from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
     from .log import read_log
     from .pipeline import identify
-    from .regressor import PARAMETER_NAMES, PARAMETER_UNITS
     from .report import write_report, write_robot_file
 
     robot = tj.load_robot(args.robot)

@@ -34,8 +34,9 @@ import numpy as np
 import scipy.linalg
 
 from ttrs_jax.io import InputError
+from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES, PARAMETER_UNITS
 
-from .regressor import N_PARAMETERS, PARAMETER_NAMES, PARAMETER_UNITS, NormalEquations
+from .regressor import NormalEquations
 
 RANK_TOLERANCE = 1e-4
 """Relative size |R_kk| / |R_00| of the scaled pivoted-QR diagonal below which a column is dependent."""

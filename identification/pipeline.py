@@ -16,11 +16,12 @@ import dataclasses
 import numpy as np
 
 import ttrs_jax as tj
+from ttrs_jax.parameters import parameter_vector, with_parameters
 
 from .estimate import Estimate, ExcitationError, estimate
 from .filtering import differentiate, trim_samples
 from .log import MotionLog
-from .regressor import accumulate, parameter_vector
+from .regressor import accumulate
 
 MIN_FIT_SAMPLES = 100
 
@@ -62,7 +63,6 @@ def identify(
     """Identify masses and friction of ``robot`` (geometry known) from ``log``."""
     from ttrs_jax.io import InputError
 
-    from .regressor import robot_with_parameters
 
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
@@ -115,7 +115,7 @@ def identify(
         plot = {"times": t[sl], "measured": forces[sl],
                 "predicted": est.predicted_forces(extra["regressor"]),
                 "held_out": bool(n_val)}
-    identified = robot_with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
+    identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
         robot.gravity.dtype)
     return Identification(
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,

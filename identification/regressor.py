@@ -31,34 +31,9 @@ import numpy as np
 
 import ttrs_jax as tj
 from ttrs_jax.io import InputError
+from ttrs_jax.parameters import N_PARAMETERS, parameter_vector, with_parameters
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
 
-# (robot field, robot-file table, robot-file key, length or None for a scalar, unit)
-PARAMETER_GROUPS = (
-    ("horizontal_slider_masses", "masses", "horizontal_sliders", 3, "kg"),
-    ("vertical_slider_masses", "masses", "vertical_sliders", 3, "kg"),
-    ("rod_mass", "masses", "rod", None, "kg"),
-    ("platform_mass", "masses", "platform", None, "kg"),
-    ("payload_mass", "masses", "payload", None, "kg"),
-    ("coulomb_friction", "friction", "coulomb", 6, "N"),
-    ("viscous_friction", "friction", "viscous", 6, "N s/m"),
-)
-
-
-def _names():
-    names, units, tables = [], [], []
-    for _, table, key, length, unit in PARAMETER_GROUPS:
-        for i in range(length or 1):
-            names.append(key if length is None else f"{key}[{i + 1}]")
-            units.append(unit)
-            tables.append(table)
-    return tuple(names), tuple(units), tuple(tables)
-
-
-PARAMETER_NAMES, PARAMETER_UNITS, PARAMETER_TABLES = _names()
-"""Keys of the 21 parameters, as in the robot file; ``[i]`` is the chain or actuator number
-(1-based), e.g. ``coulomb[4]`` is the Coulomb friction of actuator 4 (Q4)."""
-N_PARAMETERS = len(PARAMETER_NAMES)
 MID_STRIDE = 8
 COARSE_STRIDE = 8
 """Every 64th sample of a chunk is solved from the default guess (30 Newton steps), every 8th
@@ -68,25 +43,10 @@ FINE_ITERATIONS = 3
 """Newton steps from the interpolated guess (quadratic convergence from ~1e-3 rad)."""
 
 
-def parameter_vector(robot: tj.Robot) -> jax.Array:
-    """theta [21] of ``robot`` (order of :data:`PARAMETER_NAMES`)."""
-    return jnp.concatenate([jnp.reshape(getattr(robot, f), (-1,)) for f, *_ in PARAMETER_GROUPS])
-
-
-def robot_with_parameters(robot: tj.Robot, theta) -> tj.Robot:
-    """A copy of ``robot`` whose masses and friction are taken from theta [21]."""
-    changes, i = {}, 0
-    for field, _, _, length, _ in PARAMETER_GROUPS:
-        size = length or 1
-        changes[field] = theta[i] if length is None else theta[i : i + size]
-        i += size
-    return dataclasses.replace(robot, **changes)
-
-
 def actuator_forces(robot: tj.Robot, theta, joints, actuated_velocities, actuated_accelerations):
     """Q [6] N of one sample for parameters theta [21] (geometry from ``robot``)."""
     result = tj.inverse_dynamics_from_joints(
-        robot_with_parameters(robot, theta), joints, actuated_velocities, actuated_accelerations
+        with_parameters(robot, theta), joints, actuated_velocities, actuated_accelerations
     )
     return result.actuator_forces
 
@@ -99,7 +59,7 @@ def regressor(robot: tj.Robot, joints, actuated_velocities, actuated_acceleratio
 
     def forces(theta):
         result = tj.inverse_dynamics_from_joints(
-            robot_with_parameters(robot, theta), joints, actuated_velocities, actuated_accelerations
+            with_parameters(robot, theta), joints, actuated_velocities, actuated_accelerations
         )
         return result.actuator_forces, result.valid
 

@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 import ttrs_jax as tj
+from ttrs_jax.parameters import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
 
 from .pipeline import Identification
-from .regressor import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
 
 
 def _value(x) -> str:

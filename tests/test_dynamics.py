@@ -124,28 +124,23 @@ def test_inverse_then_forward_dynamics_round_trip(name):
         np.testing.assert_allclose(from_joints.actuator_forces, forces, atol=1e-10)
 
 
-PARAMETERS = ("horizontal_slider_masses", "vertical_slider_masses", "rod_mass", "platform_mass",
-              "payload_mass", "coulomb_friction", "viscous_friction")
-
-
 def test_forces_are_linear_in_mass_and_friction_parameters():
     base = asymmetric_robot()
     pose, pose_dot, pose_ddot = tj.trajectory_derivatives(wobble, 0.9)
 
-    def forces(values):
-        return tj.inverse_dynamics(base.replace(**dict(zip(PARAMETERS, values, strict=True))), pose, pose_dot, pose_ddot)
+    def forces(theta):
+        return tj.inverse_dynamics(tj.with_parameters(base, theta), pose, pose_dot, pose_ddot)
 
-    theta = [getattr(base, p) for p in PARAMETERS]
-    rng = np.random.default_rng(0)
-    other = [jnp.asarray(rng.uniform(0, 2, np.shape(v))) for v in theta]
-    zero = [jnp.zeros_like(v) for v in theta]
-    np.testing.assert_allclose(forces(zero), 0.0, atol=1e-14)  # every term carries a parameter
-    summed = [a + 2.5 * b for a, b in zip(theta, other, strict=True)]
-    np.testing.assert_allclose(forces(summed), forces(theta) + 2.5 * forces(other), atol=1e-11)
+    theta = tj.parameter_vector(base)
+    assert theta.shape == (tj.N_PARAMETERS,) == (21,)
+    np.testing.assert_array_equal(tj.parameter_vector(tj.with_parameters(base, 2 * theta)), 2 * theta)
+    other = jnp.asarray(np.random.default_rng(0).uniform(0, 2, 21))
+    np.testing.assert_allclose(forces(0 * theta), 0.0, atol=1e-14)  # every term carries a parameter
+    np.testing.assert_allclose(forces(theta + 2.5 * other), forces(theta) + 2.5 * forces(other), atol=1e-11)
     # The regressor (Jacobian w.r.t. the parameters) reproduces Q = Y theta exactly.
-    jac = jax.jacfwd(forces)(theta)
-    y_theta = sum(jnp.tensordot(j, v, axes=np.ndim(v)) for j, v in zip(jac, theta, strict=True))
-    np.testing.assert_allclose(y_theta, forces(theta), atol=1e-12)
+    y = tj.parameter_regressor(base, pose, pose_dot, pose_ddot)
+    np.testing.assert_allclose(y @ theta, forces(theta), atol=1e-12)
+    np.testing.assert_allclose(y @ other, forces(other), atol=1e-12)
 
 
 def test_friction_model_and_its_smoothing():

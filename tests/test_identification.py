@@ -29,9 +29,9 @@ from identification import (
     identify,
     parameter_vector,
     regressor,
-    robot_with_parameters,
     simulate_log,
     true_test_robot,
+    with_parameters,
 )
 from identification.filtering import trim_samples
 
@@ -63,7 +63,7 @@ def helix(truth):
 def test_parameter_vector_round_trip(truth):
     theta = parameter_vector(truth)
     assert theta.shape == (21,) and len(PARAMETER_NAMES) == 21
-    again = robot_with_parameters(tj.paper_robot(), theta)
+    again = with_parameters(tj.paper_robot(), theta)
     np.testing.assert_array_equal(parameter_vector(again), theta)
     np.testing.assert_array_equal(again.rod_length, truth.rod_length)
 
@@ -86,7 +86,7 @@ def test_forces_are_linear_in_parameters_with_zero_offset(truth):
     y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(truth, *args)
     assert bool(jnp.all(valid))
     reference = jax.jit(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0)))(
-        robot_with_parameters(truth, t1), poses, dposes, ddposes)
+        with_parameters(truth, t1), poses, dposes, ddposes)
     np.testing.assert_allclose(y @ t1, reference, rtol=1e-9, atol=1e-9)
 
 

@@ -1,4 +1,4 @@
-"""Identification regressor and exciting trajectories (trajopt.regressor, trajopt.excitation)."""
+"""Identification regressor (ttrs_jax.parameters) and exciting trajectories (trajopt.excitation)."""
 
 import jax
 import jax.numpy as jnp
@@ -8,7 +8,7 @@ import pytest
 import ttrs_jax as tj
 from trajopt.excitation import log_condition, optimize_excitation, smooth_log_condition
 from trajopt.free import FreeLimits
-from trajopt.regressor import PARAMETER_NAMES, parameter_vector, regressor, with_parameters
+from ttrs_jax.parameters import PARAMETER_NAMES, parameter_regressor, parameter_vector, with_parameters
 
 POSE = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
 
@@ -20,7 +20,7 @@ def test_forces_are_linear_in_the_parameters():
     n = 8
     pose = jnp.asarray(np.asarray(POSE) + rng.normal(0, [0.04, 0.04, 0.03, 0.1, 0.1, 0.1], (n, 6)))
     dots, ddots = jnp.asarray(rng.normal(0, 0.3, (n, 6))), jnp.asarray(rng.normal(0, 2, (n, 6)))
-    y = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(robot, pose, dots, ddots)
+    y = jax.jit(jax.vmap(parameter_regressor, (None, 0, 0, 0)))(robot, pose, dots, ddots)
     assert y.shape == (n, 6, len(PARAMETER_NAMES)) == (n, 6, 21)
     theta = jnp.asarray(rng.uniform(0.1, 2.0, 21))
     other = with_parameters(robot, theta)

@@ -9,7 +9,6 @@ from .excitation import optimize_excitation, trajectory_condition_number
 from .free import FreeLimits, FreeSolution, optimize_free
 from .path_dynamics import PathDynamics, batched_path_dynamics, path_dynamics
 from .paths import HelixPath, SplinePath, path_derivatives, read_waypoints, spline_path
-from .regressor import PARAMETER_NAMES, parameter_vector, regressor, with_parameters
 from .sampling import (
     SampledTrajectory,
     sample_paper_profile,

@@ -1,7 +1,7 @@
 """Exciting trajectories for identification: minimum condition number of the regressor.
 
 A rest-to-rest loop from a pose back to it (the quintic B-spline of :mod:`trajopt.free`) whose
-stacked regressor W = [Y(t_1); ...; Y(t_M)] D [6M, 21] (:mod:`trajopt.regressor`; D scales each
+stacked regressor W = [Y(t_1); ...; Y(t_M)] D [6M, 21] (:func:`ttrs_jax.parameter_regressor`; D scales each
 parameter by its nominal size, |theta_i| or 1 where it is 0) has the smallest condition number,
 subject to the limits of :class:`trajopt.free.FreeLimits` and optional force limits. The
 objective 1/2 log(lambda_max / lambda_min) of W^T W (max and min smoothed by log-sum-exp, since
@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ttrs_jax.parameters import parameter_regressor, parameter_vector
+
 from .free import FreeLimits, FreeSolution, _motion, _optimize_spline
-from .regressor import parameter_vector, regressor
 
 
 def parameter_scale(robot) -> jax.Array:
@@ -31,7 +32,7 @@ def parameter_scale(robot) -> jax.Array:
 
 def stacked_regressor(robot, poses, pose_dots, pose_ddots) -> jax.Array:
     """W [6 n, 21] = [Y(sample 1); ...; Y(sample n)] D for samples [n, 6] each."""
-    y = jax.vmap(regressor, (None, 0, 0, 0))(robot, poses, pose_dots, pose_ddots)
+    y = jax.vmap(parameter_regressor, (None, 0, 0, 0))(robot, poses, pose_dots, pose_ddots)
     return y.reshape(-1, y.shape[-1]) * parameter_scale(robot)
 
 

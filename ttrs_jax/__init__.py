@@ -48,6 +48,13 @@ from .kinematics import (
     rod_vectors,
 )
 from .lumped import lumped_energy, lumped_generalized_forces, lumped_point_masses
+from .parameters import (
+    N_PARAMETERS,
+    PARAMETER_NAMES,
+    parameter_regressor,
+    parameter_vector,
+    with_parameters,
+)
 from .rigid_bodies import (
     RigidBodyInertias,
     rigid_body_generalized_forces,
