@@ -3,7 +3,8 @@
 peers computing the same lumped model in the same run on the same machine.
 
     python benchmarks/bench_batch_throughput.py [--sizes 1e3,1e4,1e5,1e6] [--devices N]
-        [--max-peer-size 1e6] [--skip workload,gradient,chunks] [--json out.json]
+        [--max-peer-size 1e6] [--max-pinocchio-size 1e4] [--skip workload,gradient,chunks]
+        [--json out.json]
 
 ``--devices N`` sets the number of JAX CPU devices through
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before JAX starts (an ``XLA_FLAGS``
@@ -15,7 +16,10 @@ users run it (XLA threads already use the cores). Rows:
 - jax vmap reference f64: ``vmap(inverse_dynamics)`` through the same batching (method="reference");
 - numpy: the same equations as vectorised NumPy (``jaxpr_peers.numpy_inverse_dynamics``);
 - casadi C: the same equations in CasADi SX, generated C, gcc -O3 -march=native, C loop on
-  1 thread and on all cores (OpenMP) (``casadi_peer.py``).
+  1 thread and on all cores (OpenMP) (``casadi_peer.py``);
+- pinocchio: a general rigid-body engine called once per sample from Python (RNEA on the open
+  tree plus the loop-closure solve, the test suite's oracle ``tests/pinocchio_model.py``; joint
+  kinematics from ttrs_jax, not timed), and bare ``pin.rnea`` per sample (``pinocchio_peer.py``).
 
 Times are the best of a few repeats of the wall clock after a warm-up (compilation excluded).
 Other jobs may share the machine: the 1-minute load average is recorded with every row.
@@ -36,6 +40,7 @@ def _parse():
     p.add_argument("--devices", type=int, default=None, help="JAX CPU host devices (default: JAX's, one)")
     p.add_argument("--max-peer-size", type=float, default=1e6, help="largest N for the NumPy/CasADi peers")
     p.add_argument("--max-reference-size", type=float, default=1e5, help="largest N for the vmap reference")
+    p.add_argument("--max-pinocchio-size", type=float, default=1e4, help="largest N for the Pinocchio peer (per-sample Python loop)")
     p.add_argument("--skip", default="", help="comma list of: peers,workload,gradient,chunks")
     p.add_argument("--workload", default="10000x1000", help="reference workload n_traj x n_samples")
     p.add_argument("--json", help="write all results to this JSON file")
@@ -85,12 +90,15 @@ def best_time(fn, repeats=3, min_time=0.5):
     return best
 
 
-def throughput(sizes, max_peer, max_ref, with_peers):
+def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4):
     robot64 = tj.paper_robot()
     robot32 = robot64.astype(jnp.float32)
     rows = []
     bins = None
     numpy_peer = None
+    import pinocchio_peer
+
+    with_pinocchio = with_peers and pinocchio_peer.available()
     if with_peers:
         import casadi_peer
         from jaxpr_peers import numpy_inverse_dynamics
@@ -119,6 +127,8 @@ def throughput(sizes, max_peer, max_ref, with_peers):
             row["casadi_c_1thread"] = rate1
             row["casadi_max_abs_diff"] = float(np.max(np.abs(q - ref)))
             row["casadi_c_openmp_all"] = casadi_peer.run(bins["openmp"], x, cores, reps=reps)[0]
+        if with_pinocchio and n <= max_pinocchio:
+            row.update(pinocchio_peer.measure(robot64, poses, dots, ddots, ref))
         row["loadavg"] = os.getloadavg()[0]
         rows.append(row)
         print(json.dumps(row), flush=True)
@@ -227,7 +237,8 @@ def main():
     results = {"machine": machine_description(), "argv": sys.argv[1:], "xla_flags": os.environ.get("XLA_FLAGS", "")}
     print(json.dumps(results["machine"]), flush=True)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
-    results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip)
+    results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip,
+                                       args.max_pinocchio_size)
     if "chunks" not in skip:
         results["chunks"] = chunk_scaling()
     if "gradient" not in skip:
@@ -242,8 +253,8 @@ def main():
 
 def print_table(results):
     print("\n| N | jax fast f64 | jax fast f32 | jax vmap ref f64 | numpy | casadi C 1 thr | casadi C all cores |"
-          " jax f64 / casadi 1 thr | jax f64 / casadi all | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          " pinocchio per sample | jax f64 / casadi 1 thr | jax f64 / casadi all | jax f64 / pinocchio | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
 
     def m(x):
         return "" if x is None else f"{x / 1e6:.3f}"
@@ -252,8 +263,10 @@ def print_table(results):
         c1, ca = r.get("casadi_c_1thread"), r.get("casadi_c_openmp_all")
         ratio1 = f"{r['jax_fast_f64'] / c1:.2f}" if c1 else ""
         ratioa = f"{r['jax_fast_f64'] / ca:.2f}" if ca else ""
+        pn = r.get("pinocchio_per_sample")
+        ratiop = f"{r['jax_fast_f64'] / pn:.0f}" if pn else ""
         print(f"| {r['N']:.0e} | {m(r['jax_fast_f64'])} | {m(r['jax_fast_f32'])} | {m(r.get('jax_vmap_reference_f64'))}"
-              f" | {m(r.get('numpy'))} | {m(c1)} | {m(ca)} | {ratio1} | {ratioa} | {r['loadavg']:.1f} |")
+              f" | {m(r.get('numpy'))} | {m(c1)} | {m(ca)} | {m(pn)} | {ratio1} | {ratioa} | {ratiop} | {r['loadavg']:.1f} |")
     print("(M evaluations/s)")
 
 

@@ -147,6 +147,11 @@ def _failure(robot, times, positions, velocities, accelerations, i, source):
                                                                          accelerations)))
     when = f" (t = {times[i]:.6g} s)"
     if not bool(fk.converged):
+        if float(fk.residual) < 1e-9 * float(robot.platform_radius) ** 2:
+            return WorkspaceError(
+                f"{source}: sample {i}{when}: forward kinematics reaches only an assembly with the "
+                "platform tilted beyond 90 deg or a rod pointing down (not the robot's branch)"
+            )
         return WorkspaceError(
             f"{source}: sample {i}{when}: forward kinematics did not converge (closure residual "
             f"{float(fk.residual):.3g} m^2): joints outside the workspace or an encoder fault"

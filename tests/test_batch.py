@@ -137,6 +137,23 @@ def test_map_chunked_progress_and_memmap(tmp_path):
     assert done == [300, 300, 300, 100]
 
 
+def test_map_chunked_output_shapes_follow_inputs_across_calls():
+    """The cached shape inference is keyed on structure, shapes and dtypes, not values: the same
+    function called again with other replicated shapes, batch dtypes or lengths is still right."""
+
+    def fn(w, a):
+        return {"outer": a[:, :1] * w[None, :], "first": (a[:, 0], a[:, 1])}
+
+    x = np.arange(20.0).reshape(10, 2)
+    for w, batch in [(np.ones(2), x), (np.arange(3.0), x), (np.arange(3.0), x[:7].astype(np.float32)),
+                     (np.arange(3.0) + 1, x)]:
+        out = map_chunked(fn, (batch,), (w,), chunk_size=4)
+        np.testing.assert_array_equal(out["outer"], np.asarray(batch)[:, :1] * w[None, :])
+        assert out["outer"].dtype == np.result_type(batch.dtype, w.dtype)
+        np.testing.assert_array_equal(out["first"], batch)
+        assert out["first"].dtype == batch.dtype
+
+
 def test_float32_accuracy_against_float64():
     """float32 forces agree with float64 to about 1e-5 of the force scale (measured ~1e-6)."""
     robot = _robot()

@@ -39,13 +39,15 @@ def test_smooth_condition_bounds_the_condition_number():
 def test_exciting_trajectory_is_better_conditioned_and_within_limits():
     robot = tj.paper_robot()
     limits = FreeLimits(stroke_min=[-0.15] * 3 + [0.1] * 3, stroke_max=[0.15] * 3 + [0.35] * 3,
-                        max_velocity=[0.5] * 6)
+                        max_velocity=[0.5] * 6, max_tilt=0.5)
     force_limits = np.array([30.0] * 3 + [40.0] * 3)
     sol, cond, cond_start = optimize_excitation(robot, POSE, 3.0, limits, force_limits=force_limits,
-                                                control_points=10, samples=30, max_iter=25)
+                                                control_points=10, samples=30, max_iter=120)
     assert cond < cond_start / 10
     traj = sol.trajectory
-    assert set(sol.margins) >= {"stroke_min", "stroke_max", "velocity", "rod_sine", "force"}
+    assert set(sol.margins) >= {"stroke_min", "stroke_max", "velocity", "rod_sine", "force", "tilt"}
+    tilt = np.arccos(np.cos(traj.poses[:, 4]) * np.cos(traj.poses[:, 5]))
+    assert np.max(tilt) <= 0.5 + 1e-9
     assert all(v >= 0 for v in sol.margins.values())
     assert np.all(np.abs(traj.forces) <= force_limits)
     np.testing.assert_allclose(traj.poses[[0, -1]], [POSE, POSE], atol=1e-12)

@@ -145,7 +145,7 @@ def _free(args) -> int:
     weights = _numbers(args.weights, "--weights") if args.weights else None
     limits = FreeLimits(six(args.stroke_min, "--stroke-min"), six(args.stroke_max, "--stroke-max"),
                         six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
-                        args.min_conditioning)
+                        args.min_conditioning, args.max_tilt)
     sol = optimize_free(robot, pose(args.start, "--start"), pose(args.end, "--end"),
                         args.duration, [pose(v, "--via") for v in args.via or ()], actuators,
                         weights, limits, args.control_points, args.samples, args.rate)
@@ -199,7 +199,7 @@ def _excite(args) -> int:
 
     limits = FreeLimits(six(args.stroke_min, "--stroke-min"), six(args.stroke_max, "--stroke-max"),
                         six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
-                        args.min_conditioning)
+                        args.min_conditioning, args.max_tilt)
     sol, cond, cond_start = optimize_excitation(
         robot, pose, args.duration, limits, tuple(range(1, 7)), six(args.max_force, "--max-force"),
         (), args.control_points, args.samples, args.rate, args.max_iter)
@@ -266,6 +266,8 @@ def register(subparsers) -> None:
     f.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
     f.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
     f.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+    f.add_argument("--max-tilt", type=float, default=None,
+                   help="largest platform tilt from horizontal [rad] (default: no limit)")
     f.add_argument("--min-conditioning", type=float, default=0.05,
                    help="singularity margin of the multiplier system (default 0.05)")
     f.add_argument("--control-points", type=int, default=12, help="B-spline control points (default 12)")
@@ -291,11 +293,14 @@ def register(subparsers) -> None:
     x.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
     x.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
     x.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+    x.add_argument("--max-tilt", type=float, default=0.5,
+                   help="largest platform tilt from horizontal [rad] (default 0.5; the regressor's "
+                        "conditioning otherwise pulls the platform towards 90 deg)")
     x.add_argument("--min-conditioning", type=float, default=0.05,
                    help="singularity margin of the multiplier system (default 0.05)")
     x.add_argument("--control-points", type=int, default=14, help="B-spline control points (default 14)")
     x.add_argument("--samples", type=int, default=60, help="collocation times (default 60)")
-    x.add_argument("--max-iter", type=int, default=80, help="IPOPT iterations per round (default 80)")
+    x.add_argument("--max-iter", type=int, default=150, help="IPOPT iterations per round (default 150)")
     x.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
     x.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
     x.add_argument("--out", help="output CSV")

@@ -48,6 +48,8 @@ class FreeLimits:
     stroke_min, stroke_max: actuated joint positions q1..q6 [m]. max_velocity: |qdot_j| [m/s].
     min_rod_sine: workspace margin, sin u_i >= this (default 0.1, rods >= 5.7 deg from
     horizontal). min_conditioning: singularity margin of the multiplier system (default 0.05).
+    max_tilt: largest angle between the platform normal and +z [rad] (default None: no limit;
+    the model allows any tilt, a real platform's spherical joints rarely more than ~0.5 rad).
     """
 
     stroke_min: np.ndarray | None = None
@@ -55,6 +57,7 @@ class FreeLimits:
     max_velocity: np.ndarray | None = None
     min_rod_sine: float = 0.1
     min_conditioning: float = 0.05
+    max_tilt: float | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,20 +125,27 @@ def _quantities(robot, control_points, basis, duration):
 _quantities_jit = jax.jit(_quantities)
 
 
-def _constraint_vector(robot, free, fixed_start, fixed_end, basis, duration, selected, inv_w):
-    """[Q_sel / w (M*na), q1..q6 (M*6), qdot (M*6), sin u (M*3), conditioning (M)]: blocks
-    quantity by quantity, each component-major (all samples of component 0, then 1, ...)."""
+def _constraint_vector(robot, free, fixed_start, fixed_end, basis, duration, selected, inv_w,
+                       with_tilt=False):
+    """[Q_sel / w (M*na), q1..q6 (M*6), qdot (M*6), sin u (M*3), conditioning (M),
+    cos tilt (M, only ``with_tilt``)]: blocks quantity by quantity, each component-major (all
+    samples of component 0, then 1, ...)."""
     points = jnp.concatenate([fixed_start, free.reshape(-1, 6), fixed_end])
-    _, _, _, res = _quantities(robot, points, basis, duration)
+    poses, _, _, res = _quantities(robot, points, basis, duration)
     forces = res.actuator_forces[:, selected] * inv_w
     state = res.joint_state
     return jnp.concatenate([forces.T.ravel(), state.joints[:, :6].T.ravel(),
                             state.joint_velocities[:, :6].T.ravel(), state.rod_sines.T.ravel(),
-                            res.conditioning])
+                            res.conditioning] + ([_cos_tilt(poses)] if with_tilt else []))
 
 
-_constraint_jit = jax.jit(_constraint_vector)
-_constraint_jacobian = jax.jit(jax.jacfwd(_constraint_vector, argnums=1))
+def _cos_tilt(poses):
+    """cos of the platform tilt, R[2, 2] = cos(theta) cos(phi) of Z-Y-X Euler angles [M]."""
+    return jnp.cos(poses[:, 4]) * jnp.cos(poses[:, 5])
+
+
+_constraint_jit = jax.jit(_constraint_vector, static_argnames="with_tilt")
+_constraint_jacobian = jax.jit(jax.jacfwd(_constraint_vector, argnums=1), static_argnames="with_tilt")
 
 
 def _jax_callback(fun, jac, n_in, n_out, sparsity):
@@ -216,7 +226,7 @@ def _limit_vectors(limits: FreeLimits):
     return lo, hi, vmax
 
 
-def _margins(traj_result, lo, hi, vmax, limits: FreeLimits):
+def _margins(poses, traj_result, lo, hi, vmax, limits: FreeLimits):
     """{limit: (per-component smallest slack [c], sample index of each [c])} of a dense
     sampling; slack >= 0 where the limit holds (units of the limit)."""
     state = traj_result.joint_state
@@ -227,6 +237,8 @@ def _margins(traj_result, lo, hi, vmax, limits: FreeLimits):
         "rod_sine": np.asarray(state.rod_sines) - limits.min_rod_sine,
         "conditioning": np.asarray(traj_result.conditioning)[:, None] - limits.min_conditioning,
     }
+    if limits.max_tilt is not None:
+        checks["tilt"] = np.asarray(_cos_tilt(jnp.asarray(poses)))[:, None] - np.cos(limits.max_tilt)
     out = {}
     for name, slack in checks.items():
         flat = np.where(np.isfinite(slack), slack, np.inf)
@@ -303,15 +315,19 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
     fs, fe = jnp.asarray(guess[:3], dtype=dtype), jnp.asarray(guess[-3:], dtype=dtype)
     dur = jnp.asarray(duration, dtype=dtype)
 
+    with_tilt = limits.max_tilt is not None
+
     def fun(free):
-        return _constraint_jit(robot, free.astype(dtype), fs, fe, basis, dur, selected, inv_w)
+        return _constraint_jit(robot, free.astype(dtype), fs, fe, basis, dur, selected, inv_w,
+                               with_tilt=with_tilt)
 
     def jac(free):
-        return _constraint_jacobian(robot, free.astype(dtype), fs, fe, basis, dur, selected, inv_w)
+        return _constraint_jacobian(robot, free.astype(dtype), fs, fe, basis, dur, selected, inv_w,
+                                    with_tilt=with_tilt)
 
     na, m = len(actuators), samples
     n_free = (k - 6) * 6
-    blocks = [na, 6, 6, 3, 1]
+    blocks = [na, 6, 6, 3, 1] + ([1] if with_tilt else [])
     n_out = m * sum(blocks)
     support = (np.abs(np.asarray(basis[0])) + np.abs(np.asarray(basis[1]))
                + np.abs(np.asarray(basis[2])))[:, 3:k - 3] > 0  # [M, K - 6]
@@ -365,15 +381,18 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
             force_lo, force_hi = [np.repeat(-q_eff, m)], [np.repeat(q_eff, m)]
         lbg = np.concatenate(force_lo + [np.repeat(stroke_lo, m), np.repeat(-speed, m),
                                          np.repeat(sine, m),
-                                         np.full(m, limits.min_conditioning + tighten["conditioning"][0])])
+                                         np.full(m, limits.min_conditioning + tighten["conditioning"][0])]
+                             + ([np.full(m, np.cos(limits.max_tilt) + tighten["tilt"][0])]
+                                if with_tilt else []))
         ubg = np.concatenate(force_hi + [np.repeat(stroke_hi, m), np.repeat(speed, m),
-                                         np.full(4 * m, np.inf)])
+                                         np.full((5 if with_tilt else 4) * m, np.inf)])
         if vias:
             lbg, ubg = np.concatenate([lbg, rhs]), np.concatenate([ubg, rhs])
         return lbg, ubg
 
     tighten = {"stroke_min": np.zeros(6), "stroke_max": np.zeros(6), "velocity": np.zeros(6),
-               "rod_sine": np.zeros(3), "conditioning": np.zeros(1), "force": np.zeros(na)}
+               "rod_sine": np.zeros(3), "conditioning": np.zeros(1), "tilt": np.zeros(1),
+               "force": np.zeros(na)}
     y0 = np.asarray(fun(jnp.asarray(guess[3:k - 3].ravel())))
     x0 = np.concatenate([guess[3:k - 3].ravel()] + ([[float(np.max(np.abs(y0[:nf])))]] if peak else []))
     lbx = np.r_[np.full(n_free, -np.inf), [0.0] if peak else []]
@@ -398,7 +417,7 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
         x0 = np.asarray(sol["x"]).ravel()
         points = np.vstack([guess[:3], x0[:n_free].reshape(-1, 6), guess[-3:]])
         out = dense(points)
-        margins = _margins(out[3], lo, hi, vmax, limits)
+        margins = _margins(out[0], out[3], lo, hi, vmax, limits)
         if not peak and np.any(np.isfinite(q_max)):
             forces_dense = np.abs(np.asarray(out[3].actuator_forces))[:, np.asarray(actuators) - 1]
             slack = np.where(np.isfinite(q_max), q_max - forces_dense, np.inf)

@@ -80,6 +80,39 @@ def local_mesh(devices: Sequence[Any] | None = None):
 
 
 _COMPILED: dict[Any, Any] = {}
+_SHAPES: dict[Any, Any] = {}
+_MAX_SHAPES = 256
+
+
+def _abstract_key(tree) -> tuple:
+    """Hashable description of a pytree's structure and of its leaves' shapes and dtypes
+    (values are not part of it): what ``jax.eval_shape`` of a fixed function depends on."""
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple(
+        (
+            tuple(np.shape(x)),
+            np.dtype(getattr(x, "dtype", None) or np.result_type(x)).str,
+            bool(getattr(x, "weak_type", False)),
+        )
+        for x in leaves
+    )
+
+
+def _output_shapes(fn, replicated, probe):
+    """``jax.eval_shape(fn, *replicated, *probe)``, cached per function, pytree structure, leaf
+    shapes and dtypes, and x64 mode: tracing the function again on every call costs ~1 ms."""
+    import jax
+
+    key = (fn, _abstract_key(tuple(replicated)), _abstract_key(tuple(probe)), bool(jax.config.jax_enable_x64))
+    shapes = _SHAPES.get(key)
+    if shapes is None:
+        shapes = jax.eval_shape(fn, *replicated, *probe)
+        if len(_SHAPES) >= _MAX_SHAPES:
+            _SHAPES.clear()
+        _SHAPES[key] = shapes
+    return shapes
 
 
 def _compiled(fn, mesh, n_replicated: int, n_batched: int):
@@ -123,7 +156,8 @@ def map_chunked(
       is jitted once per chunk shape and mesh (reuse the same function object to hit the cache).
       An output that is a plain tuple of [chunk] arrays comes back as one [N, k] array.
     batched: arrays (NumPy, memory maps or JAX) with a common leading length N >= 1.
-    replicated: pytrees passed whole to every device (e.g. the robot).
+    replicated: pytrees of arrays passed whole to every device (e.g. the robot); converted to NumPy
+      and sent with every chunk, so keep them small.
     chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
       count. The last chunk is padded by repeating the last item; padded results are dropped.
     dtype: cast floating inputs to it on the host (default: keep).
@@ -142,8 +176,10 @@ def map_chunked(
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
     length = _chunk_length(n, chunk_size, n_dev)
-    jitted, rep, data = _compiled(fn, mesh, len(replicated), len(batched))
-    replicated = jax.device_put(tuple(replicated), rep)
+    jitted = _compiled(fn, mesh, len(replicated), len(batched))[0]
+    # Host (NumPy) arguments go straight into the jitted call, which places them by its
+    # in_shardings: much cheaper per call than jax.device_put of every leaf (~0.4 ms at N = 1e3).
+    replicated = jax.tree_util.tree_map(np.asarray, tuple(replicated))
 
     def host_chunk(b, start):
         stop = min(start + length, n)
@@ -155,11 +191,10 @@ def map_chunked(
         return a
 
     def launch(start):
-        chunk = [jax.device_put(host_chunk(b, start), data) for b in batched]
-        return start, jitted(*replicated, *chunk)
+        return start, jitted(*replicated, *(host_chunk(b, start) for b in batched))
 
     probe = [host_chunk(b, 0) for b in batched]
-    shapes = jax.eval_shape(fn, *replicated, *(jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe))
+    shapes = _output_shapes(fn, replicated, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe])
     # A plain tuple of [chunk] arrays in the output is a set of columns: assembled on the host
     # into one [N, k] array (cheaper than stacking inside XLA, see fast_dynamics).
     leaves, treedef = jax.tree_util.tree_flatten(shapes, is_leaf=_is_columns)

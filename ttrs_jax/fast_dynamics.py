@@ -88,8 +88,11 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
     """Stage 1 (eq. 2-7): per chain i, a dict of components of the joint state and of the
     guiding-point and rod-point accelerations, from SoA pose inputs [6, ...].
 
-    Compiled as its own XLA computation by :mod:`ttrs_jax.batch`: fused together with stage 2,
-    XLA's CPU backend recomputes the shared trigonometry in every output loop.
+    :mod:`ttrs_jax.batch` compiles stages 1 and 2 together; the shared trigonometry is stored
+    once (:func:`materialize`), since XLA's CPU backend would otherwise recompute it in every
+    output loop. Storing more intermediates (these chain outputs, the point accelerations, or
+    the inputs of the multiplier solve) was measured (``benchmarks/results.md``): fewer flops,
+    more memory traffic and loops, no faster.
     """
     x, y, z, psi, theta, phi = (pose[k] for k in range(6))
     dx, dy, dz, dpsi, dtheta, dphi = (pose_dot[k] for k in range(6))
