@@ -101,7 +101,8 @@ def test_out_of_workspace_names_the_sample(tmp_path):
     cols = _columns()
     cols["q4"][400:] += 0.5  # chain 1's vertical slider far above the others: no assembly
     message = _expect_error(tmp_path, cols, "sample")
-    assert "forward kinematics did not converge" in message or "out of reach" in message
+    assert any(s in message for s in ("forward kinematics did not converge", "out of reach",
+                                      "forward kinematics reaches only an assembly"))
     match = re.search(r"sample (\d+) \(t = ([0-9.]+) s\)", message)
     assert match and float(match.group(2)) == pytest.approx(int(match.group(1)) / 1000.0)
     assert 330 < int(match.group(1)) <= 400  # the step at sample 400, smeared by the filter

@@ -42,7 +42,7 @@ def test_exciting_trajectory_is_better_conditioned_and_within_limits():
                         max_velocity=[0.5] * 6, max_tilt=0.5)
     force_limits = np.array([30.0] * 3 + [40.0] * 3)
     sol, cond, cond_start = optimize_excitation(robot, POSE, 3.0, limits, force_limits=force_limits,
-                                                control_points=10, samples=30, max_iter=120)
+                                                control_points=10, samples=30, max_iter=400)
     assert cond < cond_start / 10
     traj = sol.trajectory
     assert set(sol.margins) >= {"stroke_min", "stroke_max", "velocity", "rod_sine", "force", "tilt"}

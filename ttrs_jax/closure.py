@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .kinematics import chain_points, payload_weights, platform_point_offsets, rod_vectors
+from .linalg3 import det3, solve3
 from .robot import Robot
 from .rotations import matrix_to_euler_zyx, triad
 
@@ -84,9 +85,9 @@ class ForwardKinematics(NamedTuple):
 
 def _damped_newton_step(jacobian, residual, max_step=0.5):
     """Newton step -J^{-1} f, limited to max_step rad, zero where J is singular (double-where)."""
-    det = jnp.linalg.det(jacobian)
+    det = det3(jacobian)
     ok = jnp.abs(det) > 1e-30
-    step = jnp.linalg.solve(jnp.where(ok, jacobian, jnp.eye(3, dtype=jacobian.dtype)), residual)
+    step = solve3(jnp.where(ok, jacobian, jnp.eye(3, dtype=jacobian.dtype)), residual)
     step = jnp.where(ok, step, 0.0)
     scale = jnp.minimum(1.0, max_step / jnp.maximum(jnp.max(jnp.abs(step)), 1e-30))
     return -scale * step
@@ -122,7 +123,7 @@ def forward_kinematics(
         return jax.lax.fori_loop(0, iterations, body, u0)
 
     def tangent_solve(g, y):
-        return jnp.linalg.solve(jax.jacfwd(g)(y), y)
+        return solve3(jax.jacfwd(g)(y), y)
 
     u = jax.lax.custom_root(residual, passive_guess, newton, tangent_solve)
     joints = jnp.concatenate([actuated_joints, u])

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from .closure import constraint_jacobian
 from .kinematics import JointState, joint_kinematics
+from .linalg3 import det3, solve3
 from .lumped import lumped_generalized_forces
 from .robot import Robot
 
@@ -51,7 +52,7 @@ def multiplier_conditioning(constraint_jac) -> jax.Array:
     """Hadamard ratio of A_u = A[:, 6:9]: |det A_u| / prod of its row norms, in [0, 1]."""
     a_u = constraint_jac[:, 6:]
     norms = jnp.sqrt(jnp.maximum(jnp.sum(a_u * a_u, axis=1), jnp.finfo(a_u.dtype).tiny))
-    return jnp.abs(jnp.linalg.det(a_u)) / jnp.prod(norms)
+    return jnp.abs(det3(a_u)) / jnp.prod(norms)
 
 
 def solve_multipliers(constraint_jac, generalized_forces) -> tuple[jax.Array, jax.Array]:
@@ -63,7 +64,7 @@ def solve_multipliers(constraint_jac, generalized_forces) -> tuple[jax.Array, ja
     conditioning = multiplier_conditioning(constraint_jac)
     ok = conditioning > jnp.finfo(constraint_jac.dtype).eps
     a_u_t = jnp.where(ok, constraint_jac[:, 6:].T, jnp.eye(3, dtype=constraint_jac.dtype))
-    return jnp.linalg.solve(a_u_t, generalized_forces[6:]), conditioning
+    return solve3(a_u_t, generalized_forces[6:]), conditioning
 
 
 def friction_forces(robot: Robot, actuator_velocities) -> jax.Array:
@@ -113,10 +114,10 @@ def joint_state_from_actuated(robot: Robot, joints, actuated_velocities, actuate
     a_u = jac[:, 6:]
     ok = multiplier_conditioning(jac) > jnp.finfo(jac.dtype).eps
     a_u = jnp.where(ok, a_u, jnp.eye(3, dtype=jac.dtype))
-    ud = -jnp.linalg.solve(a_u, jac[:, :6] @ actuated_velocities)
+    ud = -solve3(a_u, jac[:, :6] @ actuated_velocities)
     qd = jnp.concatenate([actuated_velocities, ud])
     _, jac_dot_qd = jax.jvp(lambda q: constraint_jacobian(robot, q) @ qd, (joints,), (qd,))
-    udd = -jnp.linalg.solve(a_u, jac[:, :6] @ actuated_accelerations + jac_dot_qd)
+    udd = -solve3(a_u, jac[:, :6] @ actuated_accelerations + jac_dot_qd)
     u = joints[6:]
     return JointState(
         joints=joints,

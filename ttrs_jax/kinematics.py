@@ -18,6 +18,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .linalg3 import solve3
 from .robot import Robot
 from .rotations import angular_velocity_acceleration, euler_zyx_matrix
 
@@ -61,7 +62,7 @@ def payload_weights(robot: Robot) -> jax.Array:
     p = platform_point_offsets(robot)
     system = jnp.stack([p[:, 0], p[:, 1], jnp.ones(3, dtype=p.dtype)])
     rhs = jnp.array([0.0, 0.0, 1.0], dtype=p.dtype)
-    return jnp.linalg.solve(system, rhs)
+    return solve3(system, rhs)
 
 
 def guiding_point_kinematics(robot: Robot, pose, pose_dot, pose_ddot):

@@ -24,6 +24,7 @@ from .kinematics import (
     platform_point_offsets,
     rod_vectors,
 )
+from .linalg3 import solve3
 from .robot import Robot
 from .rotations import angular_velocity_acceleration, euler_zyx_matrix
 
@@ -120,7 +121,7 @@ def platform_guiding_point_forces(robot: Robot, force, moment, points, centre):
     w = payload_weights(robot)
     rho = points - centre
     k_inv = jnp.sum(rho * rho) * jnp.eye(3, dtype=rho.dtype) - rho.T @ rho
-    mu = jnp.linalg.solve(k_inv, moment)
+    mu = solve3(k_inv, moment)
     mu_b = jnp.broadcast_to(mu, rho.shape)
     return (
         w[:, None] * force
