@@ -188,7 +188,11 @@ def _refine(theta_hat, info, positive, std, names):
     c = jnp.asarray(scale, dtype)
     pos = jnp.asarray(positive)
     t_hat = jnp.asarray(theta_hat, dtype)
-    a = jnp.asarray(info * np.outer(scale, scale), dtype)  # cost in units of c
+    a_np = info * np.outer(scale, scale)  # cost in units of c
+    # Normalised to an O(1) cost (same minimiser): with a nearly noise-free log 1/sigma^2 is huge
+    # and BFGS's line search on the raw cost diverges.
+    cost_scale = float(np.trace(a_np)) / len(a_np)
+    a = jnp.asarray(a_np / cost_scale, dtype)
 
     def to_theta(phi):
         return jnp.where(pos, phi**2, phi) * c
@@ -201,6 +205,14 @@ def _refine(theta_hat, info, positive, std, names):
     result = jax.scipy.optimize.minimize(cost, jnp.asarray(start, dtype), method="BFGS",
                                          options={"maxiter": 500})
     theta = np.asarray(to_theta(result.x), dtype=float)
+    clipped_start = np.where(positive, np.maximum(theta_hat, 0.0), theta_hat)
+
+    def quadratic(t):
+        d = t - theta_hat
+        return 0.5 * d @ info @ d
+
+    if not np.all(np.isfinite(theta)) or quadratic(theta) > quadratic(clipped_start):
+        theta = clipped_start  # BFGS did worse than plain clipping: never return its divergence
     # phi^2 approaches a bound slowly (zero gradient at phi = 0): polish on the active set found
     # by BFGS, solving the quadratic exactly with those parameters at 0 (kept if still >= 0).
     active = positive & (theta < std)
@@ -210,12 +222,15 @@ def _refine(theta_hat, info, positive, std, names):
         polished[free] = theta_hat[free] + np.linalg.solve(
             info[np.ix_(free, free)], info[np.ix_(free, active)] @ theta_hat[active])
         gradient = info @ (polished - theta_hat)  # KKT: >= 0 on the active bounds
-        if np.all(polished[positive] >= 0) and np.all(gradient[active] >= -1e-9 * np.abs(
-                gradient).max()):
+        # Kept only if it is feasible, satisfies the KKT sign conditions and really lowers the
+        # cost (an ill-conditioned information matrix, e.g. a noise-free log, can break the solve).
+        if (np.all(np.isfinite(polished)) and np.all(polished[positive] >= 0)
+                and np.all(gradient[active] >= -1e-9 * np.abs(gradient).max())
+                and quadratic(polished) <= quadratic(theta)):
             theta = polished
     clipped = [names[i] for i in np.flatnonzero(positive & (theta_hat < 0))]
     return theta, (f"BFGS with theta = c phi^2 moved {', '.join(clipped)} from negative LS values "
-                   f"to >= 0 (cost increase {float(result.fun):.3g} in units of sigma^2, "
+                   f"to >= 0 (cost increase {float(result.fun) * cost_scale:.3g} in units of sigma^2, "
                    f"{int(result.nit)} iterations)")
 
 

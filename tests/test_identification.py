@@ -234,3 +234,16 @@ def test_decimation_keeps_estimates_honest(exciting, truth):
     assert np.all((ratio > 1.2) & (ratio < 1.65)), np.round(ratio, 3)
     true = np.asarray(parameter_vector(truth))
     assert np.all(np.abs(est.theta - true) < 4 * est.std)
+
+
+def test_noise_free_frictionless_log_recovers_the_masses():
+    """Regression: with an exact log and zero true friction the information matrix is huge
+    (sigma -> 0) and the LS friction slightly negative; the bounded refinement once diverged to
+    masses of 1e14 kg. It must return the true masses and non-negative friction."""
+    robot = tj.paper_robot()
+    times = np.arange(1500) / RATE
+    log = simulate_log(robot, times, encoder_quantum=0.0, force_noise=0.0, seed=1)
+    est = identify(log, robot.replace(rod_mass=0.5, payload_mass=0.3)).estimate
+    theta = np.asarray(est.theta)
+    np.testing.assert_allclose(theta[:9], np.asarray(parameter_vector(robot))[:9], rtol=1e-3)
+    assert np.all(theta[9:] >= 0) and np.all(theta[9:] < 1e-3)
