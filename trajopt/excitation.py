@@ -21,7 +21,7 @@ import numpy as np
 
 from ttrs_jax.parameters import parameter_regressor, parameter_vector
 
-from .free import FreeLimits, FreeSolution, _motion, _optimize_spline
+from .free import FreeLimits, FreeSolution, _jax_callback, _motion, _optimize_spline
 
 
 def parameter_scale(robot) -> jax.Array:
@@ -70,66 +70,20 @@ _gradient = jax.jit(jax.grad(_spline_log_condition, argnums=1))
 
 
 def condition_callback(robot, fixed_start, fixed_end, basis, duration, n_free):
-    """casadi.Callback: free control points [n_free] -> log condition number, with its
+    """casadi.Callback: free control points [n_free] -> log condition number [1], with its
     gradient from JAX as the (dense, 1 x n_free) Jacobian."""
     import casadi as ca
 
     dtype = fixed_start.dtype
 
-    def args(arg):
-        return (robot, jnp.asarray(np.asarray(arg[0]).ravel(), dtype=dtype), fixed_start,
-                fixed_end, basis, duration)
+    def value(x):
+        return jnp.reshape(_value(robot, x.astype(dtype), fixed_start, fixed_end, basis, duration), (1,))
 
-    class Gradient(ca.Callback):
-        def __init__(self, name, opts):
-            ca.Callback.__init__(self)
-            self.construct(name, opts)
+    def gradient(x):
+        g = _gradient(robot, x.astype(dtype), fixed_start, fixed_end, basis, duration)
+        return jnp.reshape(g, (1, n_free))
 
-        def get_n_in(self):
-            return 2
-
-        def get_n_out(self):
-            return 1
-
-        def get_sparsity_in(self, i):
-            return ca.Sparsity.dense(n_free if i == 0 else 1, 1)
-
-        def get_sparsity_out(self, i):
-            return ca.Sparsity.dense(1, n_free)
-
-        def eval(self, arg):
-            return [ca.DM(np.asarray(_gradient(*args(arg)), dtype=float).reshape(1, -1))]
-
-    class Value(ca.Callback):
-        def __init__(self, name):
-            ca.Callback.__init__(self)
-            self.keep = []  # keep the Python objects alive as long as CasADi uses them
-            self.construct(name, {"enable_fd": False})
-
-        def get_n_in(self):
-            return 1
-
-        def get_n_out(self):
-            return 1
-
-        def get_sparsity_in(self, i):
-            return ca.Sparsity.dense(n_free, 1)
-
-        def get_sparsity_out(self, i):
-            return ca.Sparsity.dense(1, 1)
-
-        def eval(self, arg):
-            return [ca.DM(float(_value(*args(arg))))]
-
-        def has_jacobian(self):
-            return True
-
-        def get_jacobian(self, name, inames, onames, opts):
-            g = Gradient(name, opts)
-            self.keep.append(g)
-            return g
-
-    return Value("ttrs_log_condition")
+    return _jax_callback(value, gradient, n_free, 1, ca.Sparsity.dense(1, n_free), "ttrs_log_condition")
 
 
 _dense_condition = jax.jit(lambda robot, p, pd, pdd: log_condition(stacked_regressor(robot, p, pd, pdd)))

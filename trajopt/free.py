@@ -148,7 +148,7 @@ _constraint_jit = jax.jit(_constraint_vector, static_argnames="with_tilt")
 _constraint_jacobian = jax.jit(jax.jacfwd(_constraint_vector, argnums=1), static_argnames="with_tilt")
 
 
-def _jax_callback(fun, jac, n_in, n_out, sparsity):
+def _jax_callback(fun, jac, n_in, n_out, sparsity, name="ttrs_free_constraints"):
     """A casadi.Callback y = fun(x) with its Jacobian jac(x) [n_out, n_in] (both JAX, jitted)
     of declared sparsity."""
     import casadi as ca
@@ -205,7 +205,7 @@ def _jax_callback(fun, jac, n_in, n_out, sparsity):
             self.jacobians.append(j)
             return j
 
-    return Function("ttrs_free_constraints")
+    return Function(name)
 
 
 def _limit_vectors(limits: FreeLimits):
