@@ -240,7 +240,10 @@ _SHARDING_SCRIPT = textwrap.dedent("""
     sharded = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250)  # 252 per chunk, 63 per device
     single = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250, devices=jax.devices()[:1])
     ref = np.asarray(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(robot, poses, dots, ddots))
-    print("max_diff", np.max(np.abs(sharded - single)), np.max(np.abs(sharded - ref)))
+    # The reference method shards too (it once hung here through batched LAPACK calls).
+    sharded_ref = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250, method="reference")
+    print("max_diff", np.max(np.abs(sharded - single)), np.max(np.abs(sharded - ref)),
+          np.max(np.abs(sharded_ref - ref)))
 """)
 
 
@@ -254,7 +257,7 @@ def _run(script, **env):
 def test_sharding_over_four_host_devices_equals_single_device():
     out = _run(_SHARDING_SCRIPT, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     line = next(x for x in out.splitlines() if x.startswith("max_diff")).split()
-    assert float(line[1]) <= 1e-12 and float(line[2]) <= 1e-10, out
+    assert float(line[1]) <= 1e-12 and float(line[2]) <= 1e-10 and float(line[3]) <= 1e-10, out
 
 
 def test_use_all_cpu_cores_reports_truthfully():

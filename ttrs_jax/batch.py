@@ -286,16 +286,11 @@ def _check_inputs(poses, pose_dots, pose_ddots):
 
 
 def _devices_for(method: str, devices):
-    """Devices for ``method``. The reference (batched LAPACK solves) is run on one device when
-    the devices are several CPU host devices: there it was seen to hang (jax 0.10.2)."""
+    """``devices`` after checking ``method``. (Both methods shard over several CPU host devices
+    too: the reference once hung there through batched LAPACK calls, which the model no longer
+    makes, see :mod:`ttrs_jax.linalg3`.)"""
     if method not in _METHODS:
         raise ValueError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
-    if method == "reference" and devices is None:
-        import jax
-
-        local = jax.local_devices()
-        if len(local) > 1 and local[0].platform == "cpu":
-            return local[:1]
     return devices
 
 
@@ -318,9 +313,7 @@ def batch_inverse_dynamics(
 
     Chunked and sharded over every local device (:func:`map_chunked`); memory is the output
     plus a few chunks. ``method="fast"`` (default) uses :mod:`ttrs_jax.fast_dynamics`,
-    ``"reference"`` uses ``vmap(inverse_dynamics)`` (on one device when the devices are several
-    CPU host devices, where its batched LAPACK calls were seen to hang); both agree to
-    round-off. Computes in the
+    ``"reference"`` uses ``vmap(inverse_dynamics)``; both agree to round-off. Computes in the
     robot's dtype. Returns a NumPy array; for gradients differentiate the JAX functions themselves.
     Check validity with :func:`batch_inverse_dynamics_detailed`.
     """
