@@ -56,7 +56,6 @@ if ARGS is not None and ARGS.devices and "xla_force_host_platform_device_count" 
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import textwrap  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import jax  # noqa: E402
@@ -68,26 +67,10 @@ jax.config.update("jax_enable_x64", True)
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from bench_common import machine_description, random_samples  # noqa: E402
+from bench_common import best_time, machine_description, random_samples  # noqa: E402
 
 import ttrs_jax as tj  # noqa: E402
 from ttrs_jax.batch import batch_inverse_dynamics  # noqa: E402
-
-
-def best_time(fn, repeats=3, min_time=0.5):
-    """Best wall time of fn() over ``repeats`` runs (each run repeated until min_time)."""
-    fn()  # warm-up / compile
-    best = float("inf")
-    for _ in range(repeats):
-        count, t0 = 0, time.perf_counter()
-        while True:
-            fn()
-            count += 1
-            dt = time.perf_counter() - t0
-            if dt >= min_time or count >= 1000:
-                break
-        best = min(best, dt / count)
-    return best
 
 
 def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4):

@@ -7,6 +7,7 @@ import datetime
 import os
 import platform
 import subprocess
+import time
 
 import numpy as np
 
@@ -44,3 +45,19 @@ def machine_description() -> dict:
         "devices": ", ".join(str(d) for d in jax.devices()),
         "loadavg_1min": os.getloadavg()[0],
     }
+
+
+def best_time(fn, repeats=3, min_time=0.5):
+    """Best wall time of fn() over ``repeats`` runs (each run repeated until min_time)."""
+    fn()  # warm-up / compile
+    best = float("inf")
+    for _ in range(repeats):
+        count, t0 = 0, time.perf_counter()
+        while True:
+            fn()
+            count += 1
+            dt = time.perf_counter() - t0
+            if dt >= min_time or count >= 1000:
+                break
+        best = min(best, dt / count)
+    return best

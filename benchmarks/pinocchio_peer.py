@@ -22,7 +22,6 @@ per-sample use of the engine from Python.
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "tests"))  # tests/pinocchio_model.py: the Pinocchio oracle
+
+from bench_common import best_time  # noqa: E402
 
 
 def available() -> bool:
@@ -82,22 +83,6 @@ class PinocchioPeer:
             pin.rnea(model, data, q, v, a)
 
 
-def best_rate(fn, n, repeats=3, min_time=0.3):
-    """Evaluations/s: best of ``repeats`` (each repeated until min_time) after a warm-up."""
-    fn()
-    best = float("inf")
-    for _ in range(repeats):
-        count, t0 = 0, time.perf_counter()
-        while True:
-            fn()
-            count += 1
-            dt = time.perf_counter() - t0
-            if dt >= min_time:
-                break
-        best = min(best, dt / count)
-    return n / best
-
-
 def measure(robot, poses, pose_dots, pose_ddots, reference):
     """Rates (evals/s) of the full per-sample pipeline and of bare RNEA, and max |Q - reference| [N]."""
     peer = PinocchioPeer(robot)
@@ -106,8 +91,8 @@ def measure(robot, poses, pose_dots, pose_ddots, reference):
     n = len(poses)
     qva = peer.rnea_inputs(states, poses, pose_dots, pose_ddots)
     return {
-        "pinocchio_per_sample": best_rate(lambda: peer.forces(states, poses, pose_dots, pose_ddots), n),
-        "pinocchio_rnea_only": best_rate(lambda: peer.rnea_only(qva), n),
+        "pinocchio_per_sample": n / best_time(lambda: peer.forces(states, poses, pose_dots, pose_ddots), min_time=0.3),
+        "pinocchio_rnea_only": n / best_time(lambda: peer.rnea_only(qva), min_time=0.3),
         "pinocchio_max_abs_diff": float(np.max(np.abs(q - reference))),
     }
 

@@ -26,6 +26,46 @@ def _numbers(text: str, name: str, kind=float) -> list:
     return values
 
 
+def _pose(text, name):
+    """Six numbers X,Y,Z,psi,theta,phi from a comma-separated option value."""
+    v = _numbers(text, name)
+    if len(v) != 6:
+        raise InputError(f"{name}: a pose needs 6 numbers X,Y,Z,psi,theta,phi, got {len(v)}")
+    return v
+
+
+def _six(text, name):
+    """None, or 6 numbers from a comma-separated value of 1 or 6 numbers."""
+    if text is None:
+        return None
+    v = _numbers(text, name)
+    v = v * 6 if len(v) == 1 else v
+    if len(v) != 6:
+        raise InputError(f"{name}: give 1 or 6 values, got {len(v)}")
+    return v
+
+
+def _free_limits(args):
+    """:class:`trajopt.free.FreeLimits` from the limit options shared by ``free`` and ``excite``."""
+    from .free import FreeLimits
+
+    return FreeLimits(_six(args.stroke_min, "--stroke-min"), _six(args.stroke_max, "--stroke-max"),
+                      _six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
+                      args.min_conditioning, args.max_tilt)
+
+
+def _robot(args):
+    import ttrs_jax as tj
+
+    return tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+
+
+def _report_written(args) -> None:
+    for out in (args.out, args.plot):
+        if out:
+            print(f"wrote {out}")
+
+
 def _load_path(spec: str):
     from .paths import HelixPath, read_waypoints
 
@@ -42,12 +82,10 @@ def trajectory_columns(traj) -> dict:
 
 
 def _timing(args) -> int:
-    import ttrs_jax as tj
-
     from .sampling import sample_paper_profile, sample_solution, solve_within_limits
     from .timing import minimize_peak, minimize_time
 
-    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+    robot = _robot(args)
     path, source = _load_path(args.path)
     actuators = _numbers(args.actuators, "--actuators", int)
     weights = _numbers(args.weights, "--weights") if args.weights else None
@@ -110,44 +148,23 @@ def _timing(args) -> int:
 
         plot_timing(args.plot, traj, base, actuators, title=f"time scaling of {source}, "
                     f"T = {duration:.4g} s")
-    for out in (args.out, args.plot):
-        if out:
-            print(f"wrote {out}")
+    _report_written(args)
     return 0
 
 
 def _free(args) -> int:
-    import ttrs_jax as tj
+    from .free import optimize_free
 
-    from .free import FreeLimits, optimize_free
+    robot = _robot(args)
 
-    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
-
-    def pose(text, name):
-        v = _numbers(text, name)
-        if len(v) != 6:
-            raise InputError(f"{name}: a pose needs 6 numbers X,Y,Z,psi,theta,phi, got {len(v)}")
-        return v
-
-    def six(text, name):
-        if text is None:
-            return None
-        v = _numbers(text, name)
-        if len(v) == 1:
-            v = v * 6
-        if len(v) != 6:
-            raise InputError(f"{name}: give 1 or 6 values, got {len(v)}")
-        return v
 
     if args.rate <= 0:
         raise InputError(f"--rate must be > 0, got {args.rate}")
     actuators = _numbers(args.actuators, "--actuators", int)
     weights = _numbers(args.weights, "--weights") if args.weights else None
-    limits = FreeLimits(six(args.stroke_min, "--stroke-min"), six(args.stroke_max, "--stroke-max"),
-                        six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
-                        args.min_conditioning, args.max_tilt)
-    sol = optimize_free(robot, pose(args.start, "--start"), pose(args.end, "--end"),
-                        args.duration, [pose(v, "--via") for v in args.via or ()], actuators,
+    limits = _free_limits(args)
+    sol = optimize_free(robot, _pose(args.start, "--start"), _pose(args.end, "--end"),
+                        args.duration, [_pose(v, "--via") for v in args.via or ()], actuators,
                         weights, limits, args.control_points, args.samples, args.rate)
     names = ",".join(f"Q{j}" for j in actuators)
     print(f"free trajectory over T = {args.duration:.6g} s, {args.control_points} control points, "
@@ -171,37 +188,20 @@ def _free(args) -> int:
         plot_timing(args.plot, sol.trajectory, sol.baseline, actuators,
                     title=f"free trajectory, T = {args.duration:.4g} s",
                     baseline_label="straight-line baseline", show_speed=False)
-    for out in (args.out, args.plot):
-        if out:
-            print(f"wrote {out}")
+    _report_written(args)
     return 0
 
 
 def _excite(args) -> int:
-    import ttrs_jax as tj
-
     from .excitation import optimize_excitation
-    from .free import FreeLimits
 
-    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
-    pose = _numbers(args.pose, "--pose")
-    if len(pose) != 6:
-        raise InputError(f"--pose: a pose needs 6 numbers X,Y,Z,psi,theta,phi, got {len(pose)}")
+    robot = _robot(args)
+    pose = _pose(args.pose, "--pose")
 
-    def six(text, name):
-        if text is None:
-            return None
-        v = _numbers(text, name)
-        v = v * 6 if len(v) == 1 else v
-        if len(v) != 6:
-            raise InputError(f"{name}: give 1 or 6 values, got {len(v)}")
-        return v
 
-    limits = FreeLimits(six(args.stroke_min, "--stroke-min"), six(args.stroke_max, "--stroke-max"),
-                        six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
-                        args.min_conditioning, args.max_tilt)
+    limits = _free_limits(args)
     sol, cond, cond_start = optimize_excitation(
-        robot, pose, args.duration, limits, tuple(range(1, 7)), six(args.max_force, "--max-force"),
+        robot, pose, args.duration, limits, tuple(range(1, 7)), _six(args.max_force, "--max-force"),
         (), args.control_points, args.samples, args.rate, args.max_iter)
     print(f"exciting trajectory at {pose} over T = {args.duration:.6g} s: IPOPT {sol.status}, "
           f"{sol.iterations} iterations in {sol.rounds} round(s), {sol.solve_time:.3g} s")
