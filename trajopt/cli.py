@@ -300,7 +300,7 @@ def register(subparsers) -> None:
                    help="singularity margin of the multiplier system (default 0.05)")
     x.add_argument("--control-points", type=int, default=14, help="B-spline control points (default 14)")
     x.add_argument("--samples", type=int, default=60, help="collocation times (default 60)")
-    x.add_argument("--max-iter", type=int, default=400, help="IPOPT iterations per round (default 400)")
+    x.add_argument("--max-iter", type=int, default=80, help="IPOPT iterations per round (default 80)")
     x.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
     x.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
     x.add_argument("--out", help="output CSV")

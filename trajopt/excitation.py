@@ -110,7 +110,7 @@ def excitation_guess(pose, control_points: int, amplitude=(0.03, 0.03, 0.02, 0.0
 def optimize_excitation(robot, pose, duration: float, limits: FreeLimits | None = None,
                         actuators: Sequence[int] = (1, 2, 3, 4, 5, 6), force_limits=None,
                         vias: Sequence = (), control_points: int = 14, samples: int = 60,
-                        rate: float = 1000.0, max_iter: int = 400,
+                        rate: float = 1000.0, max_iter: int = 80,
                         rounds: int = 4) -> tuple[FreeSolution, float, float]:
     """Rest-to-rest loop at ``pose`` over ``duration`` [s] minimising the condition number of the
     scaled regressor, subject to ``limits`` and |Q_j| <= force_limits_j [N] on ``actuators``.
