@@ -7,18 +7,28 @@ import sys
 
 
 def _identify(args) -> int:
+    import math
+
     import ttrs_jax as tj
+    from ttrs_jax.io import InputError
     from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
     from .log import read_log
-    from .pipeline import identify
-    from .report import write_report, write_robot_file
+    from .pipeline import identify, mass_prior_std
+    from .report import pose_check_text, status, write_report, write_robot_file
 
+    if args.mass_prior is None and args.mass_prior_floor is not None:
+        raise InputError("--mass-prior-floor needs --mass-prior")
     robot = tj.load_robot(args.robot)
+    floor = {} if args.mass_prior_floor is None else {"mass_prior_floor": args.mass_prior_floor}
+    if args.mass_prior is not None:
+        mass_prior_std(robot, args.mass_prior, *floor.values())  # bad values: fail before the log
     log = read_log(args.log)
     progress = not args.no_progress and len(log) > 100_000
     result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
-                      decimate=args.decimate, chunk_size=args.chunk_size, progress=progress)
+                      decimate=args.decimate, chunk_size=args.chunk_size, progress=progress,
+                      mass_prior=args.mass_prior, **floor,
+                      check_pose_columns=not args.ignore_pose)
     if args.report:
         write_report(result, args.report)
     write_robot_file(result, args.out)
@@ -27,18 +37,24 @@ def _identify(args) -> int:
           f"({result.sample_rate:.6g} Hz, cut-off {result.cutoff:.4g} Hz); rank "
           f"{est.base.rank}/{len(PARAMETER_NAMES)}, condition number {est.condition_number:.4g}")
     print(f"{'parameter':<22}{'value':>12}{'std':>11}{'rel.std %':>11}  unit")
+    if result.mass_prior is not None:
+        print(f"mass prior: std = max({result.mass_prior:g} x robot-file mass, "
+              f"{result.mass_prior_floor:g} kg); prior-dominated (std > 0.5 prior std): "
+              f"{', '.join(est.prior_dominated) or 'none'}")
     for i, name in enumerate(PARAMETER_NAMES):
-        if est.identifiable[i]:
-            flag = "  poorly determined" if name in est.poorly_determined else ""
+        state = status(est, i)
+        flag = "" if state == "identified" else f"  {state}"
+        if math.isfinite(est.std[i]):
             print(f"{name:<22}{est.theta[i]:>12.5g}{est.std[i]:>11.3g}{est.relative_std[i]:>11.3g}"
                   f"  {PARAMETER_UNITS[i]}{flag}")
         else:
-            print(f"{name:<22}{est.theta[i]:>12.5g}{'-':>11}{'-':>11}  {PARAMETER_UNITS[i]}"
-                  "  unidentifiable (input value kept)")
+            print(f"{name:<22}{est.theta[i]:>12.5g}{'-':>11}{'-':>11}  {PARAMETER_UNITS[i]}{flag}")
     for c in est.combinations:
         print(f"identified combination: {c.text()}")
     rms = " ".join(f"{v:.3g}" for v in result.validation_rms)
     print(f"held-out force RMS per actuator [N]: {rms}")
+    if result.pose_check is not None:
+        print(pose_check_text(result))
     for path in (args.report, args.out):
         if path:
             print(f"wrote {path}")
@@ -51,9 +67,12 @@ def register(subparsers) -> None:
         "identify",
         help="identify masses and friction from logged joint positions and actuator forces",
         description="Identify the lumped-model masses and the actuator friction from a log "
-        "(CSV with header t,q1..q6,Q1..Q6 in s, m, N; or .npz / .parquet with those names). "
-        "The robot file's geometry is taken as known; its masses and friction are replaced by "
-        "the identified ones, except unidentifiable ones, which keep their values.",
+        "(CSV with header t,q1..q6,Q1..Q6 in s, m, N; or .npz / .parquet with those names; "
+        "optional measured pose columns X,Y,Z,psi,theta,phi in m and rad, all six or none, "
+        "are compared with the forward kinematics of q1..q6 as a check of the robot file's "
+        "geometry). The robot file's geometry is taken as known; its masses and friction are "
+        "replaced by the identified ones, except unidentifiable ones, which keep their values "
+        "(or, with --mass-prior, get the posterior of a Gaussian prior on the file's masses).",
     )
     p.add_argument("log", help="log file (.csv, .npz or .parquet)")
     p.add_argument("--robot", required=True, help="robot file (TOML) with the known geometry")
@@ -66,6 +85,17 @@ def register(subparsers) -> None:
     p.add_argument("--decimate", type=int, default=1,
                    help="use every D-th sample (faster; std grow about sqrt(D)) (default 1)")
     p.add_argument("--chunk-size", type=int, default=8192, help="samples per chunk (default 8192)")
+    p.add_argument("--mass-prior", type=float, default=None, metavar="REL",
+                   help="use the robot file's masses as a Gaussian prior with relative std REL "
+                   "(e.g. 0.2 = 20 %%; > 0): MAP estimate, masses the log cannot determine get "
+                   "the prior's value and about its std; estimates with std > 0.5 prior std are "
+                   "listed as prior_dominated (default: no prior, masses only a fallback)")
+    p.add_argument("--mass-prior-floor", type=float, default=None, metavar="KG",
+                   help="smallest prior std of a mass [kg], so that a zero mass gets a usable "
+                   "prior (default 0.01)")
+    p.add_argument("--ignore-pose", action="store_true",
+                   help="do not compare measured pose columns with the forward kinematics "
+                   "(by default a difference above 5 mm or 0.05 rad is an error)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_identify)
 

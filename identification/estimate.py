@@ -21,6 +21,18 @@ ICRA 1997; Swevers et al., IEEE Control Systems 2007):
    coefficients >= 0 through theta_i = c_i phi_i^2, started from the weighted LS solution, then
    polished exactly on the active set BFGS found (checked against the KKT conditions). Only
    needed when the LS solution has a negative mass or friction (e.g. a true zero plus noise).
+5. Optional Gaussian prior on the masses (``prior_std``; MAP, i.e. ridge regression toward the
+   input file's values, Bayesian linear regression with known noise): the per-actuator weights
+   1/sigma_j^2 of step 2 (from the data alone) are kept, and the posterior of every parameter
+   that is base-independent or has a prior is
+       H = sum_j G_j / sigma_j^2 + P,  theta_MAP = H^-1 (sum_j b_j / sigma_j^2 + P theta_prior),
+   covariance H^-1, P = diag(1 / prior_std^2) (0 without a prior). Parameters that are
+   dependent and have no prior (e.g. the friction of an actuator that never moves) keep their
+   input value. The base-parameter analysis, ``identifiable`` / ``unidentifiable`` and the
+   identified combinations stay those of the log alone: a key the log cannot determine is still
+   listed as unidentifiable, and its value and std are then the posterior's (supplied by the
+   prior, corrected along the combination the log does determine). Estimates whose posterior
+   std exceeds ``PRIOR_DOMINATED_RATIO`` x their prior std are named ``prior_dominated``.
 """
 
 from __future__ import annotations
@@ -46,6 +58,9 @@ dependent parameters at their prior values move it by more than this many of its
 deviations: max_l |beta_kl theta_prior_l| > COMBINATION_TOLERANCE std_k."""
 POORLY_DETERMINED_RELATIVE_STD = 10.0
 """Relative standard deviation [%] above which an identifiable parameter is named poorly determined."""
+PRIOR_DOMINATED_RATIO = 0.5
+"""With a prior, an estimate whose posterior std exceeds this fraction of its prior std is named
+prior-dominated (the log reduced the prior's variance by less than a factor 4)."""
 
 
 class ExcitationError(InputError):
@@ -127,6 +142,11 @@ class Estimate:
     from the WLS residuals [N]. residual_rms [6]: RMS residual per actuator on the fit data [N].
     condition_number: of the column-scaled base regressor. covariance: [21, 21] (zero rows and
     columns where unidentifiable). refinement: a sentence about the constrained refinement.
+
+    With a mass prior: prior_std [21] (inf where no prior), theta / theta_linear / std /
+    covariance are the posterior's (finite also for unidentifiable masses, which the prior
+    supplies), identifiable / combinations / condition_number stay those of the log alone, and
+    model_theta [21] (= theta) is used for predictions. Both are None without a prior.
     """
 
     theta: np.ndarray
@@ -142,6 +162,19 @@ class Estimate:
     base: BaseParameters
     theta_base: np.ndarray
     refinement: str
+    prior_std: np.ndarray | None = None
+    model_theta: np.ndarray | None = None
+
+    @property
+    def prior_dominated(self) -> tuple[str, ...]:
+        """Keys whose posterior std exceeds PRIOR_DOMINATED_RATIO x their prior std (() without a
+        prior): the value comes mostly from the input file, not from the log."""
+        if self.prior_std is None:
+            return ()
+        return tuple(
+            n for n, s, p in zip(PARAMETER_NAMES, self.std, self.prior_std, strict=True)
+            if np.isfinite(p) and not s <= PRIOR_DOMINATED_RATIO * p
+        )
 
     @property
     def unidentifiable(self) -> tuple[str, ...]:
@@ -156,6 +189,8 @@ class Estimate:
 
     def residual_sum_of_squares(self, normal: NormalEquations) -> np.ndarray:
         """Per-actuator RSS [6] of the base model on another segment's normal equations."""
+        if self.model_theta is not None:
+            return normal.residual_sum_of_squares(self.model_theta)
         b = self.base.independent
         t = self.theta_base
         return normal.energy - 2 * normal.moment[:, b] @ t + np.einsum(
@@ -163,6 +198,8 @@ class Estimate:
 
     def predicted_forces(self, regressor_samples: np.ndarray) -> np.ndarray:
         """Q [N, 6] from a regressor [N, 6, 21] with the base-parameter model."""
+        if self.model_theta is not None:
+            return regressor_samples @ self.model_theta
         return regressor_samples[:, :, self.base.independent] @ self.theta_base
 
 
@@ -242,12 +279,24 @@ def _excitation_error(base: BaseParameters, why: str = "") -> ExcitationError:
     )
 
 
-def estimate(normal: NormalEquations, prior_theta, tolerance: float = RANK_TOLERANCE) -> Estimate:
+def estimate(normal: NormalEquations, prior_theta, tolerance: float = RANK_TOLERANCE,
+             prior_std=None) -> Estimate:
     """Identify the parameters from a segment's per-actuator normal equations.
 
     prior_theta [21]: the input robot file's values, kept for unidentifiable parameters.
-    Raises :class:`ExcitationError` when no single parameter is identifiable.
+    prior_std [21] or None: standard deviations of a Gaussian prior centred on prior_theta
+    (inf: no prior on that parameter; > 0 elsewhere); see step 5 of the module doc. None (the
+    default) gives the estimate of the log alone. Raises :class:`ExcitationError` when no
+    single parameter is identifiable from the log alone (a prior does not change that).
     """
+    est = _data_estimate(normal, prior_theta, tolerance)
+    if prior_std is None:
+        return est
+    return _posterior(est, normal, prior_theta, prior_std)
+
+
+def _data_estimate(normal: NormalEquations, prior_theta, tolerance: float) -> Estimate:
+    """The estimate of the log alone (steps 1-4 of the module doc)."""
     prior_theta = np.asarray(prior_theta, dtype=float)
     total = normal.gram.sum(axis=0)
     base = base_parameters(total, tolerance)
@@ -317,6 +366,50 @@ def estimate(normal: NormalEquations, prior_theta, tolerance: float = RANK_TOLER
         identifiable=identifiable, combinations=tuple(combinations), noise_std=sigma,
         residual_rms=np.sqrt(rss / n), condition_number=cond, covariance=covariance, base=base,
         theta_base=theta_ref_base, refinement=refinement,
+    )
+
+
+def _posterior(est: Estimate, normal: NormalEquations, prior_theta, prior_std) -> Estimate:
+    """Gaussian posterior (MAP, covariance) with the data-only weights of ``est`` (step 5)."""
+    prior_theta = np.asarray(prior_theta, dtype=float)
+    prior_std = np.asarray(prior_std, dtype=float)
+    if prior_std.shape != (N_PARAMETERS,) or np.any(np.isnan(prior_std)) or np.any(prior_std <= 0):
+        raise InputError(f"prior_std must be {N_PARAMETERS} values > 0 (inf: no prior)")
+    has_prior = np.isfinite(prior_std)
+    free = has_prior.copy()
+    free[est.base.independent] = True
+    fixed = ~free
+    w = 1.0 / est.noise_std**2
+    gram = np.einsum("j,jpq->pq", w, normal.gram)
+    moment = np.einsum("j,jp->p", w, normal.moment)
+    precision = np.where(has_prior, 1.0 / np.where(has_prior, prior_std, 1.0) ** 2, 0.0)
+    h = gram[np.ix_(free, free)] + np.diag(precision[free])
+    rhs = (moment[free] - gram[np.ix_(free, fixed)] @ prior_theta[fixed]
+           + precision[free] * prior_theta[free])
+    s = 1.0 / np.sqrt(np.diag(h))  # column scaling: H = S^-1 (S H S) S^-1
+    hs = h * np.outer(s, s)
+    cov_s = scipy.linalg.inv(hs)
+    cov = 0.5 * (cov_s + cov_s.T) * np.outer(s, s)
+    t_map = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(hs), s * rhs)
+    std_f = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    names = [n for n, f in zip(PARAMETER_NAMES, free, strict=True) if f]
+    t_ref, refinement = _refine(t_map, h, np.ones(t_map.size, dtype=bool), std_f, names)
+    theta, theta_linear = prior_theta.copy(), prior_theta.copy()
+    theta[free], theta_linear[free] = t_ref, t_map
+    std = np.full(N_PARAMETERS, np.inf)
+    std[free] = std_f
+    covariance = np.zeros((N_PARAMETERS, N_PARAMETERS))
+    covariance[np.ix_(free, free)] = cov
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative = np.where(free, 100.0 * std / np.abs(theta), np.inf)
+    relative = np.where(np.isnan(relative), np.inf, relative)
+    rss = np.maximum(normal.residual_sum_of_squares(theta), 0.0)
+    return dataclasses.replace(
+        est, theta=theta, theta_linear=theta_linear, std=std, relative_std=relative,
+        covariance=covariance, residual_rms=np.sqrt(rss / normal.count),
+        refinement=refinement.replace("weighted LS", "MAP (weighted LS + mass prior)")
+        .replace("negative LS", "negative MAP"),
+        prior_std=prior_std, model_theta=theta.copy(),
     )
 
 

@@ -1,10 +1,12 @@
 """Reading and validating motion logs: joint positions and actuator forces over time.
 
 A log has the columns ``t, q1..q6, Q1..Q6`` (SI: s, m, N); extra columns are ignored, and the
-optional measured pose ``X, Y, Z, psi, theta, phi`` is kept when present (it is not used by the
-estimator). Formats: CSV (header row), NumPy ``.npz`` (one array per column name) and, when
-``pyarrow`` is importable, Parquet. Every problem raises :class:`ttrs_jax.io.InputError` with a
-one-line message naming the file, the column and the line or sample.
+optional measured pose ``X, Y, Z, psi, theta, phi`` (m, rad; all six or none) is kept when
+present: the estimator does not use it, the pipeline checks the known geometry with it. Formats:
+CSV (header row), NumPy ``.npz`` (one array per column name) and, when the optional package
+``pyarrow`` is installed (imported only for a Parquet file), Parquet. Every problem raises
+:class:`ttrs_jax.io.InputError` with a one-line message naming the file, the column and the line
+or sample.
 """
 
 from __future__ import annotations
@@ -78,12 +80,25 @@ def _read_csv_fast(path: Path) -> dict[str, np.ndarray]:
     return {name: table[:, j] for j, name in enumerate(header)}
 
 
+_USED_COLUMNS = REQUIRED_COLUMNS + POSE_COLUMNS
+
+
+def _numeric(path: Path, name: str, values) -> np.ndarray:
+    """A column as float64 [N] (one-line error naming it when it is not numeric)."""
+    try:
+        return np.asarray(values, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"{path}: column {name} is not numeric") from None
+
+
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:
-            return {k: np.asarray(data[k], dtype=float).reshape(-1) for k in data.files}
+            return {k: _numeric(path, k, data[k]) for k in data.files if k in _USED_COLUMNS}
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
+    except InputError:
+        raise
     except (OSError, ValueError) as e:
         raise InputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
 
@@ -92,14 +107,17 @@ def _read_parquet(path: Path) -> dict[str, np.ndarray]:
     try:
         import pyarrow.parquet as pq
     except ModuleNotFoundError:
-        raise InputError(f"{path}: reading Parquet needs the optional package pyarrow") from None
+        raise InputError(f"{path}: reading Parquet needs the optional package pyarrow "
+                         "(pip install pyarrow)") from None
     try:
         table = pq.read_table(path)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except Exception as e:  # pyarrow raises its own error types
         raise InputError(f"{path}: cannot read as Parquet ({' '.join(str(e).split())})") from None
-    return {name: np.asarray(table[name], dtype=float) for name in table.column_names}
+    # only the used columns are converted: extra (e.g. text) columns are ignored
+    return {name: _numeric(path, name, table[name]) for name in table.column_names
+            if name in _USED_COLUMNS}
 
 
 def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -116,7 +134,8 @@ def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
 def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> MotionLog:
     """Check a {column: array} table and build a :class:`MotionLog`.
 
-    Errors (one line each): missing column, unequal lengths, NaN/inf (naming column and line),
+    Errors (one line each): missing column, only some of the pose columns, unequal lengths,
+    NaN/inf (naming column and line),
     too few samples, time not strictly increasing (duplicated or decreasing), non-uniform rate.
     Lines are counted as in a CSV file (line 2 is the first sample).
     """
@@ -124,6 +143,13 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
     if missing:
         raise InputError(f"{source}: missing column(s) {', '.join(missing)}")
     has_pose = all(c in columns for c in POSE_COLUMNS)
+    present = [c for c in POSE_COLUMNS if c in columns]
+    if present and not has_pose:
+        absent = [c for c in POSE_COLUMNS if c not in columns]
+        raise InputError(
+            f"{source}: pose columns incomplete: has {', '.join(present)} but not "
+            f"{', '.join(absent)} (give all of {','.join(POSE_COLUMNS)}, in m and rad, or none)"
+        )
     names = list(REQUIRED_COLUMNS) + (list(POSE_COLUMNS) if has_pose else [])
     arrays = {c: np.asarray(columns[c], dtype=float).reshape(-1) for c in names}
     n = arrays["t"].size

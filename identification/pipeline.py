@@ -7,23 +7,122 @@ information drops by about D); the first ``1 - holdout`` of the samples are the 
 the rest the held-out validation segment; per-sample direct geometric model and exact
 regressor, normal equations chunk by chunk (:mod:`.regressor`); base parameters, OLS, WLS,
 refinement (:mod:`.estimate`); validation RMS on the held-out segment.
+
+Options: a Gaussian prior on the nine masses (``mass_prior``: relative std of the robot file's
+masses, with an absolute floor ``mass_prior_floor`` [kg] so a zero mass gets a usable std;
+see :mod:`.estimate`, step 5), and, when the log has the measured pose columns
+``X, Y, Z, psi, theta, phi``, a check of the known geometry: the forward kinematics of q1..q6 on
+up to ``POSE_CHECK_SAMPLES`` evenly spaced raw samples is compared with the measured pose, and a
+difference above ``POSE_TOLERANCE_POSITION`` [m] or ``POSE_TOLERANCE_ANGLE`` [rad] in any column
+is an :class:`PoseMismatchError` (done first, before the costly regressor).
 """
 
 from __future__ import annotations
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 import ttrs_jax as tj
-from ttrs_jax.parameters import parameter_vector, with_parameters
+from ttrs_jax.io import InputError
+from ttrs_jax.parameters import PARAMETER_TABLES, parameter_vector, with_parameters
 
 from .estimate import Estimate, ExcitationError, estimate
 from .filtering import differentiate, trim_samples
-from .log import MotionLog
+from .log import POSE_COLUMNS, MotionLog
 from .regressor import accumulate
 
 MIN_FIT_SAMPLES = 100
+DEFAULT_MASS_PRIOR_FLOOR = 0.01
+"""Smallest prior std of a mass [kg] (so that a zero mass in the robot file gets a usable std)."""
+POSE_CHECK_SAMPLES = 2000
+"""Evenly spaced raw samples on which the measured pose is compared with the forward kinematics."""
+POSE_TOLERANCE_POSITION = 5e-3
+"""Largest accepted |measured - forward-kinematics| of X, Y, Z [m] (encoders and a motion-capture
+system agree to well under a millimetre on a robot whose geometry matches its file)."""
+POSE_TOLERANCE_ANGLE = 0.05
+"""Largest accepted |measured - forward-kinematics| of psi, theta, phi [rad] (about 3 deg)."""
+_POSE_UNITS = ("m", "m", "m", "rad", "rad", "rad")
+
+
+class PoseMismatchError(InputError):
+    """The measured pose columns disagree grossly with the forward kinematics of the joints."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseCheck:
+    """Measured pose minus the forward-kinematics pose of q1..q6 (angles wrapped to [-pi, pi)):
+    rms [6], max [6] (absolute; X, Y, Z [m], psi, theta, phi [rad]) over ``samples`` compared
+    samples (those whose forward kinematics converged; 0 gives nan)."""
+
+    rms: np.ndarray
+    max: np.ndarray
+    samples: int
+
+
+@jax.jit
+def _fk_poses(robot, joints, measured):
+    """Forward-kinematics poses [K, 6] and convergence [K] of raw joints [K, 6]; Newton starts from
+    the inverse kinematics of the measured pose (default guess where that is not a valid start)."""
+    guess = jax.vmap(tj.inverse_kinematics, (None, 0))(robot, measured)[:, 6:]
+    ok = jnp.all(jnp.isfinite(guess) & (jnp.sin(guess) > 0), axis=1, keepdims=True)
+    guess = jnp.where(ok, guess, jnp.pi / 2)
+    fk = jax.vmap(tj.forward_kinematics, (None, 0, 0, None))(robot, joints, guess, 30)
+    return fk.pose, fk.converged
+
+
+def check_pose(log: MotionLog, robot: tj.Robot, max_samples: int = POSE_CHECK_SAMPLES):
+    """Compare ``log.poses`` with the forward kinematics of ``log.joints`` (see module doc).
+
+    Returns a :class:`PoseCheck` (None when the log has no pose columns). Raises
+    :class:`PoseMismatchError`, naming the worst column, its largest difference and its line,
+    when a column differs by more than its tolerance.
+    """
+    if log.poses is None:
+        return None
+    n = len(log)
+    index = np.round(np.linspace(0, n - 1, max_samples)).astype(int)  # fixed size: one compile
+    dtype = robot.gravity.dtype
+    pose, converged = _fk_poses(robot, jnp.asarray(log.joints[index], dtype),
+                                jnp.asarray(log.poses[index], dtype))
+    _, first = np.unique(index, return_index=True)
+    ok = first[np.asarray(converged)[first]]
+    if ok.size == 0:  # the regressor's forward kinematics names the failing sample later
+        return PoseCheck(np.full(6, np.nan), np.full(6, np.nan), 0)
+    diff = log.poses[index[ok]] - np.asarray(pose, dtype=float)[ok]
+    diff[:, 3:] = (diff[:, 3:] + np.pi) % (2 * np.pi) - np.pi
+    size = np.abs(diff)
+    result = PoseCheck(np.sqrt(np.mean(diff**2, axis=0)), size.max(axis=0), int(ok.size))
+    limit = np.array([POSE_TOLERANCE_POSITION] * 3 + [POSE_TOLERANCE_ANGLE] * 3)
+    worst = int(np.argmax(result.max / limit))
+    if result.max[worst] > limit[worst]:
+        line = int(index[ok][np.argmax(size[:, worst])]) + 2
+        unit = _POSE_UNITS[worst]
+        raise PoseMismatchError(
+            f"{log.source}: measured pose column {POSE_COLUMNS[worst]} differs from the forward "
+            f"kinematics of q1..q6 by up to {result.max[worst]:.3g} {unit} (line {line}; RMS "
+            f"{result.rms[worst]:.3g} {unit}; limit {limit[worst]:g} {unit}): the robot file's "
+            "geometry does not match the measured robot, or the pose columns are not X,Y,Z,psi,"
+            "theta,phi in m and rad (--ignore-pose skips this check)"
+        )
+    return result
+
+
+def mass_prior_std(robot: tj.Robot, relative: float,
+                   floor: float = DEFAULT_MASS_PRIOR_FLOOR) -> np.ndarray:
+    """Prior std [21]: max(relative |m_i|, floor) [kg] for the nine masses, inf for friction.
+
+    Raises :class:`InputError` unless relative and floor are finite and > 0.
+    """
+    for name, value in (("mass prior (relative std, 0.2 = 20 %)", relative),
+                        ("mass prior floor [kg]", floor)):
+        if not (np.isfinite(value) and value > 0):
+            raise InputError(f"{name} must be a finite number > 0, got {value}")
+    theta = np.asarray(parameter_vector(robot), dtype=float)
+    is_mass = np.array([t == "masses" for t in PARAMETER_TABLES])
+    return np.where(is_mass, np.maximum(relative * np.abs(theta), floor), np.inf)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,6 +133,8 @@ class Identification:
     validation_rms [6] N (nan without a held-out segment). sample_rate [Hz], cutoff [Hz],
     samples_fit, samples_validation, decimate. plot: dict with times [K], measured [K, 6],
     predicted [K, 6] on the start of the held-out segment (or of the fit segment).
+    mass_prior, mass_prior_floor: the prior's relative std and floor [kg] (None without a
+    prior). pose_check: :class:`PoseCheck` (None without pose columns or with check_pose=False).
     """
 
     estimate: Estimate
@@ -47,6 +148,9 @@ class Identification:
     decimate: int
     plot: dict
     source: str
+    mass_prior: float | None = None
+    mass_prior_floor: float | None = None
+    pose_check: PoseCheck | None = None
 
 
 def identify(
@@ -59,15 +163,26 @@ def identify(
     chunk_size: int = 8192,
     progress: bool = False,
     plot_seconds: float = 5.0,
+    mass_prior: float | None = None,
+    mass_prior_floor: float = DEFAULT_MASS_PRIOR_FLOOR,
+    check_pose_columns: bool = True,
 ) -> Identification:
-    """Identify masses and friction of ``robot`` (geometry known) from ``log``."""
-    from ttrs_jax.io import InputError
+    """Identify masses and friction of ``robot`` (geometry known) from ``log``.
 
-
+    mass_prior: None (default: the robot file's masses are only the fallback for unidentifiable
+    ones) or the relative std of a Gaussian prior on the file's nine masses (e.g. 0.2 = 20 %),
+    each std at least ``mass_prior_floor`` [kg]. Keys the log alone cannot determine are still
+    listed in ``estimate.unidentifiable``; with a prior they get the posterior's value and std
+    (close to the prior's), and ``estimate.prior_dominated`` names every estimate whose std is
+    above half its prior std. check_pose_columns: compare measured pose columns, if any, with
+    the forward kinematics (:func:`check_pose`).
+    """
+    prior_std = None if mass_prior is None else mass_prior_std(robot, mass_prior, mass_prior_floor)
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
     if decimate < 1:
         raise InputError(f"decimate must be >= 1, got {decimate}")
+    pose_check = check_pose(log, robot) if check_pose_columns else None
     t = log.times
     q_f, qd, qdd, cutoff = differentiate(t, log.joints, cutoff)
     rate = log.sample_rate
@@ -90,7 +205,7 @@ def identify(
     )
     prior = np.asarray(parameter_vector(robot), dtype=float)
     try:
-        est = estimate(fit, prior)
+        est = estimate(fit, prior, prior_std=prior_std)
     except ExcitationError as e:
         raise ExcitationError(f"{log.source}: {e}") from None
     n_val = n - n_fit
@@ -120,5 +235,6 @@ def identify(
     return Identification(
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
         sample_rate=rate, cutoff=cutoff, samples_fit=n_fit, samples_validation=n_val,
-        decimate=decimate, plot=plot, source=log.source,
+        decimate=decimate, plot=plot, source=log.source, mass_prior=mass_prior,
+        mass_prior_floor=None if mass_prior is None else mass_prior_floor, pose_check=pose_check,
     )

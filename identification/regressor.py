@@ -8,11 +8,16 @@ The lumped model's actuator forces are linear in the 21 inertial and friction pa
 [N s/m] friction): the generalized forces of eq. (9)-(10) are sums of m_p (ddx_p + g k) . dx_p/dq_j,
 the multipliers solve the linear system of eq. (13) with a theta-free matrix, and the friction is
 Fc tanh(qd / v_s) + Fv qd. Every term carries one parameter, so Q(theta) = Y(q, qd, qdd) theta
-with no offset (gravity enters through the masses). Y is obtained exactly by ``jax.jacfwd`` of
-:func:`ttrs_jax.inverse_dynamics_from_joints` with respect to theta.
+with no offset (gravity enters through the masses). Per sample, :func:`regressor` is the
+``jax.jacfwd`` of :func:`ttrs_jax.inverse_dynamics_from_joints` with respect to theta (the
+reference); logs go through :func:`regressor_soa`, the same derivative of the closed-form
+structure-of-arrays model (:mod:`ttrs_jax.fast_joint_space`), with the kinematics computed once
+per sample and only the theta-linear stage differentiated (equal to the reference to round-off,
+about 10x faster).
 
-For a log, the passive angles u1..u3 come from the direct geometric model
-(:func:`ttrs_jax.forward_kinematics`) of each sample's six actuated joints. Samples are processed in
+For a log, the passive angles u1..u3 come from the direct geometric model (Newton on eq. 5,
+:func:`ttrs_jax.fast_joint_space.passive_joints_soa`, the rule of
+:func:`ttrs_jax.forward_kinematics`) of each sample's six actuated joints. Samples are processed in
 chunks of fixed size (one compilation): within a chunk, every 64th sample is solved from the
 default guess (rods vertical), the others start from linear interpolations of solved samples and
 need only a few Newton steps (three levels, see :func:`_chunk_passive_joints`). Per actuator j,
@@ -30,6 +35,8 @@ import jax.numpy as jnp
 import numpy as np
 
 import ttrs_jax as tj
+import ttrs_jax.fast_dynamics as fd
+from ttrs_jax.fast_joint_space import chains_from_joints_soa, passive_joints_soa
 from ttrs_jax.io import InputError
 from ttrs_jax.parameters import N_PARAMETERS, parameter_vector, with_parameters
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
@@ -69,51 +76,87 @@ def regressor(robot: tj.Robot, joints, actuated_velocities, actuated_acceleratio
 
 
 def _interpolated_guess(solved, solved_index, size, dtype):
-    """Linear interpolation of u [K, 3] known at sample indices [K] onto samples 0..size-1."""
+    """Linear interpolation of u (3 components [K]) known at sample indices [K] onto samples
+    0..size-1."""
     index = jnp.arange(size, dtype=dtype)
     at = jnp.asarray(solved_index, dtype=dtype)
-    return jax.vmap(lambda u: jnp.interp(index, at, u), 1, 1)(solved)
+    return tuple(jnp.interp(index, at, u) for u in solved)
 
 
-def _chunk_passive_joints(robot, positions):
-    """Forward kinematics of a chunk [C, 6] -> joints [C, 9], converged [C] (see module doc).
+def _chunk_passive_joints(robot, actuated):
+    """Forward kinematics of a chunk (q1..q6, 6 components [C]) -> u (3 components [C]),
+    converged [C] (see module doc).
 
     Three levels: every 64th sample from the default guess (30 Newton steps), every 8th from
     the interpolation of those (MID_ITERATIONS), every sample from the interpolation of the
     8th ones (FINE_ITERATIONS). Only the last level's convergence flag counts; a chunk where
     that level fails anywhere (a jump in the log) is solved again from the default guess.
     """
-    size = positions.shape[0]
-    fk = jax.vmap(tj.forward_kinematics, (None, 0, 0, None))
-    dtype = positions.dtype
+    size = actuated[0].shape[0]
+    dtype = actuated[0].dtype
     coarse = np.unique(np.r_[np.arange(0, size, COARSE_STRIDE * MID_STRIDE), size - 1])
     mid = np.unique(np.r_[np.arange(0, size, MID_STRIDE), size - 1])
-    default = jnp.full((coarse.size, 3), jnp.pi / 2, dtype=dtype)
-    u = fk(robot, positions[coarse], default, 30).joints[:, 6:]
-    guess = _interpolated_guess(u, coarse, size, dtype)[mid]
-    u = fk(robot, positions[mid], guess, MID_ITERATIONS).joints[:, 6:]
-    fine = fk(robot, positions, _interpolated_guess(u, mid, size, dtype), FINE_ITERATIONS)
+
+    def at(index):
+        return tuple(q[index] for q in actuated)
+
+    default = tuple(jnp.full(coarse.size, jnp.pi / 2, dtype=dtype) for _ in range(3))
+    u, _, _ = passive_joints_soa(robot, at(coarse), default, 30)
+    guess = tuple(g[mid] for g in _interpolated_guess(u, coarse, size, dtype))
+    u, _, _ = passive_joints_soa(robot, at(mid), guess, MID_ITERATIONS)
+    fine = passive_joints_soa(robot, actuated, _interpolated_guess(u, mid, size, dtype), FINE_ITERATIONS)
 
     def fallback():  # a jump in the log: solve the whole chunk from the default guess
-        start = jnp.where(fine.converged[:, None], fine.joints[:, 6:], jnp.pi / 2)
-        again = fk(robot, positions, start.astype(dtype), 30)
-        return again.joints, again.converged
+        start = tuple(jnp.where(fine[2], x, jnp.pi / 2).astype(dtype) for x in fine[0])
+        again = passive_joints_soa(robot, actuated, start, 30)
+        return again[0], again[2]
 
-    return jax.lax.cond(jnp.all(fine.converged), lambda: (fine.joints, fine.converged), fallback)
+    return jax.lax.cond(jnp.all(fine[2]), lambda: (fine[0], fine[2]), fallback)
+
+
+def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
+    """Y = dQ/dtheta of a batch in structure-of-arrays form: a 6-tuple (actuators) of [..., 21]
+    arrays, and the validity flag [...]. Inputs: 9, 6 and 6 components of the batch shape (as
+    :func:`ttrs_jax.fast_joint_space.inverse_dynamics_from_joints_soa`).
+
+    Column by column from the model's linear structure (same numbers as :func:`regressor`):
+    mass p gives Q^(p) = F_a^(p) - A_a^T A_u^-T F_u^(p) from its generalized forces per kg
+    (:func:`ttrs_jax.fast_dynamics.unit_generalized_forces_soa`); Coulomb and viscous friction of
+    actuator j give tanh(qd_j / v_s) and qd_j in row j.
+    """
+    keep = jnp.isfinite(robot.rod_length)
+    # Stored once (materialize): XLA's CPU backend would recompute them in every column (3x slower).
+    chains = fd.materialize(
+        chains_from_joints_soa(robot, joints, actuated_velocities, actuated_accelerations), keep)
+    system = fd.materialize(fd.multiplier_system_soa(robot, chains), keep)
+    mass_columns = [fd.actuated_forces_soa(system, [jnp.asarray(f) for f in per_kg])
+                    for per_kg in fd.unit_generalized_forces_soa(robot, chains)]
+    velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
+    friction = fd.friction_regressor_soa(robot, velocities)
+    zero = jnp.zeros_like(velocities[0])
+    rows = []
+    for j in range(6):
+        coulomb = [friction[j][0] if k == j else zero for k in range(6)]
+        viscous = [friction[j][1] if k == j else zero for k in range(6)]
+        rows.append(jnp.stack([column[j] for column in mass_columns] + coulomb + viscous, axis=-1))
+    return tuple(rows), fd.validity_soa(chains, system["conditioning"])
 
 
 @jax.jit
 def chunk_regressor(robot, positions, velocities, accelerations, forces, mask):
-    """One chunk: regressor Y [C, 6, 21], joints [C, 9], bad [C] (mask & not (converged & valid)),
-    and the chunk's per-actuator normal equations G [6, 21, 21], b [6, 21], Q^T Q [6]."""
-    joints, converged = _chunk_passive_joints(robot, positions)
-    y, valid = jax.vmap(regressor, (None, 0, 0, 0))(robot, joints, velocities, accelerations)
+    """One chunk ([C, 6] arrays): regressor Y [C, 6, 21], joints [C, 9], bad [C]
+    (mask & not (converged & valid)), and the chunk's per-actuator normal equations
+    G [6, 21, 21], b [6, 21], Q^T Q [6]."""
+    actuated = tuple(positions.T)
+    u, converged = _chunk_passive_joints(robot, actuated)
+    joints = actuated + tuple(u)
+    y, valid = regressor_soa(robot, joints, tuple(velocities.T), tuple(accelerations.T))
     ok = converged & valid
-    w = jnp.where(mask & ok, 1.0, 0.0).astype(y.dtype)
-    gram = jnp.einsum("c,cjp,cjq->jpq", w, y, y)
-    moment = jnp.einsum("c,cjp,cj->jp", w, y, forces)
+    w = jnp.where(mask & ok, 1.0, 0.0).astype(positions.dtype)
+    gram = jnp.stack([jnp.einsum("c,cp,cq->pq", w, yj, yj) for yj in y])
+    moment = jnp.stack([jnp.einsum("c,cp,c->p", w, yj, forces[:, j]) for j, yj in enumerate(y)])
     energy = jnp.einsum("c,cj,cj->j", w, forces, forces)
-    return y, joints, mask & ~ok, gram, moment, energy
+    return (jnp.stack(y, axis=1), jnp.stack(joints, axis=1), mask & ~ok, gram, moment, energy)
 
 
 @dataclasses.dataclass

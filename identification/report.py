@@ -73,10 +73,36 @@ def identification_table(result: Identification) -> str:
         f"validation_rms = {_value(result.validation_rms)}",
         f"noise_std = {_value(est.noise_std)}",
         f"refinement = {json.dumps(est.refinement)}",
-        "",
     ]
-    for name, values in (("std", est.std), ("relative_std_percent", est.relative_std)):
+    if result.mass_prior is not None:
+        lines[3] = (
+            "note = \"mass prior: masses are Gaussian posterior (MAP) estimates from the log and a "
+            "prior centred on the input file's masses (std in prior_std); unidentifiable lists "
+            "the keys the log alone cannot determine, whose values the prior supplied; "
+            "prior_dominated lists the estimates with std > 0.5 prior std (mostly the input "
+            "file's value, not the log's)\"")
+        lines += [
+            f"mass_prior_relative_std = {_value(result.mass_prior)}",
+            f"mass_prior_floor_kg = {_value(result.mass_prior_floor)}",
+            f"prior_dominated = {_strings(est.prior_dominated)}",
+        ]
+    if result.pose_check is not None:
+        pc = result.pose_check
+        lines += [
+            "pose_residual_note = \"measured pose minus forward kinematics of q1..q6, columns "
+            "X, Y, Z [m], psi, theta, phi [rad]\"",
+            f"pose_check_samples = {pc.samples}",
+            f"pose_residual_rms = {_value(pc.rms)}",
+            f"pose_residual_max = {_value(pc.max)}",
+        ]
+    lines.append("")
+    tables = [("std", est.std), ("relative_std_percent", est.relative_std)]
+    if est.prior_std is not None:
+        tables.append(("prior_std", est.prior_std))
+    for name, values in tables:
         for table, entries in _grouped(values).items():
+            if name == "prior_std" and table != "masses":
+                continue  # no prior on friction
             lines.append(f"[identification.{name}.{table}]")
             lines += [f"{key} = {_value(v)}" for key, v in entries.items()]
             lines.append("")
@@ -88,13 +114,31 @@ def write_robot_file(result: Identification, path: str | os.PathLike) -> None:
     tj.save_robot(result.robot, path, extra_tables=identification_table(result))
 
 
-def _status(est, i) -> str:
+def status(est, i) -> str:
+    """A few words on parameter i: identified, poorly determined, prior-dominated, or
+    unidentifiable (input value kept, or supplied by the mass prior)."""
     name = PARAMETER_NAMES[i]
+    dominated = name in est.prior_dominated
     if not est.identifiable[i]:
+        if np.isfinite(est.std[i]):
+            return "unidentifiable from the log: prior + data" + (" (prior-dominated)" if dominated
+                                                                  else "")
         return "unidentifiable (input value kept)"
+    if dominated:
+        return "prior-dominated"
     if name in est.poorly_determined:
         return "poorly determined"
     return "identified"
+
+
+def pose_check_text(result: Identification) -> str:
+    """One sentence on the measured-pose check ('' without pose columns)."""
+    pc = result.pose_check
+    if pc is None:
+        return ""
+    fmt = lambda v: " ".join(f"{x:.3g}" for x in v)  # noqa: E731
+    return (f"measured pose vs forward kinematics on {pc.samples} samples (X Y Z [m], psi theta "
+            f"phi [rad]): RMS {fmt(pc.rms)}; max {fmt(pc.max)}")
 
 
 def summary_markdown(result: Identification, truth=None) -> str:
@@ -110,6 +154,17 @@ def summary_markdown(result: Identification, truth=None) -> str:
         f"{result.decimate}. Base-parameter rank {est.base.rank} of {len(PARAMETER_NAMES)}, "
         f"condition number {est.condition_number:.4g}.",
         "",
+    ]
+    if result.mass_prior is not None:
+        out += [
+            f"Mass prior: Gaussian, std = max({result.mass_prior:g} x input mass, "
+            f"{result.mass_prior_floor:g} kg). Prior-dominated (std > 0.5 prior std): "
+            f"{', '.join(est.prior_dominated) or 'none'}.",
+            "",
+        ]
+    if result.pose_check is not None:
+        out += [pose_check_text(result)[0].upper() + pose_check_text(result)[1:] + ".", ""]
+    out += [
         "| parameter | unit | input | identified | std | rel. std [%] |"
         + (" true |" if true is not None else "") + " status |",
         "|---|---|---|---|---|---|" + ("---|" if true is not None else "") + "---|",
@@ -119,7 +174,7 @@ def summary_markdown(result: Identification, truth=None) -> str:
                f"{est.std[i]:.3g} | {est.relative_std[i]:.3g} |")
         if true is not None:
             row += f" {true[i]:.5g} |"
-        out.append(row + f" {_status(est, i)} |")
+        out.append(row + f" {status(est, i)} |")
     out += ["", "Identified combinations (unidentifiable parameters):", ""]
     out += [f"- `{c.text()}`" for c in est.combinations] or ["- none"]
     out += ["", "| actuator | noise std [N] | fit RMS [N] | held-out RMS [N] |", "|---|---|---|---|"]
@@ -173,7 +228,12 @@ def _plots(result: Identification, folder: Path, truth=None) -> list[str]:
         err = np.where(ok, 3 * est.std[idx], 0.0)
         ax.errorbar(x[ok], est.theta[idx][ok], yerr=err[ok], fmt="o", capsize=3,
                     label="identified +- 3 std")
-        ax.plot(x[~ok], prior[idx][~ok], "x", color="gray", label="unidentifiable (input kept)")
+        supplied = ~ok & np.isfinite(est.std[idx])  # unidentifiable, given by the mass prior
+        if supplied.any():
+            ax.errorbar(x[supplied], est.theta[idx][supplied], yerr=3 * est.std[idx][supplied],
+                        fmt="D", color="C1", capsize=3, label="prior + data +- 3 std")
+        kept = ~ok & ~supplied
+        ax.plot(x[kept], prior[idx][kept], "x", color="gray", label="unidentifiable (input kept)")
         ax.plot(x, prior[idx], "_", color="k", ms=12, label="input file")
         if true is not None:
             ax.plot(x, true[idx], "s", mfc="none", color="C3", label="true")

@@ -63,10 +63,13 @@ def simulate_log(
     seed: int = 0,
     chunk_size: int = 65536,
     return_truth: bool = False,
+    include_pose: bool = False,
 ):
     """A :class:`MotionLog` of ``trajectory`` sampled at ``times`` [N] s with the robot's dynamics.
 
     Joints are rounded to multiples of ``encoder_quantum`` [m]; forces get N(0, force_noise^2) [N].
+    With ``include_pose``, the log carries the exact poses (columns X..phi, m and rad; not
+    quantised), as a measured pose would be; without it, ``log.poses`` is None.
     With ``return_truth``, also returns the exact joint states (joints [N, 9], actuated velocities
     and accelerations [N, 6]) and noise-free forces [N, 6], as a dict. Raises
     :class:`ttrs_jax.workspace.WorkspaceError` if the trajectory leaves the workspace.
@@ -96,7 +99,8 @@ def simulate_log(
     if encoder_quantum > 0:
         joints = np.round(joints / encoder_quantum) * encoder_quantum
     forces = parts["forces"] + force_noise * rng.standard_normal(parts["forces"].shape)
-    log = MotionLog(times=times, joints=joints, forces=forces, poses=parts["poses"], source="synthetic")
+    poses = parts["poses"] if include_pose else None
+    log = MotionLog(times=times, joints=joints, forces=forces, poses=poses, source="synthetic")
     if return_truth:
         return log, parts
     return log

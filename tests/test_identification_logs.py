@@ -149,3 +149,65 @@ def test_excitation_error_is_an_input_error():
     assert issubclass(ExcitationError, InputError)
     with pytest.raises(InputError, match="holdout"):
         identify(validate_columns(_columns(), "mem"), tj.paper_robot(), holdout=1.5)
+
+
+def _parquet(tmp_path, cols, name="a.parquet"):
+    pa = pytest.importorskip("pyarrow")
+    import pyarrow.parquet as pq
+
+    path = tmp_path / name
+    pq.write_table(pa.table(cols), path)
+    return path
+
+
+def test_parquet_reads_like_csv_and_ignores_text_columns(tmp_path):
+    cols = _columns()
+    write_csv(tmp_path / "a.csv", cols, fmt="%.17g")
+    cols["comment"] = ["x"] * len(cols["t"])  # an extra non-numeric column is ignored
+    log = read_log(_parquet(tmp_path, cols))
+    ref = read_log(tmp_path / "a.csv")
+    np.testing.assert_array_equal(log.joints, ref.joints)
+    np.testing.assert_array_equal(log.forces, ref.forces)
+    assert log.poses is None
+
+
+def test_malformed_parquet_missing_column(tmp_path):
+    cols = _columns()
+    del cols["q5"]
+    path = _parquet(tmp_path, cols)
+    with pytest.raises(InputError, match="missing column.*q5") as info:
+        _run_cli(tmp_path, path)
+    assert "\n" not in str(info.value) and str(path) in str(info.value)
+    assert not (tmp_path / "out.toml").exists()
+
+
+def test_malformed_parquet_text_in_a_used_column_and_nulls(tmp_path):
+    cols = _columns()
+    cols["Q3"] = ["abc"] * len(cols["t"])
+    with pytest.raises(InputError, match="column Q3 is not numeric"):
+        read_log(_parquet(tmp_path, cols))
+    pa = pytest.importorskip("pyarrow")
+    cols = _columns()
+    q2 = list(cols["q2"])
+    q2[20] = None
+    cols["q2"] = pa.array(q2, type=pa.float64())
+    with pytest.raises(InputError, match="line 22, column q2"):
+        read_log(_parquet(tmp_path, cols, "nulls.parquet"))
+
+
+def test_corrupt_parquet_file(tmp_path):
+    pytest.importorskip("pyarrow")
+    path = tmp_path / "bad.parquet"
+    path.write_bytes(b"this is not parquet\n" * 10)
+    with pytest.raises(InputError, match="cannot read as Parquet") as info:
+        read_log(path)
+    assert "\n" not in str(info.value) and str(path) in str(info.value)
+
+
+def test_parquet_without_pyarrow_is_a_clear_error(tmp_path, monkeypatch):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pyarrow", None)
+    monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
+    with pytest.raises(InputError, match="needs the optional package pyarrow"):
+        read_log(tmp_path / "a.parquet")

@@ -168,36 +168,89 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
     return tuple(chains)
 
 
-def dynamics_from_chains_soa(robot: Robot, chains) -> FastResult:
-    """Stage 2 (eq. 8-13): lumped forces, constraint Jacobian, multipliers by Cramer's rule and
-    actuator forces, from the output of :func:`chain_kinematics_soa`."""
-    length = robot.rod_length
-    g = robot.gravity
-    cd, sd, _, _, weights = _constants(robot)
-    m_b, m_plat, m_load = robot.rod_mass, robot.platform_mass, robot.payload_mass
-    dtype = jnp.result_type(chains[0]["q_h"])
-    mean_a = tuple((chains[0]["a_a"][k] + chains[1]["a_a"][k] + chains[2]["a_a"][k]) / 3 for k in range(3))
-    load_a = tuple(sum(weights[i] * chains[i]["a_a"][k] for i in range(3)) for k in range(3))
-    gz = (0.0, 0.0, g)
-    f_h, f_v, f_u = [], [], []
-    for i, ch in enumerate(chains):
-        # Lumped forces (lumped.py): A_i lumps + platform centroid + payload shares, C_i, rod midpoint.
-        f_a = tuple(
-            (m_b / 6 + m_plat / 12) * (ch["a_a"][k] + gz[k])
-            + (m_plat / 4) * (mean_a[k] + gz[k])
-            + (m_load * weights[i]) * (load_a[k] + gz[k])
-            for k in range(3)
-        )
-        f_c = tuple((robot.vertical_slider_masses[i] + m_b / 6) * (ch["a_c"][k] + gz[k]) for k in range(3))
-        f_mid = tuple((2 * m_b / 3) * (ch["a_c"][k] + ch["a_rod"][k] / 2 + gz[k]) for k in range(3))
-        f_ck = tuple(f_c[k] + f_mid[k] + f_a[k] for k in range(3))
-        f_h.append(robot.horizontal_slider_masses[i] * ch["qdd_h"] - f_ck[0] * sd[i] + f_ck[1] * cd[i])
-        f_v.append(f_ck[2])
-        f_w = tuple(f_mid[k] / 2 + f_a[k] for k in range(3))
-        f_u.append(length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * ch["s"] + f_w[2] * ch["c"]))
+MASS_PARAMETER_COUNT = 9
+"""m_1..m_3 (horizontal sliders), m_4..m_6 (vertical sliders), m_b, M, m: the first nine entries of
+:data:`ttrs_jax.parameters.PARAMETER_NAMES`."""
 
-    # Constraint Jacobian (eq. 9): row k of pair (a, b), d = A_b - A_a,
-    # dA_i/dq_h = n_i, dA_i/dq_v = k, dA_i/du_i = l w_i.
+
+def unit_generalized_forces_soa(robot: Robot, chains):
+    """F^(p) for each of the nine mass parameters p (order of :data:`MASS_PARAMETER_COUNT`): the
+    generalized forces of eq. (9)-(10) per kilogram of that parameter, so F = sum_p m_p F^(p).
+
+    Each entry is a 9-list (F_h1..3 [N], F_v1..3 [N], F_u1..3 [N m] per kg) whose structural
+    zeros are the Python float 0.0. Lumping (lumped.py): the rod's m_b/6 at C_i, 2 m_b/3 at its
+    midpoint, m_b/6 at A_i; the platform's M/12 at each A_i and 3M/4 at the A_i centroid; the
+    payload at o = sum_i w_i A_i. A force f (per kg: acceleration + g k) at a point with Jacobian
+    [n_i, k, c l w_i] adds f.n_i, f_z and c l f.w_i to chain i's three coordinates.
+    """
+    length = robot.rod_length
+    cd, sd, _, _, weights = _constants(robot)
+    g = robot.gravity
+    zero = [0.0] * 9
+
+    def plus_g(a):
+        return (a[0], a[1], a[2] + g)
+
+    mean_a = plus_g(tuple(sum(ch["a_a"][k] for ch in chains) / 3 for k in range(3)))
+    load_a = plus_g(tuple(sum(weights[i] * chains[i]["a_a"][k] for i in range(3)) for k in range(3)))
+
+    def on_chains(per_chain):
+        """9-list from {chain i: (f_ck, f_w)}: a force f_ck moving with n_i and k (C_i, rod
+        points, A_i) and f_w, the part of it with the rod's lever l w_i (A_i; the midpoint's share
+        is halved), or None."""
+        out = list(zero)
+        for i, (f_ck, f_w) in per_chain.items():
+            out[i] = -f_ck[0] * sd[i] + f_ck[1] * cd[i]
+            out[3 + i] = f_ck[2]
+            if f_w is not None:
+                s, c = chains[i]["s"], chains[i]["c"]
+                out[6 + i] = length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * s + f_w[2] * c)
+        return out
+
+    per_kg = []
+    for i in range(3):  # horizontal sliders move with q_i n_i only
+        per_kg.append([chains[i]["qdd_h"] if j == i else 0.0 for j in range(9)])
+    for i in range(3):  # vertical sliders move with C_i
+        per_kg.append(on_chains({i: (plus_g(chains[i]["a_c"]), None)}))
+    rod, platform, payload = {}, {}, {}
+    for i, ch in enumerate(chains):
+        g_c, g_a = plus_g(ch["a_c"]), plus_g(ch["a_a"])
+        g_mid = tuple(g_c[k] + ch["a_rod"][k] / 2 for k in range(3))
+        rod[i] = (tuple(g_c[k] / 6 + 2 * g_mid[k] / 3 + g_a[k] / 6 for k in range(3)),
+                  tuple(g_mid[k] / 3 + g_a[k] / 6 for k in range(3)))
+        on_a = tuple(g_a[k] / 12 + mean_a[k] / 4 for k in range(3))
+        platform[i] = (on_a, on_a)
+        on_o = tuple(weights[i] * load_a[k] for k in range(3))
+        payload[i] = (on_o, on_o)
+    per_kg += [on_chains(rod), on_chains(platform), on_chains(payload)]
+    return per_kg
+
+
+def _is_zero(x) -> bool:
+    return isinstance(x, float) and x == 0.0
+
+
+def generalized_forces_soa(robot: Robot, chains) -> list:
+    """F_j (eq. 9-10, 9 components: F_h1..3, F_v1..3 [N], F_u1..3 [N m]) = sum_p m_p F^(p)."""
+    masses = (*(robot.horizontal_slider_masses[i] for i in range(3)),
+              *(robot.vertical_slider_masses[i] for i in range(3)),
+              robot.rod_mass, robot.platform_mass, robot.payload_mass)
+    per_kg = unit_generalized_forces_soa(robot, chains)
+    return [sum(m * f[j] for m, f in zip(masses, per_kg, strict=True) if not _is_zero(f[j]))
+            for j in range(9)]
+
+
+def multiplier_system_soa(robot: Robot, chains) -> dict:
+    """The constraint Jacobian's entries (eq. 9) that the multiplier solve and the projection
+    onto the actuators need, and the conditioning of A_u.
+
+    Row k of pair (a, b), d = A_b - A_a, dA_i/dq_h = n_i, dA_i/dq_v = k, dA_i/du_i = l w_i:
+    d_n_a, d_n_b = 2 d.n_a, 2 d.n_b; d_z = 2 d_z; alpha = -A_u[k, a], beta = A_u[k, b]; so
+    A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]]. ``ok``: A_u usable (conditioning above eps).
+    """
+    length = robot.rod_length
+    cd, sd, _, _, _ = _constants(robot)
+    dtype = jnp.result_type(chains[0]["q_h"])
     d_n_a, d_n_b, d_z, alpha, beta = [], [], [], [], []
     for a, b in _PAIRS:
         d = tuple(chains[b]["point"][k] - chains[a]["point"][k] for k in range(3))
@@ -209,50 +262,72 @@ def dynamics_from_chains_soa(robot: Robot, chains) -> FastResult:
         d_n_a.append(2.0 * (-d[0] * sd[a] + d[1] * cd[a]))
         d_n_b.append(2.0 * (-d[0] * sd[b] + d[1] * cd[b]))
         d_z.append(2.0 * d[2])
-        alpha.append(2.0 * length * d_dot_w(a))  # -A_u[k, a]
-        beta.append(2.0 * length * d_dot_w(b))  # A_u[k, b]
-
-    # A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]]; conditioning = |det| / prod(row norms).
+        alpha.append(2.0 * length * d_dot_w(a))
+        beta.append(2.0 * length * d_dot_w(b))
+    # Conditioning = |det| / prod(row norms).
     det = beta[0] * beta[1] * beta[2] - alpha[0] * alpha[1] * alpha[2]
     tiny = jnp.finfo(dtype).tiny
     row_norms = [jnp.sqrt(jnp.maximum(alpha[k] ** 2 + beta[k] ** 2, tiny)) for k in range(3)]
     conditioning = jnp.abs(det) / (row_norms[0] * row_norms[1] * row_norms[2])
     ok = conditioning > jnp.finfo(dtype).eps
-    safe_det = jnp.where(ok, det, 1.0)
-    # Cramer's rule for A_u^T lambda = F_u (eq. 13); identity where singular (as the reference).
-    a0, a1, a2 = alpha
-    b0, b1, b2 = beta
-    fu0, fu1, fu2 = f_u
+    return dict(d_n_a=d_n_a, d_n_b=d_n_b, d_z=d_z, alpha=alpha, beta=beta, ok=ok,
+                safe_det=jnp.where(ok, det, 1.0), conditioning=conditioning,
+                keep=jnp.isfinite(robot.rod_length))
+
+
+def actuated_forces_soa(system: dict, generalized) -> list:
+    """Q_j without friction (6 components [N]) from the generalized forces F (9 components):
+    lambda from A_u^T lambda = F_u by Cramer's rule (eq. 13; identity where A_u is singular, as
+    the reference), then Q = F_a - A_a^T lambda (eq. 11-12)."""
+    a0, a1, a2 = system["alpha"]
+    b0, b1, b2 = system["beta"]
+    fu0, fu1, fu2 = generalized[6:]
+    ok, safe_det = system["ok"], system["safe_det"]
     lam = (
         jnp.where(ok, (fu0 * a1 * a2 + b2 * (fu1 * b1 + a1 * fu2)) / safe_det, fu0),
         jnp.where(ok, (a0 * a2 * fu1 + a2 * b0 * fu0 + b0 * b2 * fu2) / safe_det, fu1),
         jnp.where(ok, (a0 * a1 * fu2 + a0 * b1 * fu1 + b0 * b1 * fu0) / safe_det, fu2),
     )
-
-    lam = materialize(lam, jnp.isfinite(robot.rod_length))
-    # Q = F_a - A_a^T lambda: chain i is 'b' of pair i-1 and 'a' of pair i.
+    lam = materialize(lam, system["keep"])
+    # Chain i is 'b' of pair i-1 and 'a' of pair i.
+    d_n_a, d_n_b, d_z = system["d_n_a"], system["d_n_b"], system["d_z"]
     forces_h, forces_v = [], []
     for i in range(3):
         k_b, k_a = (i - 1) % 3, i
-        forces_h.append(f_h[i] - (d_n_b[k_b] * lam[k_b] - d_n_a[k_a] * lam[k_a]))
-        forces_v.append(f_v[i] - (d_z[k_b] * lam[k_b] - d_z[k_a] * lam[k_a]))
-    velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
+        forces_h.append(generalized[i] - (d_n_b[k_b] * lam[k_b] - d_n_a[k_a] * lam[k_a]))
+        forces_v.append(generalized[3 + i] - (d_z[k_b] * lam[k_b] - d_z[k_a] * lam[k_a]))
+    return forces_h + forces_v
+
+
+def friction_regressor_soa(robot: Robot, velocities):
+    """(tanh(qd_j / v_s), qd_j) per actuator: Q_friction,j = Fc_j tanh(qd_j / v_s) + Fv_j qd_j."""
     v_s = robot.friction_smoothing_velocity
+    return [(jnp.tanh(v / v_s), v) for v in velocities]
+
+
+def validity_soa(chains, conditioning):
+    """The rule of :class:`ttrs_jax.dynamics.InverseDynamicsResult` ``.valid``: reachable, every
+    sin u_i >= MIN_ROD_SINE, conditioning >= MIN_CONDITIONING."""
+    valid = conditioning >= MIN_CONDITIONING
+    for ch in chains:
+        valid = valid & (ch["cos_u"] ** 2 < 1.0) & (ch["sin_u"] >= MIN_ROD_SINE)
+    return valid
+
+
+def dynamics_from_chains_soa(robot: Robot, chains) -> FastResult:
+    """Stage 2 (eq. 8-13): lumped forces, constraint Jacobian, multipliers by Cramer's rule and
+    actuator forces, from the output of :func:`chain_kinematics_soa`."""
+    system = multiplier_system_soa(robot, chains)
+    inertial = actuated_forces_soa(system, generalized_forces_soa(robot, chains))
+    velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
+    friction = friction_regressor_soa(robot, velocities)
     forces = [
-        f + robot.coulomb_friction[j] * jnp.tanh(v / v_s) + robot.viscous_friction[j] * v
-        for j, (f, v) in enumerate(zip(forces_h + forces_v, velocities, strict=True))
+        f + robot.coulomb_friction[j] * sign + robot.viscous_friction[j] * v
+        for j, (f, (sign, v)) in enumerate(zip(inertial, friction, strict=True))
     ]
-    reachable = (
-        (chains[0]["cos_u"] ** 2 < 1.0) & (chains[1]["cos_u"] ** 2 < 1.0) & (chains[2]["cos_u"] ** 2 < 1.0)
-    )
     sines = [ch["sin_u"] for ch in chains]
-    valid = (
-        reachable
-        & (sines[0] >= MIN_ROD_SINE)
-        & (sines[1] >= MIN_ROD_SINE)
-        & (sines[2] >= MIN_ROD_SINE)
-        & (conditioning >= MIN_CONDITIONING)
-    )
+    conditioning = system["conditioning"]
+    valid = validity_soa(chains, conditioning)
     joints = [ch["q_h"] for ch in chains] + [ch["q_v"] for ch in chains]
     return FastResult(
         actuator_forces=tuple(forces),

@@ -1,0 +1,195 @@
+"""Closed-form, structure-of-arrays dynamics in joint space: the fast counterparts of
+:func:`ttrs_jax.forward_kinematics` and :func:`ttrs_jax.inverse_dynamics_from_joints`, for logs of
+joint positions (identification) where the pose is not known.
+
+As in :mod:`ttrs_jax.fast_dynamics`, every quantity is a scalar component of the batch shape, so
+the batch is the minor axis and the 3x3 systems with the cyclic pattern of A_u (row k of pair
+(a, b) couples only u_a and u_b) are solved by Cramer's rule:
+
+  actuated joints -> u by Newton on eq. (5) (:func:`passive_joints_soa`)
+  joints, actuated rates -> passive rates from the closure (A_u ud = -A_a qd_a, its time
+  derivative for udd) -> chain states (:func:`chains_from_joints_soa`)
+  -> :func:`ttrs_jax.fast_dynamics.dynamics_from_chains_soa` (eq. 8-13).
+
+With d_k = A_b - A_a and dA_i/du_i = l w_i, row k of A_u holds -alpha_k = -2 l d_k.w_a at u_a and
+beta_k = 2 l d_k.w_b at u_b. The velocity rows give A_u ud = -2 d_k.(vC_b - vC_a) and the second
+time derivative of |d_k|^2 = const gives A_u udd = -2 (|dd_k/dt|^2 + d_k.(abar_b - abar_a)), where
+vC_i = qd_h n_i + qd_v k and abar_i = qdd_h n_i + qdd_v k - l ud_i^2 lhat_i is the acceleration of
+A_i without its udd term. Values only: use the reference functions for derivatives with
+respect to the joints (these are plain iterations, not implicitly differentiated).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .fast_dynamics import _PAIRS, FastResult, _constants, dynamics_from_chains_soa, materialize
+from .robot import Robot
+
+_FK_MAX_STEP = 0.5
+"""Largest Newton step [rad], as :func:`ttrs_jax.forward_kinematics`."""
+
+
+def _cyclic_solve(alpha, beta, rhs):
+    """x [3 components] with A x = rhs for A = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]], and
+    det A. Where |det| <= ``floor`` the caller replaces the result (double-where)."""
+    a0, a1, a2 = alpha
+    b0, b1, b2 = beta
+    r0, r1, r2 = rhs
+    det = b0 * b1 * b2 - a0 * a1 * a2
+    return (
+        a1 * a2 * r0 + a2 * b0 * r1 + b0 * b1 * r2,
+        b1 * b2 * r0 + a0 * a2 * r1 + a0 * b1 * r2,
+        a1 * b2 * r0 + b0 * b2 * r1 + a0 * a1 * r2,
+    ), det
+
+
+def _guiding_points(robot: Robot, q_h, q_v, c, s):
+    """A_i = R_b e_i + q_h n_i + q_v k + l(-cos u e_i + sin u k), 3-tuples of components."""
+    cd, sd, _, _, _ = _constants(robot)
+    r, length = robot.base_radius, robot.rod_length
+    return tuple(
+        (
+            (r - length * c[i]) * cd[i] - q_h[i] * sd[i],
+            (r - length * c[i]) * sd[i] + q_h[i] * cd[i],
+            q_v[i] + length * s[i],
+        )
+        for i in range(3)
+    )
+
+
+def _closure_rows(robot: Robot, points, c, s):
+    """d_k = A_b - A_a and the A_u coefficients alpha_k, beta_k of the three pairs."""
+    cd, sd, _, _, _ = _constants(robot)
+    length = robot.rod_length
+    ds, alpha, beta = [], [], []
+    for a, b in _PAIRS:
+        d = tuple(points[b][k] - points[a][k] for k in range(3))
+        ds.append(d)
+        alpha.append(2.0 * length * ((d[0] * cd[a] + d[1] * sd[a]) * s[a] + d[2] * c[a]))
+        beta.append(2.0 * length * ((d[0] * cd[b] + d[1] * sd[b]) * s[b] + d[2] * c[b]))
+    return ds, alpha, beta
+
+
+def _side_lengths_sq(robot: Robot):
+    _, _, px, py, _ = _constants(robot)
+    return [(px[b] - px[a]) ** 2 + (py[b] - py[a]) ** 2 for a, b in _PAIRS]
+
+
+def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
+    """Direct geometric model on SoA inputs: u1..u3 from q1..q6 by damped Newton on eq. (5).
+
+    actuated: 6-tuple (or [6, ...] array) of q1..q6 [m]; guess: 3-tuple of start values of u [rad];
+    ``iterations`` is static. Returns (u 3-tuple [rad], residual [...] max |f_k| [m^2], converged
+    [...] bool) with the rule of :func:`ttrs_jax.forward_kinematics`: residual below
+    1e3 eps R_p^2, rods up (sin u_i > 0), platform not flipped.
+    """
+    q_h, q_v = tuple(actuated[i] for i in range(3)), tuple(actuated[i + 3] for i in range(3))
+    sides = _side_lengths_sq(robot)
+    u = tuple(guess)
+    dtype = jnp.result_type(q_h[0])
+
+    keep = jnp.isfinite(robot.rod_length)
+
+    def residuals(u):
+        c, s = materialize(([jnp.cos(x) for x in u], [jnp.sin(x) for x in u]), keep)
+        points = _guiding_points(robot, q_h, q_v, c, s)
+        ds, alpha, beta = _closure_rows(robot, points, c, s)
+        f = [d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - side for d, side in zip(ds, sides, strict=True)]
+        return f, alpha, beta, points
+
+    def newton_step(_, u):
+        f, alpha, beta, _ = residuals(u)
+        step, det = _cyclic_solve(alpha, beta, f)
+        ok = jnp.abs(det) > 1e-30
+        safe = jnp.where(ok, det, 1.0)
+        step = [jnp.where(ok, x / safe, 0.0) for x in step]
+        biggest = jnp.maximum(jnp.maximum(jnp.abs(step[0]), jnp.abs(step[1])), jnp.abs(step[2]))
+        scale = jnp.minimum(1.0, _FK_MAX_STEP / jnp.maximum(biggest, 1e-30))
+        return tuple(x - scale * dx for x, dx in zip(u, step, strict=True))
+
+    # A loop, not unrolled: XLA's CPU backend would fuse the unrolled iterations into one loop
+    # and recompute every earlier iteration in it.
+    u = jax.lax.fori_loop(0, iterations, newton_step, u)
+    f, _, _, points = residuals(u)
+    residual = jnp.maximum(jnp.maximum(jnp.abs(f[0]), jnp.abs(f[1])), jnp.abs(f[2]))
+    tol = 1e3 * jnp.finfo(dtype).eps * robot.platform_radius**2
+    _, _, px, py, _ = _constants(robot)
+    normal_sign = jnp.sign((px[1] - px[0]) * (py[2] - py[0]) - (py[1] - py[0]) * (px[2] - px[0]))
+    normal = (points[1][0] - points[0][0]) * (points[2][1] - points[0][1]) - (
+        points[1][1] - points[0][1]
+    ) * (points[2][0] - points[0][0])
+    rods_up = (jnp.sin(u[0]) > 0) & (jnp.sin(u[1]) > 0) & (jnp.sin(u[2]) > 0)
+    converged = (residual <= tol) & rods_up & (normal_sign * normal > 0)
+    return u, residual, converged
+
+
+def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_accelerations):
+    """Stage 1 in joint space: the chain dicts of :func:`ttrs_jax.fast_dynamics.chain_kinematics_soa`
+    from joints (9 components: q1..q6 [m], u1..u3 [rad]) and the actuated joints' velocities and
+    accelerations (6 components each), the passive rates solved from the closure (module doc).
+    A singular A_u gives finite, meaningless rates (identity in its place, as the reference);
+    the conditioning of the result flags it.
+    """
+    cd, sd, _, _, _ = _constants(robot)
+    length = robot.rod_length
+    q_h, q_v = [joints[i] for i in range(3)], [joints[i + 3] for i in range(3)]
+    u = [joints[i + 6] for i in range(3)]
+    qd_h, qd_v = [actuated_velocities[i] for i in range(3)], [actuated_velocities[i + 3] for i in range(3)]
+    qdd_h = [actuated_accelerations[i] for i in range(3)]
+    qdd_v = [actuated_accelerations[i + 3] for i in range(3)]
+    c, s = [jnp.cos(x) for x in u], [jnp.sin(x) for x in u]
+    points = _guiding_points(robot, q_h, q_v, c, s)
+    ds, alpha, beta = _closure_rows(robot, points, c, s)
+    _, det = _cyclic_solve(alpha, beta, (0.0, 0.0, 0.0))
+    tiny = jnp.finfo(jnp.result_type(det)).tiny
+    norms = [jnp.sqrt(jnp.maximum(alpha[k] ** 2 + beta[k] ** 2, tiny)) for k in range(3)]
+    ok = jnp.abs(det) / (norms[0] * norms[1] * norms[2]) > jnp.finfo(jnp.result_type(det)).eps
+    safe = jnp.where(ok, det, 1.0)
+
+    def solve(rhs):
+        x, _ = _cyclic_solve(alpha, beta, rhs)
+        return [jnp.where(ok, x[k] / safe, rhs[k]) for k in range(3)]
+
+    def horizontal(value, i):  # value n_i + (.) k: the x, y components of value * n_i
+        return (-value * sd[i], value * cd[i])
+
+    v_c = [(*horizontal(qd_h[i], i), qd_v[i]) for i in range(3)]
+    ud = solve([-2.0 * sum(d[x] * (v_c[b][x] - v_c[a][x]) for x in range(3))
+                for d, (a, b) in zip(ds, _PAIRS, strict=True)])
+    # w_i = s e_i + c k and lhat_i = -c e_i + s k.
+    v_a = [tuple(v_c[i][x] + length * ud[i] * w for x, w in enumerate((s[i] * cd[i], s[i] * sd[i], c[i])))
+           for i in range(3)]
+    abar = []
+    for i in range(3):
+        lud2 = length * ud[i] * ud[i]
+        a_c = (*horizontal(qdd_h[i], i), qdd_v[i])
+        abar.append((a_c[0] + lud2 * c[i] * cd[i], a_c[1] + lud2 * c[i] * sd[i], a_c[2] - lud2 * s[i]))
+    rhs = []
+    for d, (a, b) in zip(ds, _PAIRS, strict=True):
+        dd = [v_a[b][x] - v_a[a][x] for x in range(3)]
+        rhs.append(-2.0 * sum(dd[x] * dd[x] + d[x] * (abar[b][x] - abar[a][x]) for x in range(3)))
+    udd = solve(rhs)
+
+    chains = []
+    for i in range(3):
+        a_c = (*horizontal(qdd_h[i], i), qdd_v[i])
+        rod_h = length * (udd[i] * s[i] + ud[i] * ud[i] * c[i])  # along e
+        rod_z = length * (udd[i] * c[i] - ud[i] * ud[i] * s[i])
+        a_rod = (rod_h * cd[i], rod_h * sd[i], rod_z)
+        chains.append(
+            dict(q_h=q_h[i], q_v=q_v[i], qd_h=qd_h[i], qd_v=qd_v[i], qdd_h=qdd_h[i], c=c[i], s=s[i],
+                 cos_u=c[i], sin_u=s[i], a_c=a_c, a_rod=a_rod,
+                 a_a=tuple(a_c[x] + a_rod[x] for x in range(3)), point=points[i])
+        )
+    return tuple(chains)
+
+
+def inverse_dynamics_from_joints_soa(
+    robot: Robot, joints, actuated_velocities, actuated_accelerations
+) -> FastResult:
+    """Same numbers as :func:`ttrs_jax.inverse_dynamics_from_joints` on SoA inputs (9, 6, 6
+    components of any batch shape): actuator forces Q [N], conditioning and validity."""
+    chains = chains_from_joints_soa(robot, joints, actuated_velocities, actuated_accelerations)
+    return dynamics_from_chains_soa(robot, chains)
