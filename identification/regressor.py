@@ -41,6 +41,8 @@ from ttrs_jax.io import InputError
 from ttrs_jax.parameters import N_PARAMETERS, parameter_vector, with_parameters
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
 
+N_MASSES = 9
+"""theta[:9] are the masses (kg), theta[9:] the friction coefficients."""
 MID_STRIDE = 8
 COARSE_STRIDE = 8
 """Every 64th sample of a chunk is solved from the default guess (30 Newton steps), every 8th
@@ -119,18 +121,25 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
     arrays, and the validity flag [...]. Inputs: 9, 6 and 6 components of the batch shape (as
     :func:`ttrs_jax.fast_joint_space.inverse_dynamics_from_joints_soa`).
 
-    Column by column from the model's linear structure (same numbers as :func:`regressor`):
-    mass p gives Q^(p) = F_a^(p) - A_a^T A_u^-T F_u^(p) from its generalized forces per kg
-    (:func:`ttrs_jax.fast_dynamics.unit_generalized_forces_soa`); Coulomb and viscous friction of
-    actuator j give tanh(qd_j / v_s) and qd_j in row j.
+    The joint-space kinematics and the multiplier system (theta-free) are computed and stored once;
+    the nine mass columns are the forward-mode derivative of the theta-linear stage
+    (:func:`ttrs_jax.fast_dynamics.generalized_forces_soa`, then
+    :func:`ttrs_jax.fast_dynamics.actuated_forces_soa`) with respect to the masses; Coulomb and
+    viscous friction of actuator j give tanh(qd_j / v_s) and qd_j in row j. Same numbers as
+    :func:`regressor`.
     """
     keep = jnp.isfinite(robot.rod_length)
     # Stored once (materialize): XLA's CPU backend would recompute them in every column (3x slower).
     chains = fd.materialize(
         chains_from_joints_soa(robot, joints, actuated_velocities, actuated_accelerations), keep)
     system = fd.materialize(fd.multiplier_system_soa(robot, chains), keep)
-    mass_columns = [fd.actuated_forces_soa(system, [jnp.asarray(f) for f in per_kg])
-                    for per_kg in fd.unit_generalized_forces_soa(robot, chains)]
+    masses = parameter_vector(robot)[:N_MASSES]
+
+    def inertial_forces(masses):
+        heavy = with_parameters(robot, jnp.concatenate([masses, parameter_vector(robot)[N_MASSES:]]))
+        return fd.actuated_forces_soa(system, fd.generalized_forces_soa(heavy, chains))
+
+    mass_rows = jax.jacfwd(inertial_forces)(masses)  # 6 x [..., 9]
     velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
     friction = fd.friction_regressor_soa(robot, velocities)
     zero = jnp.zeros_like(velocities[0])
@@ -138,7 +147,7 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
     for j in range(6):
         coulomb = [friction[j][0] if k == j else zero for k in range(6)]
         viscous = [friction[j][1] if k == j else zero for k in range(6)]
-        rows.append(jnp.stack([column[j] for column in mass_columns] + coulomb + viscous, axis=-1))
+        rows.append(jnp.concatenate([mass_rows[j], jnp.stack(coulomb + viscous, axis=-1)], axis=-1))
     return tuple(rows), fd.validity_soa(chains, system["conditioning"])
 
 

@@ -168,76 +168,36 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
     return tuple(chains)
 
 
-MASS_PARAMETER_COUNT = 9
-"""m_1..m_3 (horizontal sliders), m_4..m_6 (vertical sliders), m_b, M, m: the first nine entries of
-:data:`ttrs_jax.parameters.PARAMETER_NAMES`."""
+def generalized_forces_soa(robot: Robot, chains) -> list:
+    """F_j (eq. 9-10, 9 components: F_h1..3, F_v1..3 [N], F_u1..3 [N m]) of the lumped masses.
 
-
-def unit_generalized_forces_soa(robot: Robot, chains):
-    """F^(p) for each of the nine mass parameters p (order of :data:`MASS_PARAMETER_COUNT`): the
-    generalized forces of eq. (9)-(10) per kilogram of that parameter, so F = sum_p m_p F^(p).
-
-    Each entry is a 9-list (F_h1..3 [N], F_v1..3 [N], F_u1..3 [N m] per kg) whose structural
-    zeros are the Python float 0.0. Lumping (lumped.py): the rod's m_b/6 at C_i, 2 m_b/3 at its
-    midpoint, m_b/6 at A_i; the platform's M/12 at each A_i and 3M/4 at the A_i centroid; the
-    payload at o = sum_i w_i A_i. A force f (per kg: acceleration + g k) at a point with Jacobian
-    [n_i, k, c l w_i] adds f.n_i, f_z and c l f.w_i to chain i's three coordinates.
+    Lumping (lumped.py): vertical slider at C_i; the rod's m_b/6 at C_i, 2 m_b/3 at its midpoint,
+    m_b/6 at A_i; the platform's M/12 at each A_i and 3M/4 at the A_i centroid; the payload at
+    o = sum_i w_i A_i; a force f at a point with Jacobian [n_i, k, c l w_i] adds f.n_i, f_z and
+    c l f.w_i to chain i's coordinates. Linear in the nine masses (the regressor differentiates it).
     """
     length = robot.rod_length
     cd, sd, _, _, weights = _constants(robot)
-    g = robot.gravity
-    zero = [0.0] * 9
-
-    def plus_g(a):
-        return (a[0], a[1], a[2] + g)
-
-    mean_a = plus_g(tuple(sum(ch["a_a"][k] for ch in chains) / 3 for k in range(3)))
-    load_a = plus_g(tuple(sum(weights[i] * chains[i]["a_a"][k] for i in range(3)) for k in range(3)))
-
-    def on_chains(per_chain):
-        """9-list from {chain i: (f_ck, f_w)}: a force f_ck moving with n_i and k (C_i, rod
-        points, A_i) and f_w, the part of it with the rod's lever l w_i (A_i; the midpoint's share
-        is halved), or None."""
-        out = list(zero)
-        for i, (f_ck, f_w) in per_chain.items():
-            out[i] = -f_ck[0] * sd[i] + f_ck[1] * cd[i]
-            out[3 + i] = f_ck[2]
-            if f_w is not None:
-                s, c = chains[i]["s"], chains[i]["c"]
-                out[6 + i] = length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * s + f_w[2] * c)
-        return out
-
-    per_kg = []
-    for i in range(3):  # horizontal sliders move with q_i n_i only
-        per_kg.append([chains[i]["qdd_h"] if j == i else 0.0 for j in range(9)])
-    for i in range(3):  # vertical sliders move with C_i
-        per_kg.append(on_chains({i: (plus_g(chains[i]["a_c"]), None)}))
-    rod, platform, payload = {}, {}, {}
+    m_b, m_plat, m_load = robot.rod_mass, robot.platform_mass, robot.payload_mass
+    mean_a = tuple((chains[0]["a_a"][k] + chains[1]["a_a"][k] + chains[2]["a_a"][k]) / 3 for k in range(3))
+    load_a = tuple(sum(weights[i] * chains[i]["a_a"][k] for i in range(3)) for k in range(3))
+    gz = (0.0, 0.0, robot.gravity)
+    f_h, f_v, f_u = [], [], []
     for i, ch in enumerate(chains):
-        g_c, g_a = plus_g(ch["a_c"]), plus_g(ch["a_a"])
-        g_mid = tuple(g_c[k] + ch["a_rod"][k] / 2 for k in range(3))
-        rod[i] = (tuple(g_c[k] / 6 + 2 * g_mid[k] / 3 + g_a[k] / 6 for k in range(3)),
-                  tuple(g_mid[k] / 3 + g_a[k] / 6 for k in range(3)))
-        on_a = tuple(g_a[k] / 12 + mean_a[k] / 4 for k in range(3))
-        platform[i] = (on_a, on_a)
-        on_o = tuple(weights[i] * load_a[k] for k in range(3))
-        payload[i] = (on_o, on_o)
-    per_kg += [on_chains(rod), on_chains(platform), on_chains(payload)]
-    return per_kg
-
-
-def _is_zero(x) -> bool:
-    return isinstance(x, float) and x == 0.0
-
-
-def generalized_forces_soa(robot: Robot, chains) -> list:
-    """F_j (eq. 9-10, 9 components: F_h1..3, F_v1..3 [N], F_u1..3 [N m]) = sum_p m_p F^(p)."""
-    masses = (*(robot.horizontal_slider_masses[i] for i in range(3)),
-              *(robot.vertical_slider_masses[i] for i in range(3)),
-              robot.rod_mass, robot.platform_mass, robot.payload_mass)
-    per_kg = unit_generalized_forces_soa(robot, chains)
-    return [sum(m * f[j] for m, f in zip(masses, per_kg, strict=True) if not _is_zero(f[j]))
-            for j in range(9)]
+        f_a = tuple(
+            (m_b / 6 + m_plat / 12) * (ch["a_a"][k] + gz[k])
+            + (m_plat / 4) * (mean_a[k] + gz[k])
+            + (m_load * weights[i]) * (load_a[k] + gz[k])
+            for k in range(3)
+        )
+        f_c = tuple((robot.vertical_slider_masses[i] + m_b / 6) * (ch["a_c"][k] + gz[k]) for k in range(3))
+        f_mid = tuple((2 * m_b / 3) * (ch["a_c"][k] + ch["a_rod"][k] / 2 + gz[k]) for k in range(3))
+        f_ck = tuple(f_c[k] + f_mid[k] + f_a[k] for k in range(3))
+        f_h.append(robot.horizontal_slider_masses[i] * ch["qdd_h"] - f_ck[0] * sd[i] + f_ck[1] * cd[i])
+        f_v.append(f_ck[2])
+        f_w = tuple(f_mid[k] / 2 + f_a[k] for k in range(3))
+        f_u.append(length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * ch["s"] + f_w[2] * ch["c"]))
+    return f_h + f_v + f_u
 
 
 def multiplier_system_soa(robot: Robot, chains) -> dict:
