@@ -133,13 +133,13 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
     chains = fd.materialize(
         chains_from_joints_soa(robot, joints, actuated_velocities, actuated_accelerations), keep)
     system = fd.materialize(fd.multiplier_system_soa(robot, chains), keep)
-    masses = parameter_vector(robot)[:N_MASSES]
+    theta = parameter_vector(robot)
 
     def inertial_forces(masses):
-        heavy = with_parameters(robot, jnp.concatenate([masses, parameter_vector(robot)[N_MASSES:]]))
-        return fd.actuated_forces_soa(system, fd.generalized_forces_soa(heavy, chains))
+        with_masses = with_parameters(robot, theta.at[:N_MASSES].set(masses))
+        return fd.actuated_forces_soa(system, fd.generalized_forces_soa(with_masses, chains))
 
-    mass_rows = jax.jacfwd(inertial_forces)(masses)  # 6 x [..., 9]
+    mass_rows = jax.jacfwd(inertial_forces)(theta[:N_MASSES])  # 6 x [..., 9]
     velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
     friction = fd.friction_regressor_soa(robot, velocities)
     zero = jnp.zeros_like(velocities[0])
