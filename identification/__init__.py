@@ -15,7 +15,21 @@ from .estimate import (
 )
 from .filtering import default_cutoff, differentiate, lowpass, trim_samples
 from .log import MotionLog, read_log, validate_columns, write_log_npz
+from .payload_inertia import (
+    PI_NAMES,
+    PayloadInertia,
+    body_from_pi,
+    identify_payload_inertia,
+    payload_regressor,
+    pi_from_body,
+)
 from .pipeline import Identification, identify
 from .regressor import NormalEquations, accumulate, actuator_forces, exact_regressor, regressor
-from .report import identification_table, summary_markdown, write_report, write_robot_file
+from .report import (
+    identification_table,
+    payload_inertia_table,
+    summary_markdown,
+    write_report,
+    write_robot_file,
+)
 from .synthetic import exciting_trajectory, simulate_log, true_test_robot

@@ -15,10 +15,12 @@ def _identify(args) -> int:
 
     from .log import read_log
     from .pipeline import identify, mass_prior_std
-    from .report import pose_check_text, status, write_report, write_robot_file
+    from .report import payload_inertia_text, pose_check_text, status, write_report, write_robot_file
 
     if args.mass_prior is None and args.mass_prior_floor is not None:
         raise InputError("--mass-prior-floor needs --mass-prior")
+    if args.payload_radius is not None and not args.payload_inertia:
+        raise InputError("--payload-radius needs --payload-inertia")
     robot = tj.load_robot(args.robot)
     floor = {} if args.mass_prior_floor is None else {"mass_prior_floor": args.mass_prior_floor}
     if args.mass_prior is not None:
@@ -28,7 +30,9 @@ def _identify(args) -> int:
     result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
                       decimate=args.decimate, chunk_size=args.chunk_size, progress=progress,
                       mass_prior=args.mass_prior, **floor,
-                      check_pose_columns=not args.ignore_pose)
+                      check_pose_columns=not args.ignore_pose,
+                      **({"payload_inertia": True, "payload_radius": args.payload_radius}
+                         if args.payload_inertia else {}))
     if args.report:
         write_report(result, args.report)
     write_robot_file(result, args.out)
@@ -55,6 +59,8 @@ def _identify(args) -> int:
     print(f"held-out force RMS per actuator [N]: {rms}")
     if result.pose_check is not None:
         print(pose_check_text(result))
+    if result.payload_inertia is not None:
+        print(payload_inertia_text(result))
     for path in (args.report, args.out):
         if path:
             print(f"wrote {path}")
@@ -96,6 +102,13 @@ def register(subparsers) -> None:
     p.add_argument("--ignore-pose", action="store_true",
                    help="do not compare measured pose columns with the forward kinematics "
                    "(by default a difference above 5 mm or 0.05 rad is an error)")
+    p.add_argument("--payload-inertia", action="store_true",
+                   help="also identify the payload's mass, centre of mass and inertia tensor with "
+                   "the continuous-mass model (platform mass from the robot file); written to "
+                   "[identification.payload_inertia], [masses] unchanged")
+    p.add_argument("--payload-radius", type=float, default=None, metavar="M",
+                   help="payload size [m] for naming first moments / inertia unidentifiable when "
+                   "their std exceeds half of m r or m r^2 (default: the platform radius)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_identify)
 

@@ -86,7 +86,8 @@ class BaseParameters:
 
 
 def base_parameters(gram: np.ndarray, tolerance: float = RANK_TOLERANCE) -> BaseParameters:
-    """Base parameters from the Gram matrix G = Y^T Y [21, 21] of the stacked regressor."""
+    """Base parameters from the Gram matrix G = Y^T Y [P, P] of the stacked regressor (P = 21 for
+    the lumped parameters; any P works)."""
     gram = np.asarray(gram, dtype=float)
     norms = np.sqrt(np.maximum(np.diag(gram), 0.0))
     excited = norms > 1e-8 * max(norms.max(), 1e-300)  # else never excited
@@ -106,9 +107,9 @@ def base_parameters(gram: np.ndarray, tolerance: float = RANK_TOLERANCE) -> Base
         if rank else np.zeros((0, dependent.size))
     )
     beta = beta_scaled / scale[independent][:, None] * scale[dependent][None, :]
-    involved = np.zeros(N_PARAMETERS, dtype=bool)
+    involved = np.zeros(gram.shape[0], dtype=bool)
     involved[dependent] = True
-    scaled_diagonal = np.empty(N_PARAMETERS)
+    scaled_diagonal = np.empty(gram.shape[0])
     scaled_diagonal[piv] = relative
     return BaseParameters(independent, dependent, beta, involved, scaled_diagonal)
 

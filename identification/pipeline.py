@@ -151,6 +151,8 @@ class Identification:
     mass_prior: float | None = None
     mass_prior_floor: float | None = None
     pose_check: PoseCheck | None = None
+    payload_inertia: object | None = None
+    """:class:`identification.payload_inertia.PayloadInertia` with ``payload_inertia=True``."""
 
 
 def identify(
@@ -166,6 +168,8 @@ def identify(
     mass_prior: float | None = None,
     mass_prior_floor: float = DEFAULT_MASS_PRIOR_FLOOR,
     check_pose_columns: bool = True,
+    payload_inertia: bool = False,
+    payload_radius: float | None = None,
 ) -> Identification:
     """Identify masses and friction of ``robot`` (geometry known) from ``log``.
 
@@ -175,13 +179,20 @@ def identify(
     listed in ``estimate.unidentifiable``; with a prior they get the posterior's value and std
     (close to the prior's), and ``estimate.prior_dominated`` names every estimate whose std is
     above half its prior std. check_pose_columns: compare measured pose columns, if any, with
-    the forward kinematics (:func:`check_pose`).
+    the forward kinematics (:func:`check_pose`). payload_inertia: also identify the payload's
+    mass, centre of mass and inertia tensor with the continuous-mass model
+    (:mod:`.payload_inertia`; ``payload_radius`` [m] its size for the physical-scale rule, default
+    the platform radius); the lumped estimate is unchanged.
     """
     prior_std = None if mass_prior is None else mass_prior_std(robot, mass_prior, mass_prior_floor)
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
     if decimate < 1:
         raise InputError(f"decimate must be >= 1, got {decimate}")
+    if payload_inertia:
+        from .payload_inertia import check_payload_radius
+
+        check_payload_radius(payload_radius)
     pose_check = check_pose(log, robot) if check_pose_columns else None
     t = log.times
     q_f, qd, qdd, cutoff = differentiate(t, log.joints, cutoff)
@@ -230,6 +241,14 @@ def identify(
         plot = {"times": t[sl], "measured": forces[sl],
                 "predicted": est.predicted_forces(extra["regressor"]),
                 "held_out": bool(n_val)}
+    payload = None
+    if payload_inertia:
+        from .payload_inertia import identify_payload_inertia
+
+        payload = identify_payload_inertia(
+            robot, (q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit]),
+            (q_f[n_fit:], qd[n_fit:], qdd[n_fit:], forces[n_fit:]) if n_val else None,
+            source=log.source, payload_radius=payload_radius, progress=progress)
     identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
         robot.gravity.dtype)
     return Identification(
@@ -237,4 +256,5 @@ def identify(
         sample_rate=rate, cutoff=cutoff, samples_fit=n_fit, samples_validation=n_val,
         decimate=decimate, plot=plot, source=log.source, mass_prior=mass_prior,
         mass_prior_floor=None if mass_prior is None else mass_prior_floor, pose_check=pose_check,
+        payload_inertia=payload,
     )

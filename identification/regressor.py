@@ -215,6 +215,36 @@ def _failure(robot, times, positions, velocities, accelerations, i, source):
     return WorkspaceError(f"{source}: sample {i}{when} is {reason}")
 
 
+def padded_chunks(arrays, chunk_size: int, dtype, progress: str | None = None):
+    """Yield (start, stop, chunks, mask) over [N, ...] arrays in chunks of ``chunk_size`` rows
+    (one compilation): the last chunk is padded by repeating its last sample (keeps the padded
+    rows valid); mask [chunk_size] marks the real rows. ``progress``: a progress-bar label (tqdm),
+    or None for no bar."""
+    n = int(np.shape(arrays[0])[0])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=n, unit="sample", unit_scale=True, desc=progress, leave=False)
+    try:
+        for start in range(0, n, chunk_size):
+            stop = min(start + chunk_size, n)
+            pad = chunk_size - (stop - start)
+
+            def take(a, start=start, stop=stop, pad=pad):
+                a = np.asarray(a[start:stop])
+                if pad:
+                    a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
+                return jnp.asarray(a, dtype=dtype)
+
+            yield start, stop, [take(a) for a in arrays], jnp.asarray(np.arange(chunk_size) < stop - start)
+            if bar is not None:
+                bar.update(stop - start)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
 def accumulate(
     robot: tj.Robot,
     times,
@@ -243,26 +273,11 @@ def accumulate(
     moment = np.zeros((6, N_PARAMETERS))
     energy = np.zeros(6)
     kept_y, kept_joints = [], []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=n, unit="sample", unit_scale=True, desc="regressor", leave=False)
+    chunks = padded_chunks((positions, velocities, accelerations, forces), chunk_size, dtype,
+                           "regressor" if progress else None)
     try:
-        for start in range(0, n, chunk_size):
-            stop = min(start + chunk_size, n)
-            pad = chunk_size - (stop - start)
-
-            def take(a, start=start, stop=stop, pad=pad):
-                a = np.asarray(a[start:stop])
-                if pad:  # repeat the last sample: keeps the padded rows valid
-                    a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
-                return jnp.asarray(a, dtype=dtype)
-
-            mask = jnp.asarray(np.arange(chunk_size) < stop - start)
-            y, joints, bad, g, b, e = chunk_regressor(
-                robot, take(positions), take(velocities), take(accelerations), take(forces), mask
-            )
+        for start, stop, chunk, mask in chunks:
+            y, joints, bad, g, b, e = chunk_regressor(robot, *chunk, mask)
             bad = np.asarray(bad)
             if bad.any():
                 i = start + int(np.argmax(bad))
@@ -275,15 +290,12 @@ def accumulate(
                 lo, hi = max(start, keep[0]), min(stop, keep[1])
                 kept_y.append(np.asarray(y[lo - start : hi - start], dtype=float))
                 kept_joints.append(np.asarray(joints[lo - start : hi - start], dtype=float))
-            if bar is not None:
-                bar.update(stop - start)
     except WorkspaceError as e:
         if index_offset or index_stride != 1:
             raise WorkspaceError(_renumber(str(e), index_offset, index_stride)) from None
         raise
     finally:
-        if bar is not None:
-            bar.close()
+        chunks.close()  # closes the progress bar before an error is printed
     extra = {}
     if keep is not None and kept_y:
         extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}

@@ -106,7 +106,73 @@ def identification_table(result: Identification) -> str:
             lines.append(f"[identification.{name}.{table}]")
             lines += [f"{key} = {_value(v)}" for key, v in entries.items()]
             lines.append("")
+    if result.payload_inertia is not None:
+        lines.append(payload_inertia_table(result))
     return "\n".join(lines)
+
+
+def _matrix(x) -> str:
+    return "[" + ", ".join(_value(row) for row in np.asarray(x, dtype=float)) + "]"
+
+
+def payload_inertia_table(result: Identification) -> str:
+    """The ``[identification.payload_inertia]`` TOML table text ('' without the option)."""
+    p = result.payload_inertia
+    if p is None:
+        return ""
+    from .payload_inertia import PI_NAMES, PI_UNITS
+
+    lines = [
+        "[identification.payload_inertia]",
+        'method = "continuous-mass model (ttrs_jax.rigid_bodies), payload regressor by autodiff, '
+        "estimated jointly with the lumped sliders, rod and friction; platform mass taken from the "
+        'input file; pivoted-QR base parameters, OLS then per-actuator WLS"',
+        'convention = "pi = (m, m c_x, m c_y, m c_z, I_xx, I_xy, I_xz, I_yy, I_yz, I_zz): mass [kg], '
+        "first moments [kg m] and inertia about the platform centre o [kg m^2], platform frame; "
+        "com from o [m] and inertia about the centre of mass [kg m^2], platform frame, are derived "
+        '(parallel-axis theorem), their std by linear error propagation"',
+        "note = \"the robot file has no payload centre of mass or inertia: [masses] keeps the lumped "
+        "point-mass estimate; unidentifiable pi entries keep the input file's value (point mass at "
+        "o: 0) with std inf, and derived values that depend on them are nan\"",
+        f"parameters = {_strings(PI_NAMES)}",
+        f"units = {_strings(PI_UNITS)}",
+        f"pi = {_value(p.pi)}",
+        f"std = {_value(p.pi_std)}",
+        f"relative_std_percent = {_value(p.relative_std)}",
+        f"mass = {_value(p.mass)}",
+        f"mass_std = {_value(p.mass_std)}",
+        f"com = {_value(p.com)}",
+        f"com_std = {_value(p.com_std)}",
+        f"inertia = {_matrix(p.inertia)}",
+        f"inertia_std = {_matrix(p.inertia_std)}",
+        f"unidentifiable = {_strings(p.unidentifiable)}",
+        f"poorly_determined = {_strings(p.poorly_determined)}",
+        f"platform_mass_assumed = {_value(p.platform_mass)}",
+        f"rank = {p.rank}",
+        f"condition_number = {_value(p.condition_number)}",
+        f"residual_rms = {_value(p.residual_rms)}",
+        f"validation_rms = {_value(p.validation_rms)}",
+        f"noise_std = {_value(p.noise_std)}",
+    ]
+    if p.physically_consistent is not None:
+        lines.append(f"physically_consistent = {'true' if p.physically_consistent else 'false'}")
+    lines.append("")
+    return "\n".join(lines)
+
+
+def payload_inertia_text(result: Identification) -> str:
+    """One line on the payload inertial parameters ('' without the option)."""
+    p = result.payload_inertia
+    if p is None:
+        return ""
+    fmt = lambda v: " ".join(f"{x:.4g}" for x in np.ravel(v))  # noqa: E731
+    diag, diag_std = np.diag(p.inertia), np.diag(p.inertia_std)
+    return (f"payload (continuous-mass model, platform {p.platform_mass:g} kg from the input file): "
+            f"mass {p.mass:.4g} +- {p.mass_std:.2g} kg; com [m] {fmt(p.com)} +- {fmt(p.com_std)}; "
+            f"inertia diagonal about the com [kg m^2] {fmt(diag)} +- {fmt(diag_std)}; "
+            f"unidentifiable: {', '.join(p.unidentifiable) or 'none'}; poorly determined: "
+            f"{', '.join(p.poorly_determined) or 'none'}; held-out force RMS with this model [N]: "
+            f"{' '.join(f'{v:.3g}' for v in p.validation_rms)}")
 
 
 def write_robot_file(result: Identification, path: str | os.PathLike) -> None:
@@ -182,6 +248,9 @@ def summary_markdown(result: Identification, truth=None) -> str:
         out.append(f"| Q{j + 1} | {est.noise_std[j]:.4g} | {est.residual_rms[j]:.4g} | "
                    f"{result.validation_rms[j]:.4g} |")
     out += ["", f"Refinement: {est.refinement}.", ""]
+    if result.payload_inertia is not None:
+        text = payload_inertia_text(result)
+        out += [text[0].upper() + text[1:] + ".", ""]
     return "\n".join(out)
 
 
