@@ -205,6 +205,8 @@ def _excite(args) -> int:
         (), args.control_points, args.samples, args.rate, args.max_iter)
     print(f"exciting trajectory at {pose} over T = {args.duration:.6g} s: IPOPT {sol.status}, "
           f"{sol.iterations} iterations in {sol.rounds} round(s), {sol.solve_time:.3g} s")
+    if sol.note:
+        print(sol.note)
     print(f"condition number of the scaled regressor (output): {cond:.5g} "
           f"(start trajectory {cond_start:.5g})")
     print("smallest slack of each limit on the output (>= 0: respected):")

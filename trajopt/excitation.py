@@ -8,6 +8,8 @@ objective 1/2 log(lambda_max / lambda_min) of W^T W (max and min smoothed by log
 the extreme eigenvalues cross) and its gradient come from JAX through a ``casadi.Callback``.
 The problem is non-convex and IPOPT (L-BFGS) improves a deterministic start for a fixed number
 of iterations: the result is a feasible, better-conditioned trajectory, not a certified optimum.
+Every IPOPT iterate is watched (an intermediate callback), and the best-conditioned densely
+feasible point seen is returned, also when IPOPT wanders off or ends infeasible.
 The output CSV can be run through ``ttrs simulate`` to make a log for ``ttrs identify``.
 """
 
@@ -22,6 +24,7 @@ import numpy as np
 from ttrs_jax.parameters import parameter_regressor, parameter_vector
 
 from .free import FreeLimits, FreeSolution, _jax_callback, _motion, _optimize_spline
+from .sampling import sample_times
 
 
 def parameter_scale(robot) -> jax.Array:
@@ -116,13 +119,20 @@ def optimize_excitation(robot, pose, duration: float, limits: FreeLimits | None 
     scaled regressor, subject to ``limits`` and |Q_j| <= force_limits_j [N] on ``actuators``.
 
     Returns (solution, condition number of the optimum, of the starting trajectory), both on the
-    dense output. Raises :class:`trajopt.timing.TimingError` when IPOPT fails or a limit cannot
-    be met on the dense sampling.
+    dense output. The optimum is the best-conditioned densely feasible point the search passed
+    (a round's final point or its best feasible iterate; ``solution.note`` says when it is not
+    IPOPT's last point). Raises :class:`trajopt.timing.TimingError` when no point the search
+    passed meets every limit on the dense sampling.
     """
     guess = excitation_guess(pose, int(control_points))
+    step = max(1, sample_times(float(duration), rate).size // 400)
+
+    def score(out):  # condition number on the dense output, as returned below
+        poses, dots, ddots = (jnp.asarray(v[::step]) for v in out[:3])
+        return float(np.exp(_dense_condition(robot, poses, dots, ddots)))
+
     sol = _optimize_spline(robot, pose, pose, duration, vias, actuators, None, limits,
                            control_points, samples, rate, max_iter, rounds, "condition",
-                           force_limits=force_limits, guess_points=guess)
-    step = max(1, sol.trajectory.t.size // 400)
+                           force_limits=force_limits, guess_points=guess, score=score)
     return (sol, trajectory_condition_number(robot, sol.trajectory, step),
             trajectory_condition_number(robot, sol.baseline, step))

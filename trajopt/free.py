@@ -20,6 +20,11 @@ has the B-spline's block sparsity declared; the Hessian is limited-memory (a Cal
 After the solve every limit is checked on a dense re-sampling; a limit violated between the
 collocation times is tightened by the excess and the problem re-solved (warm), a few rounds at
 most, and a trajectory that still violates a limit raises :class:`TimingError`.
+
+The exciting-trajectory search (:mod:`trajopt.excitation`) is non-convex and stops at an
+iteration budget: an IPOPT intermediate callback records every iterate feasible at the
+collocation times (:class:`IterateRecorder`), the best of them are re-checked densely too, and
+the best densely feasible point of all rounds is returned, also when IPOPT ends infeasible.
 """
 
 from __future__ import annotations
@@ -69,7 +74,9 @@ class FreeSolution:
     rounds: solves (1 + tightenings). margins: {limit: smallest slack on the dense sampling}
     (>= 0 means respected; in the limit's units). trajectory, baseline: dense
     :class:`SampledTrajectory` of the optimum and of the initial guess (straight segments
-    through the poses, same B-spline and duration).
+    through the poses, same B-spline and duration). best_iterate: (round, iteration) when the
+    result is an iterate IPOPT passed rather than a round's final point (objective
+    "condition" only), else None; note: one line saying so ("" otherwise).
     """
 
     peak: float
@@ -83,6 +90,94 @@ class FreeSolution:
     margins: dict
     trajectory: SampledTrajectory
     baseline: SampledTrajectory
+    best_iterate: tuple[int, int] | None = None
+    note: str = ""
+
+
+FEASIBILITY_TOL = 1e-6
+"""Largest constraint violation at the collocation times for an IPOPT point (its final point at
+the iteration limit, or a recorded iterate) to be a candidate; each candidate is then re-checked
+on the dense sampling against the original limits."""
+
+
+def _violation(g, lbg, ubg) -> float:
+    """Largest violation of lbg <= g <= ubg (0 when all hold), in the units of each row."""
+    g = np.asarray(g, dtype=float).ravel()
+    excess = np.r_[np.asarray(lbg) - g, g - np.asarray(ubg), 0.0]
+    return float(np.max(np.where(np.isnan(excess), np.inf, excess)))
+
+
+class IterateRecorder:
+    """Feasible iterates of one IPOPT solve: those whose constraints hold within ``tol``
+    (:func:`_violation` <= tol), kept as (f, iteration, x) so that the solver can re-check them
+    from the lowest objective f up. Iteration 0 is the start point.
+
+    A non-convex solve may wander off or end infeasible after passing better points; the solver
+    keeps this bookkeeping through an IPOPT intermediate callback (:func:`_iteration_callback`).
+    """
+
+    def __init__(self, tol: float = FEASIBILITY_TOL):
+        self.tol = tol
+        self.reset(np.zeros(0), np.zeros(0))
+
+    def reset(self, lbg, ubg) -> None:
+        """Start a new solve with constraint bounds lbg, ubg [n_g]."""
+        self.lbg, self.ubg = np.asarray(lbg, dtype=float), np.asarray(ubg, dtype=float)
+        self.feasible, self.calls = [], 0
+
+    def offer(self, x, f, g) -> None:
+        """Record iterate number ``self.calls`` (x [n_x], objective f, constraints g [n_g])."""
+        f = float(f)
+        if np.isfinite(f) and _violation(g, self.lbg, self.ubg) <= self.tol:
+            self.feasible.append((f, self.calls, np.array(x, dtype=float).ravel()))
+        self.calls += 1
+
+    def by_objective(self, below: float = np.inf) -> list:
+        """The feasible iterates with f < ``below``, lowest f first (ties: earliest first)."""
+        return sorted((c for c in self.feasible if c[0] < below), key=lambda c: c[:2])
+
+    @property
+    def best(self):
+        """(f, iteration, x) of the lowest-objective feasible iterate, or None."""
+        ranked = self.by_objective()
+        return ranked[0] if ranked else None
+
+
+def _iteration_callback(n_x: int, n_g: int, recorder: IterateRecorder):
+    """casadi.Callback for nlpsol's ``iteration_callback`` option: hands every IPOPT iterate
+    (x [n_x], f, g [n_g]) to ``recorder`` and lets the solve go on."""
+    import casadi as ca
+
+    sizes = {"x": n_x, "f": 1, "g": n_g, "lam_x": n_x, "lam_g": n_g, "lam_p": 0}
+
+    class Iterations(ca.Callback):
+        def __init__(self):
+            ca.Callback.__init__(self)
+            self.construct("ttrs_iterations", {})
+
+        def get_n_in(self):
+            return ca.nlpsol_n_out()
+
+        def get_n_out(self):
+            return 1
+
+        def get_name_in(self, i):
+            return ca.nlpsol_out(i)
+
+        def get_name_out(self, i):
+            return "ret"
+
+        def get_sparsity_in(self, i):
+            n = sizes[ca.nlpsol_out(i)]
+            return ca.Sparsity.dense(n, 1) if n else ca.Sparsity(0, 0)
+
+        def eval(self, arg):
+            names = [ca.nlpsol_out(i) for i in range(ca.nlpsol_n_out())]
+            v = dict(zip(names, arg, strict=True))
+            recorder.offer(np.asarray(v["x"]).ravel(), float(v["f"]), np.asarray(v["g"]).ravel())
+            return [0]
+
+    return Iterations()
 
 
 def bspline_basis(n_control: int, tau) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -261,12 +356,47 @@ def optimize_free(robot, start, end, duration: float, vias: Sequence = (),
                             control_points, samples, rate, max_iter, rounds, "peak")
 
 
+@dataclasses.dataclass(frozen=True)
+class _Candidate:
+    """A point of the NLP re-checked on the dense sampling. x: NLP variables; points [K, 6];
+    out: dense quantities; margins, violated: as :func:`_margins` (violated: slack < 0);
+    value: score (lower is better); round, iteration (None: the round's final point)."""
+
+    x: np.ndarray
+    points: np.ndarray
+    out: tuple
+    margins: dict
+    violated: dict
+    feasible: bool
+    value: float
+    round: int
+    iteration: int | None
+
+
+def _selection_note(best: _Candidate, statuses: Sequence[str]) -> str:
+    """One line saying which point is returned when it is not the last round's final point."""
+    if best.iteration is not None:
+        return (f"IPOPT stopped with {statuses[best.round - 1]} (round {best.round}); returning the "
+                f"best feasible iterate (round {best.round}, iteration {best.iteration})")
+    if best.round < len(statuses):
+        return (f"IPOPT stopped with {statuses[-1]} (round {len(statuses)}); returning the "
+                f"final point of round {best.round}, the best feasible one")
+    return ""
+
+
 def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limits,
                      control_points, samples, rate, max_iter, rounds, objective,
-                     force_limits=None, guess_points=None) -> FreeSolution:
+                     force_limits=None, guess_points=None, score=None) -> FreeSolution:
     """The B-spline NLP behind :func:`optimize_free` (objective "peak") and
     :func:`trajopt.excitation.optimize_excitation` (objective "condition": log condition
-    number of the scaled regressor, with |Q_j| <= force_limits_j on ``actuators``)."""
+    number of the scaled regressor, with |Q_j| <= force_limits_j on ``actuators``).
+
+    "condition" is non-convex: every round records its best feasible iterate
+    (:class:`IterateRecorder`), and the result is the densely feasible candidate (round end
+    points and best iterates) of lowest ``score`` (a function of the dense quantities
+    (poses, pose_dots, pose_ddots, result); default: the NLP objective). A point IPOPT passed
+    is kept when it later wanders off or ends infeasible, so a larger ``max_iter`` does not
+    turn a success into a failure by running past it (the rounds' warm starts still differ)."""
     import casadi as ca
 
     limits = limits or FreeLimits()
@@ -368,6 +498,10 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
     opts = {"print_time": False, "ipopt.print_level": 0, "ipopt.sb": "yes",
             "ipopt.hessian_approximation": "limited-memory", "ipopt.max_iter": max_iter,
             "ipopt.tol": 1e-8 if peak else 1e-6, "ipopt.bound_relax_factor": 0.0}
+    recorder = None
+    if not peak:  # non-convex search: remember its best feasible iterate
+        recorder = IterateRecorder()
+        opts["iteration_callback"] = _iteration_callback(x.numel(), g.numel(), recorder)
     solver = ca.nlpsol("ttrs_free", "ipopt", {"x": x, "f": f, "g": g}, opts)
 
     def bounds(tighten):
@@ -396,42 +530,74 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
     y0 = np.asarray(fun(jnp.asarray(guess[3:k - 3].ravel())))
     x0 = np.concatenate([guess[3:k - 3].ravel()] + ([[float(np.max(np.abs(y0[:nf])))]] if peak else []))
     lbx = np.r_[np.full(n_free, -np.inf), [0.0] if peak else []]
-    iterations, elapsed, status = 0, 0.0, ""
+
+    def check(x_cand, f_cand, round_, iteration):
+        """Dense re-check of a candidate against the original limits."""
+        pts = np.vstack([guess[:3], x_cand[:n_free].reshape(-1, 6), guess[-3:]])
+        o = dense(pts)
+        mg = _margins(o[0], o[3], lo, hi, vmax, limits)
+        if not peak and np.any(np.isfinite(q_max)):
+            forces_dense = np.abs(np.asarray(o[3].actuator_forces))[:, np.asarray(actuators) - 1]
+            slack = np.where(np.isfinite(q_max), q_max - forces_dense, np.inf)
+            mg["force"] = (slack.min(axis=0), slack.argmin(axis=0))
+        bad = {n: v for n, v in mg.items() if np.any(v[0] < 0)}
+        ok = not bad and bool(np.all(np.asarray(o[3].valid)))
+        value = f_cand if score is None or not ok else float(score(o))
+        return _Candidate(x_cand, pts, o, mg, bad, ok, value, round_, iteration)
+
+    iterations, elapsed, status, statuses, accepted = 0, 0.0, "", [], []
     for round_ in range(1, rounds + 1):
         done = round_
         lbg, ubg = bounds(tighten)
+        if recorder is not None:
+            recorder.reset(lbg, ubg)
         t0 = time.perf_counter()
         sol = solver(x0=x0, lbg=lbg, ubg=ubg, lbx=lbx, ubx=np.full(lbx.size, np.inf))
         elapsed += time.perf_counter() - t0
         stats = solver.stats()
         iterations += int(stats["iter_count"])
         status = str(stats["return_status"])
-        # A non-convex excitation search may stop at its iteration limit: its point is kept
-        # if it is feasible (checked below on the dense sampling, like every solution).
-        g_val = np.asarray(sol["g"]).ravel()
-        violation = float(np.max(np.r_[lbg - g_val, g_val - ubg, 0.0]))
-        stopped = not peak and status == "Maximum_Iterations_Exceeded" and violation < 1e-6
-        if not stats["success"] and not stopped:
+        statuses.append(status)
+        # A non-convex excitation search may stop at its iteration limit: its final point is a
+        # candidate if it is feasible (checked below on the dense sampling, like every point).
+        x_end, f_end = np.asarray(sol["x"]).ravel(), float(sol["f"])
+        stopped = (not peak and status == "Maximum_Iterations_Exceeded"
+                   and _violation(sol["g"], lbg, ubg) < FEASIBILITY_TOL)
+        final_ok = bool(stats["success"]) or stopped
+        checked = [check(x_end, f_end, round_, None)] if final_ok else []
+        if recorder is not None:
+            # From the lowest objective up: recorded iterates better than a feasible final
+            # point, or (final point failed or violates the dense limits) until one passes.
+            below = f_end if checked and checked[0].feasible else np.inf
+            for f_it, it, x_it in recorder.by_objective(below):
+                checked.append(check(x_it, f_it, round_, it))
+                if checked[-1].feasible:
+                    break
+        if not checked:
+            if accepted:
+                break  # an earlier round's point stands
             raise TimingError(f"free trajectory: IPOPT ended with {status} after {iterations} "
                               "iterations (limits too tight for the duration, or poses too far?)")
-        x0 = np.asarray(sol["x"]).ravel()
-        points = np.vstack([guess[:3], x0[:n_free].reshape(-1, 6), guess[-3:]])
-        out = dense(points)
-        margins = _margins(out[0], out[3], lo, hi, vmax, limits)
-        if not peak and np.any(np.isfinite(q_max)):
-            forces_dense = np.abs(np.asarray(out[3].actuator_forces))[:, np.asarray(actuators) - 1]
-            slack = np.where(np.isfinite(q_max), q_max - forces_dense, np.inf)
-            margins["force"] = (slack.min(axis=0), slack.argmin(axis=0))
-        violated = {n: v for n, v in margins.items() if np.any(v[0] < 0)}
-        if not violated and bool(np.all(np.asarray(out[3].valid))):
+        accepted += [c for c in checked if c.feasible]
+        # Warm start and tightening: the final point when IPOPT ended well, else the
+        # lowest-objective feasible iterate (the search goes on from there).
+        lead = checked[0]
+        x0 = lead.x
+        if lead.feasible:
             break
-        for name, (slack, _) in violated.items():
+        for name, (slack, _) in lead.violated.items():
             tighten[name] += 1.5 * np.maximum(-slack, 0.0)  # excess between the collocation times
     else:
-        name, (slack, where) = next(iter(violated.items()))
-        c = int(np.argmin(slack))
-        raise TimingError(f"free trajectory: {name} limit violated by {-slack[c]:.3g} at t = "
-                          f"{dense_t[where[c]]:.4g} s (component {c + 1}) after {rounds} rounds")
+        if not accepted and not lead.violated:
+            raise TimingError(f"free trajectory: the motion leaves the workspace after {rounds} rounds")
+        if not accepted:
+            name, (slack, where) = next(iter(lead.violated.items()))
+            c = int(np.argmin(slack))
+            raise TimingError(f"free trajectory: {name} limit violated by {-slack[c]:.3g} at t = "
+                              f"{dense_t[where[c]]:.4g} s (component {c + 1}) after {rounds} rounds")
+    best = accepted[-1] if peak else min(accepted, key=lambda c: c.value)
+    x0, points, out, margins = best.x, best.points, best.out, best.margins
+    note = _selection_note(best, statuses)
 
     def sampled(o):
         poses_, dots, ddots, res = (jax.tree_util.tree_map(np.asarray, v) for v in o)
@@ -451,4 +617,6 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
         rounds=done, margins={n: float(v[0].min()) for n, v in margins.items()},
         trajectory=traj,
         baseline=baseline,
+        best_iterate=None if best.iteration is None else (best.round, best.iteration),
+        note=note,
     )
