@@ -206,14 +206,17 @@ def multiplier_system_soa(robot: Robot, chains) -> dict:
 
     Row k of pair (a, b), d = A_b - A_a, dA_i/dq_h = n_i, dA_i/dq_v = k, dA_i/du_i = l w_i:
     d_n_a, d_n_b = 2 d.n_a, 2 d.n_b; d_z = 2 d_z; alpha = -A_u[k, a], beta = A_u[k, b]; so
-    A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]]. ``ok``: A_u usable (conditioning above eps).
+    A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]], det = det A_u. ``ok``: A_u usable
+    (conditioning above eps). Needs only each chain's ``point`` (A_i), ``s`` and ``c`` (sin and
+    cos of u_i) and ``q_h`` (for the dtype).
     """
     length = robot.rod_length
     cd, sd, _, _, _ = _constants(robot)
     dtype = jnp.result_type(chains[0]["q_h"])
-    d_n_a, d_n_b, d_z, alpha, beta = [], [], [], [], []
+    ds, d_n_a, d_n_b, d_z, alpha, beta = [], [], [], [], [], []
     for a, b in _PAIRS:
         d = tuple(chains[b]["point"][k] - chains[a]["point"][k] for k in range(3))
+        ds.append(d)
 
         def d_dot_w(i, d=d):
             ch = chains[i]
@@ -230,7 +233,7 @@ def multiplier_system_soa(robot: Robot, chains) -> dict:
     row_norms = [jnp.sqrt(jnp.maximum(alpha[k] ** 2 + beta[k] ** 2, tiny)) for k in range(3)]
     conditioning = jnp.abs(det) / (row_norms[0] * row_norms[1] * row_norms[2])
     ok = conditioning > jnp.finfo(dtype).eps
-    return dict(d_n_a=d_n_a, d_n_b=d_n_b, d_z=d_z, alpha=alpha, beta=beta, ok=ok,
+    return dict(d=ds, d_n_a=d_n_a, d_n_b=d_n_b, d_z=d_z, alpha=alpha, beta=beta, det=det, ok=ok,
                 safe_det=jnp.where(ok, det, 1.0), conditioning=conditioning,
                 keep=jnp.isfinite(robot.rod_length))
 

@@ -24,25 +24,31 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .fast_dynamics import _PAIRS, FastResult, _constants, dynamics_from_chains_soa, materialize
+from .fast_dynamics import (
+    _PAIRS,
+    FastResult,
+    _constants,
+    dynamics_from_chains_soa,
+    materialize,
+    multiplier_system_soa,
+)
 from .robot import Robot
 
 _FK_MAX_STEP = 0.5
 """Largest Newton step [rad], as :func:`ttrs_jax.forward_kinematics`."""
 
 
-def _cyclic_solve(alpha, beta, rhs):
-    """x [3 components] with A x = rhs for A = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]], and
-    det A. Where |det| <= ``floor`` the caller replaces the result (double-where)."""
+def _cyclic_adjugate_times(alpha, beta, rhs):
+    """adj(A) rhs (3 components) for A = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]], so that
+    A x = rhs has x = adj(A) rhs / det A (the caller guards det, double-where)."""
     a0, a1, a2 = alpha
     b0, b1, b2 = beta
     r0, r1, r2 = rhs
-    det = b0 * b1 * b2 - a0 * a1 * a2
     return (
         a1 * a2 * r0 + a2 * b0 * r1 + b0 * b1 * r2,
         b1 * b2 * r0 + a0 * a2 * r1 + a0 * b1 * r2,
         a1 * b2 * r0 + b0 * b2 * r1 + a0 * a1 * r2,
-    ), det
+    )
 
 
 def _guiding_points(robot: Robot, q_h, q_v, c, s):
@@ -59,17 +65,11 @@ def _guiding_points(robot: Robot, q_h, q_v, c, s):
     )
 
 
-def _closure_rows(robot: Robot, points, c, s):
-    """d_k = A_b - A_a and the A_u coefficients alpha_k, beta_k of the three pairs."""
-    cd, sd, _, _, _ = _constants(robot)
-    length = robot.rod_length
-    ds, alpha, beta = [], [], []
-    for a, b in _PAIRS:
-        d = tuple(points[b][k] - points[a][k] for k in range(3))
-        ds.append(d)
-        alpha.append(2.0 * length * ((d[0] * cd[a] + d[1] * sd[a]) * s[a] + d[2] * c[a]))
-        beta.append(2.0 * length * ((d[0] * cd[b] + d[1] * sd[b]) * s[b] + d[2] * c[b]))
-    return ds, alpha, beta
+def _closure_system(robot: Robot, q_h, c, s, points) -> dict:
+    """:func:`ttrs_jax.fast_dynamics.multiplier_system_soa` (d_k, alpha_k, beta_k, det, ok, ...)
+    from the guiding points and the rod angles' cosines and sines."""
+    geometry = [dict(point=points[i], s=s[i], c=c[i], q_h=q_h[i]) for i in range(3)]
+    return multiplier_system_soa(robot, geometry)
 
 
 def _side_lengths_sq(robot: Robot):
@@ -95,15 +95,16 @@ def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
     def residuals(u):
         c, s = materialize(([jnp.cos(x) for x in u], [jnp.sin(x) for x in u]), keep)
         points = _guiding_points(robot, q_h, q_v, c, s)
-        ds, alpha, beta = _closure_rows(robot, points, c, s)
-        f = [d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - side for d, side in zip(ds, sides, strict=True)]
-        return f, alpha, beta, points
+        system = _closure_system(robot, q_h, c, s, points)
+        f = [d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - side
+             for d, side in zip(system["d"], sides, strict=True)]
+        return f, system, points
 
     def newton_step(_, u):
-        f, alpha, beta, _ = residuals(u)
-        step, det = _cyclic_solve(alpha, beta, f)
-        ok = jnp.abs(det) > 1e-30
-        safe = jnp.where(ok, det, 1.0)
+        f, system, _ = residuals(u)
+        step = _cyclic_adjugate_times(system["alpha"], system["beta"], f)
+        ok = jnp.abs(system["det"]) > 1e-30  # as the reference's damped Newton step
+        safe = jnp.where(ok, system["det"], 1.0)
         step = [jnp.where(ok, x / safe, 0.0) for x in step]
         biggest = jnp.maximum(jnp.maximum(jnp.abs(step[0]), jnp.abs(step[1])), jnp.abs(step[2]))
         scale = jnp.minimum(1.0, _FK_MAX_STEP / jnp.maximum(biggest, 1e-30))
@@ -112,7 +113,7 @@ def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
     # A loop, not unrolled: XLA's CPU backend would fuse the unrolled iterations into one loop
     # and recompute every earlier iteration in it.
     u = jax.lax.fori_loop(0, iterations, newton_step, u)
-    f, _, _, points = residuals(u)
+    f, _, points = residuals(u)
     residual = jnp.maximum(jnp.maximum(jnp.abs(f[0]), jnp.abs(f[1])), jnp.abs(f[2]))
     tol = 1e3 * jnp.finfo(dtype).eps * robot.platform_radius**2
     _, _, px, py, _ = _constants(robot)
@@ -141,15 +142,11 @@ def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_a
     qdd_v = [actuated_accelerations[i + 3] for i in range(3)]
     c, s = [jnp.cos(x) for x in u], [jnp.sin(x) for x in u]
     points = _guiding_points(robot, q_h, q_v, c, s)
-    ds, alpha, beta = _closure_rows(robot, points, c, s)
-    _, det = _cyclic_solve(alpha, beta, (0.0, 0.0, 0.0))
-    tiny = jnp.finfo(jnp.result_type(det)).tiny
-    norms = [jnp.sqrt(jnp.maximum(alpha[k] ** 2 + beta[k] ** 2, tiny)) for k in range(3)]
-    ok = jnp.abs(det) / (norms[0] * norms[1] * norms[2]) > jnp.finfo(jnp.result_type(det)).eps
-    safe = jnp.where(ok, det, 1.0)
+    system = _closure_system(robot, q_h, c, s, points)
+    ds, ok, safe = system["d"], system["ok"], system["safe_det"]
 
-    def solve(rhs):
-        x, _ = _cyclic_solve(alpha, beta, rhs)
+    def solve(rhs):  # A_u x = rhs; identity where A_u is singular (as the reference)
+        x = _cyclic_adjugate_times(system["alpha"], system["beta"], rhs)
         return [jnp.where(ok, x[k] / safe, rhs[k]) for k in range(3)]
 
     def horizontal(value, i):  # value n_i + (.) k: the x, y components of value * n_i
