@@ -60,9 +60,10 @@ import scipy.linalg
 
 import ttrs_jax as tj
 from ttrs_jax.io import InputError
+from ttrs_jax.linalg3 import solve3
 from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
 from ttrs_jax.rigid_bodies import RigidBodyInertias, rigid_body_inverse_dynamics
-from ttrs_jax.rotations import matrix_to_euler_zyx
+from ttrs_jax.rotations import angular_velocity_acceleration
 from ttrs_jax.workspace import WorkspaceError
 
 from .estimate import (
@@ -166,27 +167,41 @@ def payload_regressor(robot: tj.Robot, pose, pose_dot, pose_ddot) -> jax.Array:
 
 def pose_from_joints(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
     """Platform pose, pose_dot, pose_ddot [6] each from joints [9] and the actuated velocities and
-    accelerations [6] (o = sum w_i A_i, R maps the platform-frame triangle onto the A_i)."""
-    _, points = tj.chain_points(robot, joints)
-    centre = tj.payload_weights(robot) @ points
-    p = tj.platform_point_offsets(robot)
+    accelerations [6].
 
-    def frame(x):
-        d1, d2 = x[1] - x[0], x[2] - x[0]
-        return jnp.stack([d1, d2, jnp.cross(d1, d2)], axis=1)
+    The passive rates come from the closure (:func:`ttrs_jax.joint_state_from_actuated`), the
+    guiding points' velocities and accelerations by forward-mode AD of A_i(q) along the motion,
+    the pose from :func:`ttrs_jax.pose_from_guiding_points`. The platform is rigid and o = sum w_i A_i
+    is one of its points: with r_i = A_i - o, v_i - v_o = omega x r_i, so
+    (sum_i |r_i|^2 1 - r_i r_i^T) omega = sum_i r_i x (v_i - v_o), and likewise for epsilon with
+    a_i - a_o - omega x (omega x r_i); the Euler rates solve omega = E rates and epsilon =
+    E rates_dot + dE/dt rates. Every solve is a closed-form 3x3 (no batched LAPACK under vmap).
+    """
+    state = tj.joint_state_from_actuated(robot, joints, actuated_velocities, actuated_accelerations)
+    qd, qdd = state.joint_velocities, state.joint_accelerations
 
-    rotation = frame(points) @ jnp.linalg.inv(frame(p))
-    pose = jnp.concatenate([centre, matrix_to_euler_zyx(rotation)])
-    zeros = jnp.zeros_like(pose)
+    def points(q):
+        return tj.chain_points(robot, q)[1]
 
-    def velocities(pd):
-        return tj.joint_kinematics(robot, pose, pd, zeros).joint_velocities[:6]
+    def points_rate(q):
+        return jax.jvp(points, (q,), (qd,))[1]
 
-    jac = jax.jacfwd(velocities)(zeros)
-    pose_dot = jnp.linalg.solve(jac, actuated_velocities)
-    bias = tj.joint_kinematics(robot, pose, pose_dot, zeros).joint_accelerations[:6]
-    pose_ddot = jnp.linalg.solve(jac, actuated_accelerations - bias)
-    return pose, pose_dot, pose_ddot
+    a, v = jax.jvp(points, (joints,), (qd,))
+    acc = jax.jvp(points_rate, (joints,), (qd,))[1] + jax.jvp(points, (joints,), (qdd,))[1]
+    pose = tj.pose_from_guiding_points(robot, a)
+    w = tj.payload_weights(robot)
+    o_dot, o_ddot = w @ v, w @ acc
+    r = a - w @ a
+    spread = jnp.sum(r * r) * jnp.eye(3, dtype=r.dtype) - r.T @ r
+    omega = solve3(spread, jnp.sum(jnp.cross(r, v - o_dot), axis=0))
+    centripetal = jnp.cross(omega, jnp.cross(omega, r))
+    eps = solve3(spread, jnp.sum(jnp.cross(r, acc - o_ddot - centripetal), axis=0))
+    angles, zeros = pose[3:], jnp.zeros(3, dtype=pose.dtype)
+    euler = jax.jacfwd(lambda rates: angular_velocity_acceleration(angles, rates, zeros)[0])(zeros)
+    angles_dot = solve3(euler, omega)
+    bias = angular_velocity_acceleration(angles, angles_dot, zeros)[1]
+    angles_ddot = solve3(euler, eps - bias)
+    return (pose, jnp.concatenate([o_dot, angles_dot]), jnp.concatenate([o_ddot, angles_ddot]))
 
 
 def payload_regressor_from_joints(robot: tj.Robot, joints, actuated_velocities,
