@@ -1,5 +1,7 @@
 """The ``ttrs simulate`` command: outputs, CSV inputs, and clean failures on bad input."""
 
+import os
+import stat
 import subprocess
 import sys
 
@@ -31,6 +33,12 @@ def test_simulate_helix_writes_csv_plot_and_summary(tmp_path, capsys):
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     text = capsys.readouterr().out
     assert "peak |Q|" in text and "Q6" in text
+    # Outputs get the permissions of a plain open() (atomic writes must not leave them 0600).
+    umask = os.umask(0)
+    os.umask(umask)
+    for path in (out, plot):
+        assert stat.S_IMODE(path.stat().st_mode) == 0o666 & ~umask
+    assert not list(tmp_path.glob(".*"))  # no temporary files left
 
 
 def write_pose_csv(path, t, poses, derivatives=()):

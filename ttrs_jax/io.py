@@ -17,11 +17,17 @@ from pathlib import Path
 
 import numpy as np
 
-from .robot import atomic_write_text
-
 
 class InputError(ValueError):
     """A malformed input file or argument; the message is one line and names the problem."""
+
+
+def _plain_permissions(path: Path) -> None:
+    """Give ``path`` the mode a plain ``open(path, "w")`` would (0666 & ~umask); mkstemp's 0600
+    would leave outputs unreadable to the user's group."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
 
 
 @contextlib.contextmanager
@@ -36,9 +42,16 @@ def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     os.close(fd)
     try:
         yield Path(tmp)
+        _plain_permissions(Path(tmp))
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: never a partial file."""
+    with atomic_output(path) as tmp:
+        tmp.write_text(text)
 
 
 def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[str, np.ndarray]:

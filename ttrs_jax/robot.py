@@ -9,13 +9,14 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .io import atomic_write_text
 
 
 class RobotFileError(ValueError):
@@ -257,19 +258,6 @@ def robot_to_toml(robot: Robot, extra_tables: str = "") -> str:
         f"viscous = {_toml_value(robot.viscous_friction)}\n"
     )
     return text + ("\n" + extra_tables if extra_tables else "")
-
-
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename: never a partial file."""
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent or ".", prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def save_robot(robot: Robot, path: str | os.PathLike, extra_tables: str = "") -> None:
