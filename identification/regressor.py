@@ -283,6 +283,8 @@ def accumulate(
                 i = start + int(np.argmax(bad))
                 raise _failure(robot, np.asarray(times), positions, velocities, accelerations, i,
                                source) from None
+            if dtype == np.float32:  # sums in float64: see _host_normal_equations
+                g, b, e = _host_normal_equations(y, chunk[3], mask)
             gram += np.asarray(g, dtype=float)
             moment += np.asarray(b, dtype=float)
             energy += np.asarray(e, dtype=float)
@@ -300,6 +302,16 @@ def accumulate(
     if keep is not None and kept_y:
         extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
     return NormalEquations(gram, moment, energy, n), extra
+
+
+def _host_normal_equations(y, forces, mask):
+    """A chunk's normal equations summed in float64 on the host from a float32 regressor: in
+    float32 the sums over a chunk of the gravity-dominated mass columns lose the information that
+    separates those masses (measured: estimates 2 std off the float64 ones)."""
+    y = np.asarray(y, dtype=float)[np.asarray(mask)]
+    forces = np.asarray(forces, dtype=float)[np.asarray(mask)]
+    return (np.einsum("cjp,cjq->jpq", y, y), np.einsum("cjp,cj->jp", y, forces),
+            np.einsum("cj,cj->j", forces, forces))
 
 
 def _renumber(message: str, offset: int, stride: int) -> str:

@@ -247,3 +247,15 @@ def test_noise_free_frictionless_log_recovers_the_masses():
     theta = np.asarray(est.theta)
     np.testing.assert_allclose(theta[:9], np.asarray(parameter_vector(robot))[:9], rtol=1e-3)
     assert np.all(theta[9:] >= 0) and np.all(theta[9:] < 1e-3)
+
+
+def test_float32_identification_matches_float64(exciting):
+    """float32 regressor, normal equations summed in float64 on the host: same estimates."""
+    log, _, result = exciting
+    robot32 = tj.paper_robot().astype(jnp.float32)
+    assert robot32.gravity.dtype == jnp.float32
+    result32 = identify(log, robot32)
+    est, est32 = result.estimate, result32.estimate
+    assert est32.base.rank == est.base.rank
+    z = (est32.theta - est.theta) / est.std
+    assert np.max(np.abs(z)) < 0.05, z
