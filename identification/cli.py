@@ -14,7 +14,7 @@ def _identify(args) -> int:
     from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
     from .log import read_log
-    from .pipeline import identify, mass_prior_std
+    from .pipeline import DEFAULT_MASS_PRIOR_FLOOR, identify, mass_prior_std
     from .report import payload_inertia_text, pose_check_text, status, write_report, write_robot_file
 
     if args.mass_prior is None and args.mass_prior_floor is not None:
@@ -22,17 +22,16 @@ def _identify(args) -> int:
     if args.payload_radius is not None and not args.payload_inertia:
         raise InputError("--payload-radius needs --payload-inertia")
     robot = tj.load_robot(args.robot)
-    floor = {} if args.mass_prior_floor is None else {"mass_prior_floor": args.mass_prior_floor}
+    floor = DEFAULT_MASS_PRIOR_FLOOR if args.mass_prior_floor is None else args.mass_prior_floor
     if args.mass_prior is not None:
-        mass_prior_std(robot, args.mass_prior, *floor.values())  # bad values: fail before the log
+        mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
     log = read_log(args.log)
     progress = not args.no_progress and len(log) > 100_000
     result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
                       decimate=args.decimate, chunk_size=args.chunk_size, progress=progress,
-                      mass_prior=args.mass_prior, **floor,
+                      mass_prior=args.mass_prior, mass_prior_floor=floor,
                       check_pose_columns=not args.ignore_pose,
-                      **({"payload_inertia": True, "payload_radius": args.payload_radius}
-                         if args.payload_inertia else {}))
+                      payload_inertia=args.payload_inertia, payload_radius=args.payload_radius)
     if args.report:
         write_report(result, args.report)
     write_robot_file(result, args.out)
