@@ -147,7 +147,8 @@ class Estimate:
     With a mass prior: prior_std [21] (inf where no prior), theta / theta_linear / std /
     covariance are the posterior's (finite also for unidentifiable masses, which the prior
     supplies), identifiable / combinations / condition_number stay those of the log alone, and
-    model_theta [21] (= theta) is used for predictions. Both are None without a prior.
+    predictions use theta itself (without a prior: the base-parameter model). prior_std is None
+    without a prior.
     """
 
     theta: np.ndarray
@@ -164,7 +165,6 @@ class Estimate:
     theta_base: np.ndarray
     refinement: str
     prior_std: np.ndarray | None = None
-    model_theta: np.ndarray | None = None
 
     @property
     def prior_dominated(self) -> tuple[str, ...]:
@@ -190,8 +190,8 @@ class Estimate:
 
     def residual_sum_of_squares(self, normal: NormalEquations) -> np.ndarray:
         """Per-actuator RSS [6] of the base model on another segment's normal equations."""
-        if self.model_theta is not None:
-            return normal.residual_sum_of_squares(self.model_theta)
+        if self.prior_std is not None:
+            return normal.residual_sum_of_squares(self.theta)
         b = self.base.independent
         t = self.theta_base
         return normal.energy - 2 * normal.moment[:, b] @ t + np.einsum(
@@ -199,21 +199,48 @@ class Estimate:
 
     def predicted_forces(self, regressor_samples: np.ndarray) -> np.ndarray:
         """Q [N, 6] from a regressor [N, 6, 21] with the base-parameter model."""
-        if self.model_theta is not None:
-            return regressor_samples @ self.model_theta
+        if self.prior_std is not None:
+            return regressor_samples @ self.theta
         return regressor_samples[:, :, self.base.independent] @ self.theta_base
 
 
-def _weighted_solve(normal: NormalEquations, b_idx, sigma):
-    g = np.einsum("j,jpq->pq", 1.0 / sigma**2, normal.gram[:, b_idx][:, :, b_idx])
-    m = np.einsum("j,jp->p", 1.0 / sigma**2, normal.moment[:, b_idx])
-    cho = scipy.linalg.cho_factor(g)
-    return scipy.linalg.cho_solve(cho, m), g
+def weighted_least_squares(normal: NormalEquations, free, fixed=(), fixed_values=()):
+    """OLS, then two per-actuator WLS passes with sigma_j from the previous residuals
+    (dof = N - P/6), on the columns ``free`` (indices) of ``normal``, the columns ``fixed``
+    (indices) held at ``fixed_values``.
 
+    Returns (values [P], information H = sum_j G_j / sigma_j^2 [P, P], covariance H^-1,
+    sigma [6], residual sums of squares [6]); solves are column-scaled.
+    """
+    free, fixed = np.asarray(free, dtype=int), np.asarray(fixed, dtype=int)
+    fixed_values = np.asarray(fixed_values, dtype=float)
+    gram = normal.gram[:, free][:, :, free]
+    mom, energy = normal.moment[:, free], normal.energy
+    if fixed.size:
+        mom = mom - normal.gram[:, free][:, :, fixed] @ fixed_values
+        energy = energy - 2 * normal.moment[:, fixed] @ fixed_values + np.einsum(
+            "jpq,p,q->j", normal.gram[:, fixed][:, :, fixed], fixed_values, fixed_values)
+    dof = max(normal.count - free.size / 6.0, 1.0)
 
-def _base_rss(normal, b_idx, t):
-    return normal.energy - 2 * normal.moment[:, b_idx] @ t + np.einsum(
-        "jpq,p,q->j", normal.gram[:, b_idx][:, :, b_idx], t, t)
+    def solve(sigma):
+        h = np.einsum("j,jpq->pq", 1.0 / sigma**2, gram)
+        s = 1.0 / np.sqrt(np.diag(h))
+        hs = h * np.outer(s, s)
+        t = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(hs),
+                                       s * np.einsum("j,jp->p", 1.0 / sigma**2, mom))
+        cov = scipy.linalg.inv(hs) * np.outer(s, s)
+        return t, h, 0.5 * (cov + cov.T)
+
+    def rss(t):
+        return np.maximum(energy - 2 * mom @ t + np.einsum("jpq,p,q->j", gram, t, t), 0.0)
+
+    sigma = np.ones(6)
+    t, h, cov = solve(sigma)
+    for _ in range(2):
+        sigma = np.sqrt(rss(t) / dof)
+        sigma = np.maximum(sigma, 1e-12 * max(sigma.max(), 1e-300))
+        t, h, cov = solve(sigma)
+    return t, h, cov, sigma, rss(t)
 
 
 def _refine(theta_hat, info, positive, std, names):
@@ -305,17 +332,7 @@ def _data_estimate(normal: NormalEquations, prior_theta, tolerance: float) -> Es
         raise _excitation_error(base)
     b_idx = base.independent
     n = normal.count
-    dof = max(n - base.rank / 6.0, 1.0)
-    sigma = np.ones(6)
-    theta_b, _ = _weighted_solve(normal, b_idx, sigma)  # OLS
-    for _ in range(2):  # WLS with sigma_j from the previous residuals
-        rss = np.maximum(_base_rss(normal, b_idx, theta_b), 0.0)
-        sigma = np.sqrt(rss / dof)
-        sigma = np.maximum(sigma, 1e-12 * max(sigma.max(), 1e-300))
-        theta_b, info = _weighted_solve(normal, b_idx, sigma)
-    rss = np.maximum(_base_rss(normal, b_idx, theta_b), 0.0)
-    cov_b = scipy.linalg.inv(info)
-    cov_b = 0.5 * (cov_b + cov_b.T)
+    theta_b, info, cov_b, sigma, rss = weighted_least_squares(normal, b_idx)
     std_b = np.sqrt(np.maximum(np.diag(cov_b), 0.0))
 
     d_idx = base.dependent
@@ -410,7 +427,7 @@ def _posterior(est: Estimate, normal: NormalEquations, prior_theta, prior_std) -
         covariance=covariance, residual_rms=np.sqrt(rss / normal.count),
         refinement=refinement.replace("weighted LS", "MAP (weighted LS + mass prior)")
         .replace("negative LS", "negative MAP"),
-        prior_std=prior_std, model_theta=theta.copy(),
+        prior_std=prior_std,
     )
 
 

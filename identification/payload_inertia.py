@@ -56,7 +56,6 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 
 import ttrs_jax as tj
 from ttrs_jax.io import InputError
@@ -71,6 +70,7 @@ from .estimate import (
     POORLY_DETERMINED_RELATIVE_STD,
     RANK_TOLERANCE,
     base_parameters,
+    weighted_least_squares,
 )
 from .regressor import NormalEquations, chunk_regressor, padded_chunks
 
@@ -257,39 +257,6 @@ def accumulate_joint(robot: tj.Robot, positions, velocities, accelerations, forc
 # Estimation
 
 
-def _wls(normal: NormalEquations, free, fixed_values, fixed):
-    """OLS then two per-actuator WLS passes on the ``free`` columns, the ``fixed`` ones at
-    ``fixed_values``. Returns (values [free], covariance, sigma [6], rss [6])."""
-    g_all, b_all = normal.gram, normal.moment
-    shift = g_all[:, :, fixed][:, free] @ fixed_values if fixed.any() else 0.0  # [6, free]
-    gram = g_all[:, free][:, :, free]
-    mom = b_all[:, free] - shift
-    energy = (normal.energy - 2 * b_all[:, fixed] @ fixed_values + np.einsum(
-        "jpq,p,q->j", g_all[:, fixed][:, :, fixed], fixed_values, fixed_values)
-        if fixed.any() else normal.energy)
-    dof = max(normal.count - free.sum() / 6.0, 1.0)
-    sigma = np.ones(6)
-
-    def solve(sigma):
-        h = np.einsum("j,jpq->pq", 1.0 / sigma**2, gram)
-        s = 1.0 / np.sqrt(np.diag(h))
-        hs = h * np.outer(s, s)
-        t = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(hs),
-                                       s * np.einsum("j,jp->p", 1.0 / sigma**2, mom))
-        cov = scipy.linalg.inv(hs) * np.outer(s, s)
-        return t, 0.5 * (cov + cov.T)
-
-    def rss(t):
-        return np.maximum(energy - 2 * mom @ t + np.einsum("jpq,p,q->j", gram, t, t), 0.0)
-
-    t, cov = solve(sigma)
-    for _ in range(2):
-        sigma = np.sqrt(rss(t) / dof)
-        sigma = np.maximum(sigma, 1e-12 * max(sigma.max(), 1e-300))
-        t, cov = solve(sigma)
-    return t, cov, sigma, rss(t)
-
-
 def _physical_scales(mass: float, radius: float) -> np.ndarray:
     """Sizes [10] a pi entry can physically have for a payload of ``mass`` within ``radius`` of o
     (inf for the mass itself, which follows the base-parameter rule alone)."""
@@ -380,7 +347,8 @@ def estimate_payload_inertia(normal: NormalEquations, robot: tj.Robot, validatio
     independent, dependent, beta = split.independent, split.dependent, split.beta
     fixed = np.zeros(N_JOINT, dtype=bool)
     fixed[dependent] = True
-    values, cov, sigma, rss = _wls(normal, ~fixed, prior[fixed], fixed)
+    values, _, cov, sigma, rss = weighted_least_squares(
+        normal, np.flatnonzero(~fixed), np.flatnonzero(fixed), prior[fixed])
     std_free = np.sqrt(np.maximum(np.diag(cov), 0.0))
     # Independent parameters shifted by a dependent one (at its prior value) by more than
     # COMBINATION_TOLERANCE of their std are in an unidentified combination.
@@ -392,7 +360,8 @@ def estimate_payload_inertia(normal: NormalEquations, robot: tj.Robot, validatio
     radius = float(robot.platform_radius if payload_radius is None else payload_radius)
     platform = float(robot.platform_mass)
     for _ in range(N_JOINT):  # drop pi entries with std above their physical scale, re-solve
-        values, cov, sigma, rss = _wls(normal, ~fixed, prior[fixed], fixed)
+        values, _, cov, sigma, rss = weighted_least_squares(
+            normal, np.flatnonzero(~fixed), np.flatnonzero(fixed), prior[fixed])
         theta = prior.copy()
         theta[~fixed] = values
         std = np.full(N_JOINT, np.inf)
