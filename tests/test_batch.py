@@ -68,25 +68,32 @@ def test_fast_dynamics_equals_reference_float64():
                                ref.actuator_forces[3], atol=1e-10)
 
 
-def test_float32_gradients_finite_at_the_workspace_edge():
+def test_float32_values_and_gradients_finite_at_and_beyond_the_workspace_edge():
     """float32: just out of reach the rows of A_u are ~1e-7; their products underflowed and made
-    the multiplier gradients NaN before the solve used unit rows. Both implementations, poses
-    and robot parameters, with and without velocity."""
+    the multiplier gradients NaN before the solve used unit rows. Far out of reach with velocity,
+    1 / sin u (1e6) squared overflowed the forces before invalid chains were computed with a
+    vertical rod (usable_rod). Both implementations, poses and robot parameters, the sum and the
+    sum of squares of the forces, at rest and moving."""
     from ttrs_jax.dynamics import multiplier_conditioning
 
     robot = tj.paper_robot().astype(jnp.float32)
-    for x in (0.51, 0.55, 0.6, -0.25):
-        pose = jnp.array([x, 0.02, 0.45, 0.1, -0.05, 0.2], jnp.float32)
-        for speed in (0.0, 1.0):
-            rate = jnp.full(6, speed, jnp.float32)
-            for f in (tj.inverse_dynamics, fast_inverse_dynamics):
-                def total(r, p, f=f, rate=rate):
-                    return f(r, p, rate, rate).sum()
+    cases = [(x, z, v) for x in (0.51, 0.55, 0.6, -0.25, 1.0, -10.0, 1e3) for z in (0.45, 5.0, -3.0)
+             for v in (0.0, 1.0, 10.0)]
+    poses = jnp.array([[x, 0.02, z, 0.1, -0.05, 0.2] for x, z, _ in cases], jnp.float32)
+    rates = jnp.array([[v] * 6 for *_, v in cases], jnp.float32)
+    for f in (tj.inverse_dynamics, fast_inverse_dynamics):
+        for power in (1, 2):
+            def total(r, p, v, f=f, power=power):
+                return jnp.sum(f(r, p, v, v) ** power)
 
-                g_pose = jax.jit(jax.grad(total, argnums=1))(robot, pose)
-                g_robot = jax.jit(jax.grad(total))(robot, pose)
-                assert g_pose.dtype == jnp.float32 and np.isfinite(g_pose).all(), (x, speed, f)
-                assert all(np.isfinite(leaf).all() for leaf in jax.tree_util.tree_leaves(g_robot))
+            value = jax.jit(jax.vmap(total, (None, 0, 0)))(robot, poses, rates)
+            g_pose = jax.jit(jax.vmap(jax.grad(total, argnums=1), (None, 0, 0)))(robot, poses, rates)
+            g_robot = jax.jit(jax.vmap(jax.grad(total), (None, 0, 0)))(robot, poses, rates)
+            assert g_pose.dtype == jnp.float32
+            finite = np.isfinite(value) & np.isfinite(g_pose).all(1)
+            for leaf in jax.tree_util.tree_leaves(g_robot):
+                finite &= np.isfinite(np.asarray(leaf)).reshape(len(cases), -1).all(1)
+            assert finite.all(), (f, power, [c for c, ok in zip(cases, finite, strict=True) if not ok])
     # the unit-row conditioning equals |det| / prod(row norms) where that is representable
     jac = jnp.asarray(np.random.default_rng(0).normal(size=(3, 9)))
     a_u = jac[:, 6:]

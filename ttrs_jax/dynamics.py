@@ -16,13 +16,11 @@ import jax
 import jax.numpy as jnp
 
 from .closure import constraint_jacobian
-from .kinematics import JointState, joint_kinematics
+from .kinematics import MIN_ROD_SINE, JointState, joint_kinematics
 from .linalg3 import det3, solve3
 from .lumped import lumped_generalized_forces
 from .robot import Robot
 
-MIN_ROD_SINE = 1e-3
-"""sin u_i below this (rod within 0.06 deg of horizontal) is a singular configuration of chain i."""
 MIN_CONDITIONING = 1e-6
 """A multiplier-system conditioning below this is treated as singular."""
 

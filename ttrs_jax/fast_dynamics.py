@@ -23,8 +23,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .dynamics import MIN_CONDITIONING, MIN_ROD_SINE
-from .kinematics import _MIN_SINE_SQ, payload_weights
+from .dynamics import MIN_CONDITIONING
+from .kinematics import _MIN_SINE_SQ, MIN_ROD_SINE, payload_weights, usable_rod
 from .robot import Robot
 from .trig import sincos
 
@@ -113,7 +113,9 @@ def inverse_dynamics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> FastResult:
 
 def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict, ...]:
     """Stage 1 (eq. 2-7): per chain i, a dict of components of the joint state and of the
-    guiding-point and rod-point accelerations, from SoA pose inputs [6, ...].
+    guiding-point and rod-point accelerations, from SoA pose inputs [6, ...]. ``cos_u``, ``sin_u``
+    are the geometry's (for validity), ``c``, ``s`` those the chain is computed with (a vertical
+    rod where sin u_i < MIN_ROD_SINE, as :func:`ttrs_jax.kinematics.usable_rod`).
 
     :mod:`ttrs_jax.batch` compiles stages 1 and 2 together; the shared trigonometry is stored
     once (:func:`materialize`), since XLA's CPU backend would otherwise recompute it in every
@@ -162,8 +164,9 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
             return -v[0] * sd[i] + v[1] * cd[i]
 
         # Eq. (3)-(4): joints; eq. (6)-(7) solved per chain with J = [n, k, l w].
-        cos_u = (base_radius - along_e(pos)) / length
-        sin_u = jnp.sqrt(jnp.maximum(1.0 - cos_u * cos_u, _MIN_SINE_SQ))
+        rod_cosine = (base_radius - along_e(pos)) / length
+        rod_sine = jnp.sqrt(jnp.maximum(1.0 - rod_cosine * rod_cosine, _MIN_SINE_SQ))
+        cos_u, sin_u = usable_rod(rod_cosine, rod_sine)  # a vertical rod where invalid
         q_h = along_n(pos)
         q_v = pos[2] - length * sin_u
         ud = along_e(vel) / (length * sin_u)
@@ -189,8 +192,8 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
             q_v + length * s,
         )
         chains.append(
-            dict(q_h=q_h, q_v=q_v, qd_h=qd_h, qd_v=qd_v, qdd_h=qdd_h, c=c, s=s, cos_u=cos_u,
-                 sin_u=sin_u, a_c=a_c, a_rod=a_rod, a_a=a_a, point=point)
+            dict(q_h=q_h, q_v=q_v, qd_h=qd_h, qd_v=qd_v, qdd_h=qdd_h, c=c, s=s, cos_u=rod_cosine,
+                 sin_u=rod_sine, a_c=a_c, a_rod=a_rod, a_a=a_a, point=point)
         )
     return tuple(chains)
 

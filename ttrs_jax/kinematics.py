@@ -26,6 +26,21 @@ from .rotations import angular_velocity_acceleration, euler_zyx_matrix
 # beyond the workspace edge, where the pose is flagged unreachable instead.
 _MIN_SINE_SQ = 1e-12
 
+MIN_ROD_SINE = 1e-3
+"""sin u_i below this (rod within 0.06 deg of horizontal) is a singular configuration of chain i."""
+
+
+def usable_rod(cos_u, sin_u):
+    """(cos, sin) to compute chain i with: the rod's own where sin u_i >= MIN_ROD_SINE, else those
+    of a vertical rod (0, 1) at the same guiding point.
+
+    Double-where: at and beyond the edge the sample is invalid anyway, and 1 / sin u (up to 1e6)
+    squared in the accelerations overflowed float32 forces and their gradients (NaN) for poses far
+    out of reach with velocity. The reported rod cosines and sines stay the geometry's own.
+    """
+    usable = sin_u >= MIN_ROD_SINE
+    return jnp.where(usable, cos_u, 0.0), jnp.where(usable, sin_u, 1.0)
+
 
 class JointState(NamedTuple):
     """Joint-space state of the nine generalized coordinates (q1..q6 [m], u1..u3 [rad]).
@@ -91,11 +106,14 @@ def chain_inverse_kinematics(robot: Robot, points, point_velocities, point_accel
     q_{i+3} = Z_i - l sin u_i. Velocities and accelerations solve eq. (6)-(7) in closed form,
     J_i qd_i = dA_i and J_i qdd_i = ddA_i + l ud_i^2 lhat_i with J_i = [n_i, k, l w_i],
     w_i = dlhat_i/du_i = (sin u_i e_i + cos u_i k): n_i, e_i and k pick the three components.
+    A chain with sin u_i < MIN_ROD_SINE (invalid) is computed with a vertical rod
+    (:func:`usable_rod`).
     """
     e, n = chain_axes(robot)
     length = robot.rod_length
-    cos_u = (robot.base_radius - jnp.sum(points * e, axis=1)) / length
-    sin_u = jnp.sqrt(jnp.maximum(1.0 - cos_u**2, _MIN_SINE_SQ))
+    rod_cosines = (robot.base_radius - jnp.sum(points * e, axis=1)) / length
+    rod_sines = jnp.sqrt(jnp.maximum(1.0 - rod_cosines**2, _MIN_SINE_SQ))
+    cos_u, sin_u = usable_rod(rod_cosines, rod_sines)
     q_h = jnp.sum(points * n, axis=1)
     q_v = points[:, 2] - length * sin_u
     u = jnp.arctan2(sin_u, cos_u)
@@ -111,9 +129,9 @@ def chain_inverse_kinematics(robot: Robot, points, point_velocities, point_accel
         joints=jnp.concatenate([q_h, q_v, u]),
         joint_velocities=jnp.concatenate([qd_h, qd_v, ud]),
         joint_accelerations=jnp.concatenate([qdd_h, qdd_v, udd]),
-        rod_cosines=cos_u,
-        rod_sines=sin_u,
-        reachable=jnp.all(cos_u**2 < 1.0),
+        rod_cosines=rod_cosines,
+        rod_sines=rod_sines,
+        reachable=jnp.all(rod_cosines**2 < 1.0),
     )
 
 
