@@ -7,23 +7,35 @@ import sys
 
 
 def _identify(args) -> int:
+    import contextlib
     import math
     from pathlib import Path
 
     import ttrs_jax as tj
-    from ttrs_jax.io import InputError, atomic_outputs
+    from ttrs_jax.io import InputError, atomic_output, check_output_folder
     from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
     from .log import read_log
     from .pipeline import DEFAULT_MASS_PRIOR_FLOOR, identify, mass_prior_std
-    from .report import payload_inertia_text, pose_check_text, status, write_report, write_robot_file
+    from .report import (
+        condition_caution,
+        payload_inertia_text,
+        pose_check_text,
+        staged_report,
+        status,
+        write_robot_file,
+    )
 
     if args.mass_prior is None and args.mass_prior_floor is not None:
         raise InputError("--mass-prior-floor needs --mass-prior")
     if args.payload_radius is not None and not args.payload_inertia:
         raise InputError("--payload-radius needs --payload-inertia")
-    if args.report and Path(args.report).exists() and not Path(args.report).is_dir():
-        raise InputError(f"{args.report}: --report must be a folder, this is a file")
+    if args.report:
+        out, report = Path(args.out).resolve(), Path(args.report).resolve()
+        if out == report or report in out.parents or out in report.parents:
+            raise InputError(f"--out {args.out} and --report {args.report} overlap: give the "
+                             "robot file a path outside the report folder")
+        check_output_folder(args.report)  # before the fit, not after it
     robot = tj.load_robot(args.robot)
     floor = DEFAULT_MASS_PRIOR_FLOOR if args.mass_prior_floor is None else args.mass_prior_floor
     if args.mass_prior is not None:
@@ -35,10 +47,12 @@ def _identify(args) -> int:
                       mass_prior=args.mass_prior, mass_prior_floor=floor,
                       check_pose_columns=not args.ignore_pose,
                       payload_inertia=args.payload_inertia, payload_radius=args.payload_radius)
-    with atomic_outputs(args.out) as (out,):  # the robot file appears only if the report is made
-        write_robot_file(result, out)
-        if args.report:
-            write_report(result, args.report)
+    # the report is made first, and moved into place only once the robot file is
+    with staged_report(result, args.report) if args.report else contextlib.nullcontext() as commit:
+        with atomic_output(args.out) as out:
+            write_robot_file(result, out)
+        if commit:
+            commit()
     est = result.estimate
     print(f"{result.samples_fit} samples fitted, {result.samples_validation} held out "
           f"({result.sample_rate:.6g} Hz, cut-off {result.cutoff:.4g} Hz); rank "
@@ -58,6 +72,8 @@ def _identify(args) -> int:
             print(f"{name:<22}{est.theta[i]:>12.5g}{'-':>11}{'-':>11}  {PARAMETER_UNITS[i]}{flag}")
     for c in est.combinations:
         print(f"identified combination: {c.text()}")
+    if est.ill_conditioned:
+        print(f"caution: {condition_caution(est)}")
     rms = " ".join(f"{v:.3g}" for v in result.validation_rms)
     print(f"held-out force RMS per actuator [N]: {rms}")
     if result.pose_check is not None:

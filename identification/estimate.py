@@ -9,13 +9,20 @@ ICRA 1997; Swevers et al., IEEE Control Systems 2007):
 1. Base parameters: pivoted QR of the column-scaled regressor on the actual data (done on a square
    root of its Gram matrix, which has the same R). Columns whose part independent of the columns
    before them is below ``RANK_TOLERANCE`` of their norm are dependent: Y_D = Y_B beta, and only
-   the combinations theta_B + beta theta_D are identifiable. Every parameter taking part in such
-   a combination is reported unidentifiable, keeps its prior (input file) value, and the
-   combination is stated with its estimate.
+   the combinations theta_B + beta theta_D are identifiable. An independent parameter takes part
+   in such a combination when its column carries more than ``COMBINATION_TOLERANCE`` of the
+   dependent column on the scaled regressor (a dimensionless test of the log's geometry alone: it
+   depends neither on the force noise nor on the input file's values). Every parameter taking
+   part in a combination is reported unidentifiable, keeps its prior (input file) value, and the
+   combination is stated with its estimate. An independent parameter below the tolerance is
+   identified with the dependent parameters held at their input values (its estimate moves by
+   beta times their error).
 2. Ordinary least squares on the base parameters; per-actuator noise sigma_j^2 = RSS_j / (N - r/6)
    from its residuals; weighted least squares with weights 1/sigma_j (twice, re-estimating sigma).
 3. Covariance (sum_j G_j / sigma_j^2)^-1, standard deviations, relative standard deviations
    100 sigma_i / |theta_i| % (Gautier); parameters above ``POORLY_DETERMINED_RELATIVE_STD`` are named.
+   These count the force noise only, not errors of the regressor itself, which the condition
+   number amplifies: above ``HIGH_CONDITION_NUMBER`` the output says so (``ill_conditioned``).
 4. Refinement with ``jax.scipy.optimize.minimize`` (BFGS) of the weighted residual (exactly the
    quadratic form of the normal equations, since Q is linear in theta) with masses and friction
    coefficients >= 0 through theta_i = c_i phi_i^2, started from the weighted LS solution, then
@@ -52,12 +59,22 @@ from .regressor import NormalEquations
 
 RANK_TOLERANCE = 1e-4
 """Relative size |R_kk| / |R_00| of the scaled pivoted-QR diagonal below which a column is dependent."""
-COMBINATION_TOLERANCE = 0.1
-"""An independent parameter k counts as part of a combination (and is unidentifiable) when the
-dependent parameters at their prior values move it by more than this many of its standard
-deviations: max_l |beta_kl theta_prior_l| > COMBINATION_TOLERANCE std_k."""
+COMBINATION_TOLERANCE = 0.2
+"""An independent parameter k takes part in the combination of a dependent parameter l (and is
+unidentifiable) when |beta_kl| |Y_k| / |Y_l| > COMBINATION_TOLERANCE: on the column-scaled
+regressor, column k carries more than this share of the (unit-norm) dependent column l. Two
+collinear columns give 1; the spurious couplings that 1 um encoder noise adds to the exact
+platform-payload dependence of a pure translation stay below 0.1."""
 POORLY_DETERMINED_RELATIVE_STD = 10.0
 """Relative standard deviation [%] above which an identifiable parameter is named poorly determined."""
+HIGH_CONDITION_NUMBER = 1000.0
+"""Condition number of the column-scaled base regressor above which the output cautions that the
+std may understate the error. They count the force noise (and what the residuals show) only;
+errors of the regressor itself (encoder quantisation, filtered derivatives) are not random
+across the columns and are amplified by the condition number. Measured on a 3 s pure-translation
+log (condition number 5500, 1 um encoders): estimates within 1 std of the truth with 0.2 N force
+noise, 3.5 std off with 0.02 N; on a 3 s exciting log (condition number 660) within 3 std even at
+0.002 N."""
 PRIOR_DOMINATED_RATIO = 0.5
 """With a prior, an estimate whose posterior std exceeds this fraction of its prior std is named
 prior-dominated (the log reduced the prior's variance by less than a factor 4)."""
@@ -70,19 +87,33 @@ class ExcitationError(InputError):
 @dataclasses.dataclass(frozen=True)
 class BaseParameters:
     """independent [r] and dependent [21 - r] parameter indices (pivot order), beta [r, 21 - r]
-    in physical units (Y_D = Y_B beta: base parameter k = theta_B[k] + beta[k] . theta_D),
-    involved [21] bool (dependent; :func:`estimate` adds the independent ones in a
-    combination), scaled_diagonal [21] |R_kk|/|R_00|."""
+    in physical units (Y_D = Y_B beta: base parameter k = theta_B[k] + beta[k] . theta_D) and
+    beta_scaled [r, 21 - r] the same on the column-scaled regressor (dimensionless),
+    scaled_diagonal [21] |R_kk|/|R_00|."""
 
     independent: np.ndarray
     dependent: np.ndarray
     beta: np.ndarray
-    involved: np.ndarray
+    beta_scaled: np.ndarray
     scaled_diagonal: np.ndarray
 
     @property
     def rank(self) -> int:
         return int(self.independent.size)
+
+    @property
+    def coupled(self) -> np.ndarray:
+        """[r, 21 - r] bool: independent k takes part in the combination of dependent l
+        (|beta_scaled| > COMBINATION_TOLERANCE)."""
+        return np.abs(self.beta_scaled) > COMBINATION_TOLERANCE
+
+    @property
+    def involved(self) -> np.ndarray:
+        """[21] bool: dependent, or independent and in a combination (unidentifiable)."""
+        involved = np.zeros(self.scaled_diagonal.size, dtype=bool)
+        involved[self.dependent] = True
+        involved[self.independent[self.coupled.any(axis=1)]] = True
+        return involved
 
 
 def base_parameters(gram: np.ndarray, tolerance: float = RANK_TOLERANCE) -> BaseParameters:
@@ -107,11 +138,9 @@ def base_parameters(gram: np.ndarray, tolerance: float = RANK_TOLERANCE) -> Base
         if rank else np.zeros((0, dependent.size))
     )
     beta = beta_scaled / scale[independent][:, None] * scale[dependent][None, :]
-    involved = np.zeros(gram.shape[0], dtype=bool)
-    involved[dependent] = True
     scaled_diagonal = np.empty(gram.shape[0])
     scaled_diagonal[piv] = relative
-    return BaseParameters(independent, dependent, beta, involved, scaled_diagonal)
+    return BaseParameters(independent, dependent, beta, beta_scaled, scaled_diagonal)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -180,6 +209,11 @@ class Estimate:
     @property
     def unidentifiable(self) -> tuple[str, ...]:
         return tuple(n for n, ok in zip(PARAMETER_NAMES, self.identifiable, strict=True) if not ok)
+
+    @property
+    def ill_conditioned(self) -> bool:
+        """Condition number above HIGH_CONDITION_NUMBER: the std may understate the error."""
+        return not self.condition_number <= HIGH_CONDITION_NUMBER
 
     @property
     def poorly_determined(self) -> tuple[str, ...]:
@@ -336,12 +370,8 @@ def _data_estimate(normal: NormalEquations, prior_theta, tolerance: float) -> Es
     std_b = np.sqrt(np.maximum(np.diag(cov_b), 0.0))
 
     d_idx = base.dependent
-    coupling = np.abs(base.beta) * np.abs(prior_theta[d_idx])[None, :]
-    in_combination = coupling > COMBINATION_TOLERANCE * std_b[:, None]
-    involved = base.involved.copy()
-    involved[b_idx[in_combination.any(axis=1)]] = True
-    base = dataclasses.replace(base, involved=involved)
-    identifiable = ~involved
+    in_combination = base.coupled
+    identifiable = ~base.involved
     if not identifiable.any():
         raise _excitation_error(base)
     positive = identifiable[b_idx]  # only physical parameters are constrained

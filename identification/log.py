@@ -11,13 +11,14 @@ or sample.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import os
 from pathlib import Path
 
 import numpy as np
 
-from ttrs_jax.io import InputError, check_times, read_csv_columns
+from ttrs_jax.io import InputError, check_header, check_times, read_csv_columns
 
 JOINT_COLUMNS = tuple(f"q{j}" for j in range(1, 7))
 FORCE_COLUMNS = tuple(f"Q{j}" for j in range(1, 7))
@@ -50,37 +51,39 @@ class MotionLog:
         return int(self.times.size)
 
 
+_USED_COLUMNS = REQUIRED_COLUMNS + POSE_COLUMNS
+
+
 def _read_csv_fast(path: Path) -> dict[str, np.ndarray]:
     """Numeric CSV into columns with one C-level parse; falls back to the careful (slow) reader of
-    :mod:`ttrs_jax.io` for the exact error message when the fast parse fails."""
+    :mod:`ttrs_jax.io` for the exact error message when the fast parse fails. The header goes
+    through the csv module (quoted names); a UTF-8 byte-order mark is skipped."""
     try:
-        with open(path) as f:
+        with open(path, encoding="utf-8-sig") as f:
             header_line = f.readline()
             body = f.read()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
     except (OSError, UnicodeDecodeError) as e:
         raise InputError(f"{path}: cannot read ({e})") from None
-    header = [h.strip() for h in header_line.split(",")]
-    missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if not header_line.strip():
         raise InputError(f"{path}: empty file")
-    if missing:
-        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
-    body = body.replace("\r", "").strip().replace("\n", ",")
-    try:
-        values = np.fromstring(body, sep=",") if body else np.empty(0)
-        ok = values.size % len(header) == 0 and body.count(",") + 1 == values.size
-    except ValueError:
-        ok = False
-    if not ok:  # a non-numeric cell or a ragged row: let the careful reader name it
-        wanted = [c for c in header if c in REQUIRED_COLUMNS or c in POSE_COLUMNS]
+    header = [h.strip() for h in next(csv.reader([header_line]))]
+    check_header(path, header, REQUIRED_COLUMNS, unique=POSE_COLUMNS)
+    rows = body.replace("\r", "").strip().split("\n")
+    # every row as many cells as the header (else one bad row would shift all later ones)
+    ok = bool(body.strip()) and all(row.count(",") == len(header) - 1 for row in rows)
+    if ok:
+        try:
+            values = np.fromstring(",".join(rows), sep=",")
+            ok = values.size == len(rows) * len(header)
+        except ValueError:
+            ok = False
+    if not ok:  # a non-numeric cell, a ragged or blank row, quoting: the careful reader names it
+        wanted = [c for c in header if c in _USED_COLUMNS]
         return read_csv_columns(path, wanted)
     table = values.reshape(-1, len(header))
     return {name: table[:, j] for j, name in enumerate(header)}
-
-
-_USED_COLUMNS = REQUIRED_COLUMNS + POSE_COLUMNS
 
 
 def _numeric(path: Path, name: str, values) -> np.ndarray:
@@ -91,15 +94,36 @@ def _numeric(path: Path, name: str, values) -> np.ndarray:
         raise InputError(f"{path}: column {name} is not numeric") from None
 
 
+def _npz_column(path: Path, name: str, values: np.ndarray) -> np.ndarray:
+    """An .npz array as float64 [N]: one-dimensional, real numbers (integer or float)."""
+    if not isinstance(values, np.ndarray):  # a member that is not an .npy file: raw bytes
+        raise InputError(f"{path}: entry {name} is not a NumPy array")
+    if values.ndim != 1:
+        raise InputError(f"{path}: array {name} has shape {values.shape}, expected one value "
+                         "per sample (a 1-D array)")
+    if values.dtype.kind not in "iuf":
+        raise InputError(f"{path}: array {name} has dtype {values.dtype}, expected real numbers")
+    return values.astype(float)
+
+
 def _read_npz(path: Path) -> dict[str, np.ndarray]:
     try:
-        with np.load(path, allow_pickle=False) as data:
-            return {k: _numeric(path, k, data[k]) for k in data.files if k in _USED_COLUMNS}
+        data = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
+    except EOFError:
+        raise InputError(f"{path}: empty file") from None
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise InputError(f"{path}: not an .npz archive but a single .npy array; save the columns "
+                         "with numpy.savez(path, t=..., q1=..., ..., Q6=...)")
+    try:
+        with data:
+            return {k: _npz_column(path, k, data[k]) for k in data.files if k in _USED_COLUMNS}
     except InputError:
         raise
-    except (OSError, ValueError) as e:
+    except (OSError, ValueError, EOFError) as e:
         raise InputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
 
 
@@ -135,7 +159,7 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
     """Check a {column: array} table and build a :class:`MotionLog`.
 
     Errors (one line each): missing column, only some of the pose columns, unequal lengths,
-    NaN/inf (naming column and line),
+    NaN/inf (naming column and line), a constant force column (a dead or unconnected channel),
     too few samples, time not strictly increasing (duplicated or decreasing), non-uniform rate.
     Lines are counted as in a CSV file (line 2 is the first sample).
     """
@@ -162,6 +186,10 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
     t = arrays["t"]
     if n < MIN_SAMPLES:
         raise InputError(f"{source}: log too short: {n} samples, at least {MIN_SAMPLES} needed")
+    for c in FORCE_COLUMNS:
+        if np.all(arrays[c] == arrays[c][0]):
+            raise InputError(f"{source}: column {c} is constant ({arrays[c][0]:g} N on every line): "
+                             "a dead or unconnected force channel; log the actuator forces")
     check_times(source, t, min_samples=MIN_SAMPLES)
     steps = np.diff(t)
     median = np.median(steps)

@@ -66,7 +66,6 @@ from ttrs_jax.rotations import angular_velocity_acceleration
 from ttrs_jax.workspace import WorkspaceError
 
 from .estimate import (
-    COMBINATION_TOLERANCE,
     POORLY_DETERMINED_RELATIVE_STD,
     RANK_TOLERANCE,
     base_parameters,
@@ -344,19 +343,7 @@ def estimate_payload_inertia(normal: NormalEquations, robot: tj.Robot, validatio
                                                     np.zeros((3, 3))), dtype=float)])
     total = normal.gram.sum(axis=0)
     split = base_parameters(total, tolerance)
-    independent, dependent, beta = split.independent, split.dependent, split.beta
-    fixed = np.zeros(N_JOINT, dtype=bool)
-    fixed[dependent] = True
-    values, _, cov, sigma, rss = weighted_least_squares(
-        normal, np.flatnonzero(~fixed), np.flatnonzero(fixed), prior[fixed])
-    std_free = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    # Independent parameters shifted by a dependent one (at its prior value) by more than
-    # COMBINATION_TOLERANCE of their std are in an unidentified combination.
-    if dependent.size:
-        pos = {int(k): i for i, k in enumerate(np.flatnonzero(~fixed))}
-        coupling = np.abs(beta) * np.abs(prior[dependent])[None, :]
-        std_b = np.array([std_free[pos[int(k)]] for k in independent])
-        fixed[independent[(coupling > COMBINATION_TOLERANCE * std_b[:, None]).any(axis=1)]] = True
+    fixed = split.involved.copy()  # dependent, or in an unidentified combination (.estimate)
     radius = float(robot.platform_radius if payload_radius is None else payload_radius)
     platform = float(robot.platform_mass)
     for _ in range(N_JOINT):  # drop pi entries with std above their physical scale, re-solve
@@ -405,7 +392,7 @@ def estimate_payload_inertia(normal: NormalEquations, robot: tj.Robot, validatio
         mass=float(derived[0]), mass_std=float(d_std[0]), com=derived[1:4], com_std=d_std[1:4],
         inertia=inertia, inertia_std=inertia_std, platform_mass=platform, noise_std=sigma,
         residual_rms=np.sqrt(rss / normal.count), validation_rms=validation_rms,
-        rank=int(independent.size), condition_number=cond,
+        rank=split.rank, condition_number=cond,
         physically_consistent=None if depends_on_fixed.any() else _consistent(derived[0], inertia),
     )
 

@@ -189,6 +189,8 @@ def identify(
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
     if decimate < 1:
         raise InputError(f"decimate must be >= 1, got {decimate}")
+    if chunk_size < 1:
+        raise InputError(f"chunk size must be >= 1 samples, got {chunk_size}")
     if payload_inertia:
         from .payload_inertia import check_payload_radius
 

@@ -1,22 +1,27 @@
 """Outputs of an identification: the identified robot file with its ``[identification]`` table,
 plots (matplotlib, imported only here) and a markdown summary. Everything is written atomically:
-the report is built in a temporary folder and its files are moved into place at the end, and the
-robot file goes through :func:`ttrs_jax.save_robot` (temporary file and rename).
+the report is built in a temporary folder and its files are moved into place at the end (by
+``ttrs identify`` only after the robot file is in place), and the robot file goes through
+:func:`ttrs_jax.save_robot` (temporary file and rename).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 import ttrs_jax as tj
+from ttrs_jax.io import check_output_folder
 from ttrs_jax.parameters import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
 
+from .estimate import HIGH_CONDITION_NUMBER
 from .pipeline import Identification
 
 
@@ -74,6 +79,8 @@ def identification_table(result: Identification) -> str:
         f"noise_std = {_value(est.noise_std)}",
         f"refinement = {json.dumps(est.refinement)}",
     ]
+    if est.ill_conditioned:
+        lines.append(f"caution = {json.dumps(condition_caution(est))}")
     if result.mass_prior is not None:
         lines[3] = (
             "note = \"mass prior: masses are Gaussian posterior (MAP) estimates from the log and a "
@@ -175,6 +182,16 @@ def payload_inertia_text(result: Identification) -> str:
             f"{' '.join(f'{v:.3g}' for v in p.validation_rms)}")
 
 
+def condition_caution(est) -> str:
+    """A sentence on std that may understate the error ('' unless ``est.ill_conditioned``)."""
+    if not est.ill_conditioned:
+        return ""
+    return (f"condition number {est.condition_number:.4g} > {HIGH_CONDITION_NUMBER:g}: "
+            "the std (also of the combinations) count the force noise only; errors of the "
+            "regressor itself (encoder quantisation, filtering), amplified by the condition "
+            "number, can put estimates several std off when the force noise is small")
+
+
 def write_robot_file(result: Identification, path: str | os.PathLike) -> None:
     """The identified robot file (complete schema + ``[identification]``), atomically."""
     tj.save_robot(result.robot, path, extra_tables=identification_table(result))
@@ -221,6 +238,8 @@ def summary_markdown(result: Identification, truth=None) -> str:
         f"condition number {est.condition_number:.4g}.",
         "",
     ]
+    if est.ill_conditioned:
+        out += [f"Caution: {condition_caution(est)}.", ""]
     if result.mass_prior is not None:
         out += [
             f"Mass prior: Gaussian, std = max({result.mass_prior:g} x input mass, "
@@ -317,20 +336,33 @@ def _plots(result: Identification, folder: Path, truth=None) -> list[str]:
     return names
 
 
-def write_report(result: Identification, folder: str | os.PathLike, truth=None) -> list[Path]:
-    """Write ``summary.md``, ``forces.png``, ``residuals.png`` and ``parameters.png`` into
-    ``folder`` (created if needed); files appear only once all of them are made."""
+@contextlib.contextmanager
+def staged_report(result: Identification, folder: str | os.PathLike,
+                  truth=None) -> Iterator[Callable[[], list[Path]]]:
+    """Make the report files (see :func:`write_report`) in a temporary folder in the nearest
+    existing folder above ``folder``, and yield a function that moves them into ``folder``
+    (created, with its parents, only then). Without that call, and on an error, nothing is left
+    behind. ``ttrs identify`` calls it once the robot file is in place."""
     folder = Path(folder)
-    parent = folder.parent if str(folder.parent) else Path(".")
-    parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(dir=parent, prefix=f".{folder.name}."))
+    tmp = Path(tempfile.mkdtemp(dir=check_output_folder(folder), prefix=f".{folder.name}."))
     try:
         names = _plots(result, tmp, truth)
         (tmp / "summary.md").write_text(summary_markdown(result, truth))
         names.append("summary.md")
-        folder.mkdir(exist_ok=True)
-        for name in names:
-            os.replace(tmp / name, folder / name)
+
+        def commit() -> list[Path]:
+            folder.mkdir(parents=True, exist_ok=True)
+            for name in names:
+                os.replace(tmp / name, folder / name)
+            return [folder / n for n in names]
+
+        yield commit
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    return [folder / n for n in names]
+
+
+def write_report(result: Identification, folder: str | os.PathLike, truth=None) -> list[Path]:
+    """Write ``summary.md``, ``forces.png``, ``residuals.png`` and ``parameters.png`` into
+    ``folder`` (created if needed); files appear only once all of them are made."""
+    with staged_report(result, folder, truth) as commit:
+        return commit()

@@ -166,6 +166,53 @@ def test_pure_translation_cannot_separate_platform_and_payload(helix, truth):
     assert np.all(np.abs(est.theta[ok] - true[ok]) < 4 * est.std[ok])
 
 
+def test_zero_input_value_does_not_hide_the_helix_combination(helix, truth):
+    """Regression: with ``platform = 0`` in the robot file the payload was reported 'poorly
+    determined' at M + m (2.04 +- 0.25 kg, truth 0.8: 4.9 std off) and no combination stated."""
+    log, paper = helix
+    est = identify(log, tj.paper_robot().replace(platform_mass=0.0)).estimate
+    assert est.unidentifiable == paper.estimate.unidentifiable == ("platform", "payload")
+    i_plat, i_load = PARAMETER_NAMES.index("platform"), PARAMETER_NAMES.index("payload")
+    assert est.theta[i_plat] == 0.0 and est.theta[i_load] == float(tj.paper_robot().payload_mass)
+    (combo,) = est.combinations
+    assert combo.names == ("payload", "platform") and abs(combo.coefficients[1] - 1.0) < 0.05
+    total = float(truth.payload_mass) + combo.coefficients[1] * float(truth.platform_mass)
+    assert abs(combo.value - total) < 4 * combo.std
+
+
+def _translation(t):
+    return exciting_trajectory(t).at[3:].set(0.0)
+
+
+@pytest.fixture(scope="module")
+def translations(truth):
+    """A 3 s pure translation (platform never rotates) with 0.2 N and 0.02 N force noise."""
+    times = np.arange(3000) / RATE
+    return {noise: identify(simulate_log(truth, times, _translation, seed=1, force_noise=noise),
+                            tj.paper_robot()).estimate
+            for noise in (0.2, 0.02)}
+
+
+def test_membership_of_combinations_does_not_depend_on_the_force_noise(translations, truth):
+    """Regression: with 0.02 N noise all nine masses were 'unidentifiable' and eight spurious
+    combinations listed (sliders + 0.006 * platform, ...), though the log determines the sliders."""
+    true = np.asarray(parameter_vector(truth))
+    for est in translations.values():
+        assert est.unidentifiable == ("platform", "payload")
+        (combo,) = est.combinations
+        assert set(combo.names) == {"platform", "payload"}
+    sliders = slice(0, 6)
+    low = translations[0.02]
+    assert np.all(low.relative_std[sliders] < 7), low.relative_std[sliders]
+    # 0.2 N: honest std. 0.02 N: the regressor's own errors, amplified by the condition number
+    # (5500), dominate the error; the output says so instead of claiming that precision.
+    high = translations[0.2]
+    ok = high.identifiable
+    assert np.all(np.abs(high.theta[ok] - true[ok]) < 4 * high.std[ok])
+    assert low.ill_conditioned and high.ill_conditioned
+    assert np.all(np.abs(low.theta[ok] - high.theta[ok]) < 4 * high.std[ok])
+
+
 def _write_csv(path, log, drop=None, edit=None):
     cols = {"t": log.times.copy()}
     cols.update({f"q{j + 1}": log.joints[:, j].copy() for j in range(6)})
@@ -214,7 +261,7 @@ def test_cli_writes_loadable_robot_file_and_report(exciting, tmp_path):
 
 def test_cli_robot_file_and_report_appear_together(exciting, tmp_path, monkeypatch):
     """A bad --out folder fails before the fit and creates no report; a failing report leaves no
-    robot file."""
+    robot file; a failing robot file leaves no report (it is moved into place last)."""
     import identification.report as report_module
     from identification.cli import main
 
@@ -227,14 +274,16 @@ def test_cli_robot_file_and_report_appear_together(exciting, tmp_path, monkeypat
                  "--report", str(report)]) == 1
     assert not report.exists()
 
-    def broken_report(*args, **kwargs):
+    def no_space(*args, **kwargs):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(report_module, "write_report", broken_report)
     out = tmp_path / "id.toml"
-    assert main(["identify", *common, "--out", str(out), "--report", str(report)]) == 1
-    assert not out.exists() and not report.exists()
-    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+    for broken in ("summary_markdown", "write_robot_file"):
+        with monkeypatch.context() as m:
+            m.setattr(report_module, broken, no_space)
+            assert main(["identify", *common, "--out", str(out), "--report", str(report)]) == 1
+        assert not out.exists() and not report.exists()
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
 
 
 def test_helix_file_states_the_combination(helix, tmp_path):
@@ -248,6 +297,7 @@ def test_helix_file_states_the_combination(helix, tmp_path):
     assert math.isinf(ident["std"]["masses"]["platform"])
     (text,) = ident["identified_combinations"]
     assert "platform" in text and "payload" in text
+    assert "force noise only" in ident["caution"]  # condition number 2000: std may understate
 
 
 def test_decimation_keeps_estimates_honest(exciting, truth):

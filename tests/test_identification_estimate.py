@@ -66,3 +66,47 @@ def test_refinement_keeps_parameters_physical(regressor):
     b = (forces * w).reshape(-1)
     bounded = scipy.optimize.lsq_linear(a, b, bounds=(0, np.inf), tol=1e-12).x
     np.testing.assert_allclose(est.theta, bounded, atol=1e-4)
+
+
+def _near_duplicate(regressor, noise, seed=1):
+    """platform column = payload column + 0.005 x the first slider's (a small coupling like the
+    one encoder noise adds on a pure translation), forces with noise of std ``noise``."""
+    y = regressor.copy()
+    i_plat, i_load = PARAMETER_NAMES.index("platform"), PARAMETER_NAMES.index("payload")
+    y[:, :, i_plat] = y[:, :, i_load] + 0.005 * y[:, :, 0]
+    theta = np.linspace(0.5, 2.5, 21)
+    forces = y @ theta + noise * np.random.default_rng(seed).standard_normal((400, 6))
+    return normal_equations(y, forces), theta
+
+
+@pytest.mark.parametrize("noise", [1e-5, 1e-3, 0.1])
+def test_combination_membership_does_not_depend_on_the_noise(regressor, noise):
+    """Regression: membership was |beta theta_prior| > 0.1 std, so a low-noise log put every
+    parameter with a tiny coupling (here the slider, 0.005) into a combination."""
+    normal, theta = _near_duplicate(regressor, noise)
+    est = estimate(normal, theta)  # input file = truth: the held dependent value is exact
+    assert set(est.unidentifiable) == {"platform", "payload"}
+    (combo,) = est.combinations
+    assert set(combo.names) == {"platform", "payload"}
+    ok = est.identifiable
+    z = (est.theta[ok] - theta[ok]) / est.std[ok]
+    assert np.all(np.abs(z) < 4), z
+    assert est.relative_std[0] < 100 * 20 * noise  # the slider really is determined
+
+
+@pytest.mark.parametrize("zero", ["platform", "payload", "both"])
+def test_combination_found_with_a_zero_input_value(regressor, zero):
+    """Regression: with the dependent parameter's input value 0 (``platform = 0`` in the robot
+    file) the coupling test could never fire and the payload got a confident wrong value."""
+    normal, theta = _near_duplicate(regressor, 0.01)
+    prior = theta.copy()
+    for name in ("platform", "payload") if zero == "both" else (zero,):
+        prior[PARAMETER_NAMES.index(name)] = 0.0
+    est = estimate(normal, prior)
+    assert set(est.unidentifiable) == {"platform", "payload"}
+    (combo,) = est.combinations
+    assert set(combo.names) == {"platform", "payload"} and len(combo.names) == 2
+    assert abs(abs(combo.coefficients[1]) - 1.0) < 0.01
+    true_value = sum(c * theta[PARAMETER_NAMES.index(n)]
+                     for n, c in zip(combo.names, combo.coefficients, strict=True))
+    assert abs(combo.value - true_value) < 4 * combo.std

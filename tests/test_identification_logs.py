@@ -2,6 +2,7 @@
 
 import argparse
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,6 +45,10 @@ def _expect_error(tmp_path, cols, match, name="log.csv"):
         np.savez(path, **cols)
     else:
         write_csv(path, cols)
+    return _expect_file_error(tmp_path, path, match)
+
+
+def _expect_file_error(tmp_path, path, match):
     with pytest.raises(InputError, match=match) as info:
         _run_cli(tmp_path, path)
     message = str(info.value)
@@ -211,3 +216,147 @@ def test_parquet_without_pyarrow_is_a_clear_error(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "pyarrow.parquet", None)
     with pytest.raises(InputError, match="needs the optional package pyarrow"):
         read_log(tmp_path / "a.parquet")
+
+
+@pytest.mark.parametrize("dead", [("Q1", "Q2", "Q3", "Q4", "Q5", "Q6"), ("Q3",)])
+def test_constant_force_column(tmp_path, dead):
+    """Regression: all-zero forces gave RuntimeWarnings and 'array must not contain infs or NaNs';
+    one dead channel was fitted silently."""
+    cols = _columns()
+    for c in dead:
+        cols[c] = np.zeros_like(cols["t"])
+    _expect_error(tmp_path, cols, f"column {dead[0]} is constant")
+
+
+def _csv_lines(tmp_path, cols=None):
+    write_csv(tmp_path / "plain.csv", cols or _columns(), fmt="%.17g")
+    return (tmp_path / "plain.csv").read_text().splitlines()
+
+
+def test_quoted_header_and_byte_order_mark_are_accepted(tmp_path):
+    """Regression: an Excel export (quoted names, UTF-8 BOM) was 'missing column(s) t'."""
+    lines = _csv_lines(tmp_path)
+    plain = read_log(tmp_path / "plain.csv")
+    quoted = ",".join(f'"{h}"' for h in lines[0].split(","))
+    (tmp_path / "excel.csv").write_text("\r\n".join([quoted] + lines[1:]) + "\r\n",
+                                        encoding="utf-8-sig")
+    (tmp_path / "bom.csv").write_text("\n".join(lines) + "\n", encoding="utf-8-sig")
+    for name in ("excel.csv", "bom.csv"):
+        log = read_log(tmp_path / name)
+        np.testing.assert_array_equal(log.joints, plain.joints)
+        np.testing.assert_array_equal(log.forces, plain.forces)
+
+
+def test_duplicated_column_is_an_error(tmp_path):
+    """Regression: with two Q1 columns the last one silently won."""
+    lines = _csv_lines(tmp_path)
+    (tmp_path / "dup.csv").write_text("\n".join([lines[0] + ",Q1"] + [r + ",0.5" for r in lines[1:]]))
+    (tmp_path / "plain.csv").unlink()
+    message = _expect_file_error(tmp_path, tmp_path / "dup.csv", "column Q1 appears 2 times")
+    assert "header" in message
+
+
+@pytest.mark.parametrize("edit", ["long", "long_then_short", "short_then_long"])
+def test_row_with_a_wrong_cell_count_names_its_line(tmp_path, edit):
+    """Regression: one extra cell was accepted; a long and a short row shifted the rows between
+    them and the error named the wrong line and problem."""
+    lines = _csv_lines(tmp_path)
+    (tmp_path / "plain.csv").unlink()
+    long_row, short_row = {"long": (100, None), "long_then_short": (100, 101),
+                           "short_then_long": (101, 100)}[edit]
+    lines[long_row] += ",7.0"
+    if short_row is not None:
+        lines[short_row] = lines[short_row].rsplit(",", 1)[0]
+    (tmp_path / "ragged.csv").write_text("\n".join(lines) + "\n")
+    first = min(r for r in (long_row, short_row) if r is not None)
+    header = len(lines[0].split(","))
+    cells = header + 1 if first == long_row else header - 1
+    _expect_file_error(tmp_path, tmp_path / "ragged.csv",
+                       f"line {first + 1} has {cells} cells, header has {header}")
+
+
+def test_csv_reader_rejects_a_long_row_and_skips_blank_lines():
+    """ttrs_jax.io.read_csv_columns (also ttrs simulate's reader): a row longer than the header
+    is an error naming its line, counted in the file (blank lines included)."""
+    import tempfile
+    from pathlib import Path
+
+    from ttrs_jax.io import read_csv_columns
+
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "a.csv"
+        path.write_text("t,X\n0,1\n\n1,2\n2,3,4\n")
+        with pytest.raises(InputError, match="line 5 has 3 cells, header has 2"):
+            read_csv_columns(path, ["t"])
+        path.write_text("t,X\n0,1\n\n1,2\n2,3\n")
+        np.testing.assert_array_equal(read_csv_columns(path, ["t"])["X"], [1.0, 2.0, 3.0])
+
+
+@pytest.mark.parametrize("case, match", [
+    ("npy", "not an .npz archive"),
+    ("empty", "empty file"),
+    ("complex", "array Q1 has dtype complex128"),
+    ("bool", "array Q1 has dtype bool"),
+    ("text", "array Q1 has dtype <U"),
+    ("2d", r"array q1 has shape \(600, 2\)"),
+    ("column", r"array t has shape \(600, 1\)"),
+])
+def test_malformed_npz(tmp_path, case, match):
+    """Regression: np.save into a .npz name (TypeError) and a zero-byte file (EOFError) were
+    tracebacks; complex (imaginary part dropped), bool and 2-D arrays were accepted."""
+    cols = _columns()
+    path = tmp_path / "log.npz"
+    if case == "npy":
+        with open(path, "wb") as f:
+            np.save(f, cols["t"])
+    elif case == "empty":
+        path.write_bytes(b"")
+    else:
+        cols.update({"complex": {"Q1": cols["Q1"] + 1j}, "bool": {"Q1": cols["Q1"] > 0},
+                     "text": {"Q1": cols["Q1"].astype(str)},
+                     "2d": {"q1": np.stack([cols["q1"]] * 2, axis=1)},
+                     "column": {"t": cols["t"][:, None]}}[case])
+        np.savez(path, **cols)
+    _expect_file_error(tmp_path, path, match)
+
+
+@pytest.mark.parametrize("size", [0, -5])
+def test_chunk_size_must_be_positive(size):
+    """Regression: 0 gave 'range() arg 3 must not be zero', -5 a false 'poorly excited'."""
+    with pytest.raises(InputError, match=f"chunk size must be >= 1 samples, got {size}"):
+        identify(validate_columns(_columns(), "mem"), tj.paper_robot(), chunk_size=size)
+
+
+def _cli_main(tmp_path, *argv):
+    from identification.cli import main
+
+    return main(["identify", str(tmp_path / "never_read.csv"), "--robot",
+                 str(tmp_path / "robot.toml"), "--no-progress", *argv])
+
+
+@pytest.mark.parametrize("out, report", [("r", "r"), ("r/id.toml", "r"), ("r/id.toml", "r/id.toml/x")])
+def test_out_and_report_must_not_overlap(tmp_path, capsys, out, report):
+    """Regression: --out equal to or inside --report failed after the fit and left the report
+    folder behind. Now an error before the log is even read (it does not exist here)."""
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+    (tmp_path / out).parent.mkdir(exist_ok=True)  # a valid --out on its own
+    before = sorted(tmp_path.rglob("*"))
+    rc = _cli_main(tmp_path, "--out", str(tmp_path / out), "--report", str(tmp_path / report))
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith("ttrs: error:") and "overlap" in err and err.count("\n") == 1
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+def test_unusable_report_folder_fails_before_the_fit(tmp_path, capsys):
+    """Regression: --report under a file or in an unwritable place failed only after the fit,
+    naming a temporary path."""
+    (tmp_path / "afile").write_text("x")
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+    cases = [(tmp_path / "afile" / "rep", "afile is a file, not a folder")]
+    if Path("/proc").is_dir():  # unwritable even for root (os.access says yes to root)
+        cases.append((Path("/proc/ttrs_report"), "cannot write in /proc"))
+    for report, match in cases:
+        rc = _cli_main(tmp_path, "--out", str(tmp_path / "id.toml"), "--report", str(report))
+        err = capsys.readouterr().err
+        assert rc == 1 and match in err and err.count("\n") == 1 and ".ttrs_report" not in err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "robot.toml"]

@@ -21,7 +21,7 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-from helpers import asymmetric_robot, wobble
+from helpers import asymmetric_robot, normal_equations, wobble
 
 import ttrs_jax as tj
 from identification import exciting_trajectory, identify, regressor, true_test_robot
@@ -241,3 +241,21 @@ def test_cli_writes_the_payload_table(exciting, tmp_path):
     assert set(data["masses"]) == {"horizontal_sliders", "vertical_sliders", "rod", "platform",
                                    "payload"}  # main schema unchanged
     assert "Payload (continuous-mass model" in (report / "summary.md").read_text()
+
+
+def test_combination_with_a_zero_input_value_is_unidentifiable():
+    """Regression: an entry in a combination with a dependent pi entry whose input value is 0 (the
+    file's payload is a point mass at o) passed the old test |beta * input value| > 0.1 std and was
+    reported identified at the sum. On a hand-made regressor whose mc_x column is 2 x the I_xx
+    column, both must be unidentifiable (kept at 0)."""
+    rng = np.random.default_rng(5)
+    y = rng.standard_normal((400, 6, pli.N_JOINT))
+    i_mcx, i_ixx = (pli.PI_SLICE.start + pli.PI_NAMES.index(n) for n in ("mc_x", "I_xx"))
+    y[:, :, i_mcx] = 2.0 * y[:, :, i_ixx]
+    theta = rng.uniform(0.5, 1.0, pli.N_JOINT) * 1e-3
+    forces = y @ theta + 1e-4 * rng.standard_normal((400, 6))
+    est = pli.estimate_payload_inertia(normal_equations(y, forces), true_test_robot())
+    assert {"mc_x", "I_xx"} <= set(est.unidentifiable)
+    assert est.theta[i_mcx] == 0.0 and est.theta[i_ixx] == 0.0
+    ok = est.identifiable
+    assert np.all(np.abs(est.theta[ok] - theta[ok]) < 4 * est.std[ok])

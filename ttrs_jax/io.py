@@ -46,6 +46,39 @@ def check_output_paths(*paths: str | os.PathLike | None) -> None:
             raise InputError(f"{path}: folder {folder} is not writable")
 
 
+def check_output_folder(path: str | os.PathLike) -> Path:
+    """Raise :class:`InputError` now, before any work, unless the output folder ``path`` can be
+    made: an existing folder, or a new one (with its missing parents) under a writable folder.
+    Probed by making and removing a temporary folder in the nearest existing folder (os.access
+    says yes to root on read-only and virtual file systems). Returns that folder, where
+    temporary files for ``path`` can go (same file system, nothing created above it)."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: is a file, expected a folder")
+    base = path
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    if not base.is_dir():
+        raise InputError(f"{path}: {base} is a file, not a folder")
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=base, prefix=f".{path.name}."))
+    except OSError as e:
+        raise InputError(f"{path}: cannot write in {base} ({e.strerror})") from None
+    return base
+
+
+def check_header(path, names: Sequence[str], required: Sequence[str],
+                 unique: Sequence[str] = ()) -> None:
+    """Raise :class:`InputError` for a missing ``required`` column or a column of ``required``
+    or ``unique`` named more than once in ``names`` (a table's column names)."""
+    missing = [c for c in required if c not in names]
+    if missing:
+        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+    for name in names:
+        if (name in required or name in unique) and names.count(name) > 1:
+            raise InputError(f"{path}: column {name} appears {names.count(name)} times in the header")
+
+
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, else delete it.
@@ -87,34 +120,34 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
 def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[str, np.ndarray]:
     """Read a numeric CSV with a header row into {column: float64 array}.
 
-    Raises :class:`InputError` for a missing file, an empty table, a missing required column, a
-    non-numeric cell or a NaN/inf (naming the column and the row). Extra columns are kept.
+    Raises :class:`InputError` for a missing file, an empty table, a missing or duplicated
+    required column, a row with more or fewer cells than the header, a non-numeric cell or a
+    NaN/inf (naming the column and the line). Extra columns are kept. Header names may be quoted;
+    a UTF-8 byte-order mark (Excel) is skipped; blank lines are skipped.
     """
     path = Path(path)
     try:
-        with open(path, newline="") as f:
-            rows = list(csv.reader(f))
+        with open(path, newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            rows = [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
+    except (OSError, UnicodeDecodeError, csv.Error) as e:
         raise InputError(f"{path}: cannot read ({e})") from None
-    rows = [r for r in rows if r and any(c.strip() for c in r)]
     if not rows:
         raise InputError(f"{path}: empty file")
-    header = [h.strip() for h in rows[0]]
-    missing = [c for c in required if c not in header]
-    if missing:
-        raise InputError(f"{path}: missing column(s) {', '.join(missing)}")
+    header = [h.strip() for h in rows[0][1]]
+    check_header(path, header, required)
     data = rows[1:]
     if not data:
         raise InputError(f"{path}: no data rows")
+    for line, row in data:
+        if len(row) != len(header):
+            raise InputError(f"{path}: line {line} has {len(row)} cells, header has {len(header)}")
     columns: dict[str, np.ndarray] = {}
     for j, name in enumerate(header):
         values = np.empty(len(data))
-        for i, row in enumerate(data):
-            line = i + 2
-            if j >= len(row):
-                raise InputError(f"{path}: line {line} has {len(row)} cells, header has {len(header)}")
+        for i, (line, row) in enumerate(data):
             try:
                 values[i] = float(row[j])
             except ValueError:
@@ -125,7 +158,8 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
         if name in required:
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size:
-                raise InputError(f"{path}: line {bad[0] + 2}, column {name}: value is {values[bad[0]]}")
+                line = data[bad[0]][0]
+                raise InputError(f"{path}: line {line}, column {name}: value is {values[bad[0]]}")
         columns[name] = values
     return columns
 
