@@ -8,8 +8,10 @@ peers computing the same lumped model in the same run on the same machine.
 
 ``--devices N`` sets the number of JAX CPU devices through
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before JAX starts (an ``XLA_FLAGS``
-already in the environment wins); the default is JAX's default, one CPU device, which is how
-users run it (XLA threads already use the cores). Rows:
+already in the environment wins); the default is JAX's default, one CPU device. Like ``ttrs
+batch`` and the README's batch example, the script calls ``ttrs_jax.use_multi_output_fusion()``
+before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked batch path);
+``--xla-default`` leaves XLA's defaults instead. Rows:
 
 - jax fast f64 / f32: ``ttrs_jax.batch_inverse_dynamics`` end to end (host NumPy in, host NumPy
   out, chunked and sharded over all devices), closed-form SoA formulation;
@@ -44,6 +46,8 @@ def _parse():
     p.add_argument("--skip", default="", help="comma list of: peers,workload,gradient,chunks")
     p.add_argument("--workload", default="10000x1000", help="reference workload n_traj x n_samples")
     p.add_argument("--json", help="write all results to this JSON file")
+    p.add_argument("--xla-default", action="store_true",
+                   help="do not call ttrs_jax.use_multi_output_fusion() (XLA's default fusion)")
     return p.parse_args()
 
 
@@ -52,6 +56,10 @@ ARGS = _parse() if __name__ == "__main__" else None
 if ARGS is not None and ARGS.devices and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     count = ARGS.devices
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={count}").strip()
+if ARGS is not None and not ARGS.xla_default:
+    import ttrs_jax  # noqa: E402  (importing does not start the backend)
+
+    ttrs_jax.use_multi_output_fusion()  # os.environ: the workload subprocess inherits it
 
 import json  # noqa: E402
 import subprocess  # noqa: E402
@@ -217,7 +225,8 @@ def gradient_cost(n_traj=100, n_samples=1000):
 def main():
     args = ARGS
     skip = set(filter(None, args.skip.split(",")))
-    results = {"machine": machine_description(), "argv": sys.argv[1:], "xla_flags": os.environ.get("XLA_FLAGS", "")}
+    results = {"machine": machine_description(), "argv": sys.argv[1:], "xla_flags": os.environ.get("XLA_FLAGS", ""),
+               "multi_output_fusion": tj.batch.multi_output_fusion_active()}
     print(json.dumps(results["machine"]), flush=True)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
     results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip,

@@ -17,7 +17,6 @@ import ttrs_jax as tj
 from ttrs_jax import batch_cli
 from ttrs_jax.batch import batch_inverse_dynamics, batch_inverse_dynamics_detailed, map_chunked
 from ttrs_jax.fast_dynamics import fast_inverse_dynamics, inverse_dynamics_soa
-from ttrs_jax.io import InputError
 from ttrs_jax.trajectory_metrics import (
     metrics_columns,
     parametric_trajectory_metrics,
@@ -347,6 +346,59 @@ def test_use_all_cpu_cores_reports_truthfully():
     assert out.split() == ["False", "2"]
 
 
+
+_BLOCKS_SCRIPT = textwrap.dedent("""
+    import sys
+    import jax, numpy as np
+    import ttrs_jax as tj
+    from ttrs_jax import batch
+    from ttrs_jax.trajectory_metrics import _reduce, trajectory_metrics
+    print("took_effect", tj.use_multi_output_fusion(), tj.use_multi_output_fusion())
+    jax.config.update("jax_enable_x64", True)
+    print("active", batch.multi_output_fusion_active(), len(jax.devices()))
+    batch._BLOCK_SIZES["fast"] = 96  # blocks that do not divide the devices' shares
+    rng = np.random.default_rng(0)
+    n = 5001
+    poses = np.column_stack([rng.uniform(-.08, .08, (n, 2)), rng.uniform(.35, .6, n), rng.uniform(-.3, .3, (n, 3))])
+    dots, ddots = rng.normal(size=(n, 6)), rng.normal(size=(n, 6))
+    robot = tj.paper_robot()
+    ref = np.asarray(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(robot, poses, dots, ddots))
+    blocked = batch.batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=4000)
+    detailed = batch.batch_inverse_dynamics_detailed(robot, poses, dots, ddots, chunk_size=4000)
+    trajs = [x[:3700].reshape(37, 100, 6) for x in (poses, dots, ddots)]
+    metrics = trajectory_metrics(robot, *trajs, chunk_size=1600)  # 16 per chunk, blocks of 10
+    whole = jax.jit(_reduce)(robot, *trajs)
+    print("max_diff", np.max(np.abs(blocked - ref)), np.max(np.abs(detailed.actuator_forces - ref)),
+          max(np.max(np.abs(np.asarray(a, float) - np.asarray(np.stack(b, 1) if type(b) is tuple else b, float)))
+              for a, b in zip(metrics, whole, strict=True)))
+""")
+
+
+@pytest.mark.parametrize("devices", [1, 4])
+def test_multi_output_fusion_blocks_equal_the_reference(devices):
+    """use_multi_output_fusion takes effect once, before the backend starts; the blocked batch
+    path it enables (lax.map per device, padded last block) gives the reference numbers."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    if devices > 1:
+        env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+    out = subprocess.run([sys.executable, "-c", _BLOCKS_SCRIPT], capture_output=True, text=True,
+                         env=env, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    lines = {x.split()[0]: x.split()[1:] for x in out.stdout.splitlines()}
+    assert lines["took_effect"] == ["True", "False"], out.stdout
+    assert lines["active"] == ["True", str(devices)], out.stdout
+    forces, detailed, metrics = map(float, lines["max_diff"])
+    assert forces <= 1e-10 and detailed <= 1e-10 and metrics <= 1e-10, out.stdout
+
+
+def test_multi_output_fusion_is_off_unless_asked():
+    """The test process never asked (and its backend is up): no effect, and the probe says so."""
+    from ttrs_jax.batch import multi_output_fusion_active, use_multi_output_fusion
+
+    jnp.zeros(1).block_until_ready()
+    assert use_multi_output_fusion() is False
+    assert multi_output_fusion_active() is ("xla_cpu_use_multi_output_fusion" in os.environ.get("XLA_FLAGS", ""))
+
 # --- ttrs batch -------------------------------------------------------------------------------
 
 def _parser():
@@ -356,8 +408,12 @@ def _parser():
 
 
 def _cli(*argv):
+    """``ttrs batch ...`` through the CLI's runner: exit status, one-line errors, path checks."""
+    from ttrs_jax.cli import run_command
+
     args = _parser().parse_args(["batch", *map(str, argv)])
-    return args.func(args)
+    args.float32 = False
+    return run_command(args)
 
 
 def test_cli_batch_writes_metrics(tmp_path, sampled, capsys):
@@ -372,6 +428,10 @@ def test_cli_batch_writes_metrics(tmp_path, sampled, capsys):
     assert "5 trajectories, 4 valid" in text and "wrote" in text
     table = np.genfromtxt(tmp_path / "d.csv", delimiter=",", names=True)
     expected = trajectory_metrics(robot, *sampled)
+    # the summary's margin table starts with the invalid trajectory and its first invalid sample
+    bad = int(np.flatnonzero(~expected.all_valid)[0])
+    first_row = text.split("first invalid sample\n")[1].splitlines()[0].split()
+    assert (int(first_row[0]), int(first_row[-1])) == (bad, int(expected.first_invalid[bad])), text
     assert table.shape == (5,)
     np.testing.assert_allclose(table["peak_Q3"], expected.peak_force[:, 2], rtol=1e-9)
     np.testing.assert_array_equal(table["all_valid"], expected.all_valid.astype(int))
@@ -391,6 +451,10 @@ def test_cli_batch_single_trajectory_and_per_trajectory_times(tmp_path, sampled)
     np.savez(tmp_path / "tt.npz", t=np.stack([_TIMES] * 5), poses=poses)
     assert _cli(tmp_path / "tt.npz", "--out", tmp_path / "tt.csv") == 0
     assert np.genfromtxt(tmp_path / "tt.csv", delimiter=",", names=True).size == 5
+    np.savez(tmp_path / "one_row_t.npz", t=_TIMES[None], poses=poses[0])  # t (1, n), poses (n, 6)
+    assert _cli(tmp_path / "one_row_t.npz", "--out", tmp_path / "one_row_t.csv") == 0
+    np.testing.assert_array_equal(np.genfromtxt(tmp_path / "one_row_t.csv", delimiter=","),
+                                  np.genfromtxt(tmp_path / "one.csv", delimiter=","))
 
 
 @pytest.mark.parametrize(
@@ -403,14 +467,14 @@ def test_cli_batch_single_trajectory_and_per_trajectory_times(tmp_path, sampled)
         ("bad_shape", "poses must have shape"),
         ("nan", "not finite at trajectory 1, sample 2"),
         ("no_t", "'t' is required"),
-        ("decreasing_t", "time is not increasing"),
+        ("decreasing_t", "time is not increasing at sample 1 (decreasing"),
         ("t_shape", "t must have shape"),
         ("dots_shape", "pose_dots has shape"),
         ("strings", "real numeric"),
         ("chunk", "--chunk-size"),
     ],
 )
-def test_cli_batch_bad_input(tmp_path, case, message):
+def test_cli_batch_bad_input(tmp_path, case, message, capsys):
     path = tmp_path / "in.npz"
     t = np.linspace(0, 1, 10)
     poses = np.tile([0.0, 0.0, 0.45, 0, 0, 0], (2, 10, 1))
@@ -441,7 +505,7 @@ def test_cli_batch_bad_input(tmp_path, case, message):
         np.savez(path, t=t, poses=poses)
         extra = ["--chunk-size", "0"]
     out = tmp_path / "out.csv"
-    with pytest.raises(InputError) as err:
-        _cli(path, "--out", out, *extra)
-    assert message in str(err.value) and "\n" not in str(err.value)
-    assert not out.exists() and not any(p.name.endswith(".tmp") for p in tmp_path.iterdir())
+    assert _cli(path, "--out", out, *extra) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("ttrs: error: ") and message in err and err.count("\n") == 1, err
+    assert not out.exists() and not any(p.name.startswith(".") for p in tmp_path.iterdir())

@@ -11,6 +11,7 @@ from .batch import (
     batch_inverse_dynamics_detailed,
     map_chunked,
     use_all_cpu_cores,
+    use_multi_output_fusion,
 )
 from .closure import (
     ForwardKinematics,

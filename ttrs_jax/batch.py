@@ -24,6 +24,13 @@ environment before Python starts::
 CPU executables are compiled with :data:`CPU_COMPILER_OPTIONS` (512-bit vectors where the CPU
 has them), passed to ``jax.jit`` for these functions only.
 
+Fastest on a CPU: call :func:`use_multi_output_fusion` before the first JAX computation (``ttrs
+batch`` does). XLA then stores shared intermediates once instead of recomputing them in every
+loop, and each device computes its share of a chunk block by block (``lax.map`` over
+:data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache): 1.3-2x (``benchmarks/results.md``).
+Without that setting the blocks would be slower, so they are used only when a probe compile
+shows multi-output fusions (:func:`multi_output_fusion_active`).
+
 On GPUs nothing is needed either: every local GPU is used.
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
@@ -34,6 +41,7 @@ with float64 to about 3e-7 of the largest force (measured in ``tests/test_batch.
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Callable, Sequence
 from typing import Any, NamedTuple
 
@@ -42,6 +50,10 @@ import numpy as np
 DEFAULT_CHUNK_SIZE = 1 << 14
 """Samples per chunk (all devices together): big enough to amortise dispatch (see
 ``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory."""
+
+DEFAULT_BLOCK_SIZE = 1024
+"""Samples per block of :func:`batch_inverse_dynamics`'s closed-form model on CPU devices with
+multi-output fusion (``map_chunked(block_size=...)``; ``benchmarks/results.md``)."""
 
 _MIN_BUCKET = 64
 
@@ -71,6 +83,38 @@ def use_all_cpu_cores(count: int | None = None) -> bool:
         jax.config.update("jax_num_cpu_devices", max(1, int(count or usable_cores())))
     except (RuntimeError, AttributeError, KeyError):  # backend already up, or an old JAX
         return False
+    return True
+
+
+MULTI_OUTPUT_FUSION_FLAG = "--xla_backend_extra_options=xla_cpu_use_multi_output_fusion"
+"""The ``XLA_FLAGS`` entry set by :func:`use_multi_output_fusion`."""
+
+
+def use_multi_output_fusion() -> bool:
+    """Turn on XLA:CPU's multi-output loop fusion for this process. Returns True when it took effect.
+
+    By default XLA's CPU backend gives every fused loop one output, so each value stored to memory
+    recomputes its whole expression tree (the closed-form model: ~3900 flops per sample, against
+    ~1000 with multi-output fusion). With it, :func:`batch_inverse_dynamics` and the trajectory
+    metrics compute each device's share of a chunk in cache-sized blocks (``map_chunked``'s
+    ``block_size``), measured 1.3-2x faster (``benchmarks/results.md``).
+
+    A process-wide backend setting (it goes into ``XLA_FLAGS``, which XLA reads once, when its
+    backend starts): call it before the first JAX computation (``import jax`` and ``import
+    ttrs_jax`` are fine). Does nothing, returning False, when the backend is already up, when
+    ``XLA_FLAGS`` already sets ``--xla_backend_extra_options`` (the user's choice wins), or when a
+    GPU/TPU plugin is installed (the option is for the CPU compiler; untested elsewhere).
+    ``ttrs batch`` calls it; library functions never do.
+    """
+    from importlib.util import find_spec
+
+    from jax._src import xla_bridge
+
+    flags = os.environ.get("XLA_FLAGS", "")
+    if (xla_bridge.backends_are_initialized() or "xla_backend_extra_options" in flags
+            or find_spec("jax_plugins") is not None or find_spec("libtpu") is not None):
+        return False
+    os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION_FLAG}".strip()
     return True
 
 
@@ -125,19 +169,70 @@ def _output_shapes(fn, replicated, probe):
     return shapes
 
 
-def _compiled(fn, mesh, n_replicated: int, n_batched: int):
+def multi_output_fusion_active() -> bool:
+    """Whether XLA's CPU compiler emits multi-output loop fusions in this process (see
+    :func:`use_multi_output_fusion`): compiles a two-output probe once and looks at its fusion."""
+    global _MULTI_OUTPUT_FUSION
+    if _MULTI_OUTPUT_FUSION is None:
+        import jax
+        import jax.numpy as jnp
+
+        def probe(x):
+            shared = jnp.sin(x) * x
+            return shared + 1.0, shared * 2.0
+
+        with jax.default_device(jax.devices("cpu")[0]):
+            text = jax.jit(probe).lower(np.zeros(256, np.float32)).compile().as_text()
+        _MULTI_OUTPUT_FUSION = re.search(r"= \([^)]*\) fusion\(", text) is not None
+    return _MULTI_OUTPUT_FUSION
+
+
+_MULTI_OUTPUT_FUSION: bool | None = None
+
+
+def _in_blocks(fn, n_replicated: int, block_size: int):
+    """``fn`` applied to consecutive blocks of ``block_size`` items by ``lax.map`` (one device's
+    share of a chunk; the last block padded by repeating the last item)."""
+    import jax
+    import jax.numpy as jnp
+
+    def blocked(*args):
+        replicated, batched = args[:n_replicated], args[n_replicated:]
+        n = batched[0].shape[0]
+        if n <= block_size:
+            return fn(*replicated, *batched)
+        count = -(-n // block_size)
+        pad = count * block_size - n
+        blocks = [jnp.concatenate([b, jnp.repeat(b[-1:], pad, axis=0)]) if pad else b for b in batched]
+        blocks = [b.reshape((count, block_size) + b.shape[1:]) for b in blocks]
+        out = jax.lax.map(lambda bs: fn(*replicated, *bs), blocks)
+        return jax.tree_util.tree_map(lambda y: y.reshape((count * block_size,) + y.shape[2:])[:n], out)
+
+    return blocked
+
+
+def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | None = None):
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
     on_cpu = all(d.platform == "cpu" for d in mesh.devices.flat)
     options = dict(CPU_COMPILER_OPTIONS) if on_cpu else {}
+    if not (on_cpu and block_size and multi_output_fusion_active()):
+        block_size = None
     devices = tuple(d.id for d in mesh.devices.flat)
-    key = (fn, devices, n_replicated, n_batched, tuple(sorted(options.items())))
+    key = (fn, devices, n_replicated, n_batched, tuple(sorted(options.items())), block_size)
     if key not in _COMPILED:
         rep = NamedSharding(mesh, PartitionSpec())
         data = NamedSharding(mesh, PartitionSpec("batch"))
+        local = fn
+        if block_size:  # each device loops over its own share (shard_map), block by block
+            local = jax.shard_map(
+                _in_blocks(fn, n_replicated, block_size), mesh=mesh,
+                in_specs=(PartitionSpec(),) * n_replicated + (PartitionSpec("batch"),) * n_batched,
+                out_specs=PartitionSpec("batch"),
+            )
         _COMPILED[key] = (
-            jax.jit(fn, in_shardings=(rep,) * n_replicated + (data,) * n_batched, out_shardings=data,
+            jax.jit(local, in_shardings=(rep,) * n_replicated + (data,) * n_batched, out_shardings=data,
                     compiler_options=options or None),
             rep,
             data,
@@ -162,6 +257,7 @@ def map_chunked(
     devices: Sequence[Any] | None = None,
     dtype: Any = None,
     progress: Callable[[int], None] | None = None,
+    block_size: int | None = None,
 ):
     """``fn(*replicated, *batched_chunk)`` over chunks of the leading axis of ``batched``, streamed
     through all local devices; returns the outputs (a pytree) as NumPy arrays of leading length N.
@@ -178,6 +274,9 @@ def map_chunked(
       count. The last chunk is padded by repeating the last item; padded results are dropped.
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
+    block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
+      device computes its share of a chunk in blocks of this many items (``lax.map``), whose
+      intermediates stay in cache; ignored otherwise (without that fusion, blocks are slower).
     """
     import jax
 
@@ -192,7 +291,7 @@ def map_chunked(
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
     length = _chunk_length(n, chunk_size, n_dev)
-    jitted = _compiled(fn, mesh, len(replicated), len(batched))[0]
+    jitted = _compiled(fn, mesh, len(replicated), len(batched), block_size)[0]
     # Host (NumPy) arguments go straight into the jitted call, which places them by its
     # in_shardings: much cheaper per call than jax.device_put of every leaf (~0.4 ms at N = 1e3).
     replicated = jax.tree_util.tree_map(np.asarray, tuple(replicated))
@@ -304,6 +403,7 @@ def _forces_only(chunk_fn):
 
 
 _METHODS = {"fast": _fast_chunk, "reference": _reference_chunk}
+_BLOCK_SIZES = {"fast": DEFAULT_BLOCK_SIZE, "reference": None}
 _FORCES = {name: _forces_only(f) for name, f in _METHODS.items()}
 
 
@@ -351,7 +451,7 @@ def batch_inverse_dynamics(
     devices = _devices_for(method, devices)
     return map_chunked(_FORCES[method], (poses, pose_dots, pose_ddots), (robot,),
                        chunk_size=chunk_size, devices=devices, dtype=_robot_dtype(robot),
-                       progress=progress)
+                       progress=progress, block_size=_BLOCK_SIZES[method])
 
 
 def batch_inverse_dynamics_detailed(
@@ -371,4 +471,4 @@ def batch_inverse_dynamics_detailed(
     devices = _devices_for(method, devices)
     return map_chunked(_METHODS[method], (poses, pose_dots, pose_ddots), (robot,),
                        chunk_size=chunk_size, devices=devices, dtype=_robot_dtype(robot),
-                       progress=progress)
+                       progress=progress, block_size=_BLOCK_SIZES[method])

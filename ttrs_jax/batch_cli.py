@@ -79,7 +79,7 @@ def load_trajectories(path):
         data[key] = a.astype(np.float64, copy=False)
     poses = data["poses"]
     if poses.ndim == 2:
-        data = {k: (v[None] if k != "t" or v.ndim == 2 else v) for k, v in data.items()}
+        data = {k: (v if k == "t" else v[None]) for k, v in data.items()}  # t: (n,) or (1, n)
         poses = data["poses"]
     if poses.ndim != 3 or poses.shape[2] != 6 or 0 in poses.shape:
         raise InputError(f"{path}: poses must have shape (n_traj, n_samples, 6), got {data['poses'].shape}")
@@ -106,7 +106,7 @@ def load_trajectories(path):
         rows = t[None] if t.ndim == 1 else t
         for i, row in enumerate(rows):
             try:
-                check_times(path, row, min_samples=4 if needs_t else 1)
+                check_times(path, row, min_samples=4 if needs_t else 1, first_line=None)
             except InputError as e:
                 where = "" if t.ndim == 1 else f" (trajectory {i})"
                 raise InputError(f"{e}{where}") from None
@@ -153,6 +153,8 @@ def summarize(metrics, worst: int = 5) -> str:
 
 def _batch(args) -> int:
     import ttrs_jax as tj
+
+    tj.use_multi_output_fusion()  # before the first JAX computation: 1.9-2.1x (benchmarks/results.md)
 
     from .io import write_csv
     from .trajectory_metrics import metrics_columns, trajectory_metrics

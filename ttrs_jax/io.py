@@ -164,8 +164,10 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
     return columns
 
 
-def check_times(path, t: np.ndarray, min_samples: int = 2) -> None:
-    """Raise :class:`InputError` unless t has at least ``min_samples`` strictly increasing values."""
+def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | None = 2) -> None:
+    """Raise :class:`InputError` unless t has at least ``min_samples`` strictly increasing values.
+    The error names the file line of the offending sample (``first_line``: the line of t[0]) or,
+    with ``first_line=None`` (arrays, e.g. .npz), its 0-based sample index."""
     if t.size < min_samples:
         raise InputError(f"{path}: needs at least {min_samples} samples, got {t.size}")
     steps = np.diff(t)
@@ -173,9 +175,8 @@ def check_times(path, t: np.ndarray, min_samples: int = 2) -> None:
     if bad.size:
         i = bad[0]
         what = "duplicated" if steps[i] == 0 else "decreasing"
-        raise InputError(
-            f"{path}: time is not increasing at line {i + 3} ({what}: t = {t[i + 1]} after {t[i]})"
-        )
+        where = f"sample {i + 1}" if first_line is None else f"line {i + 1 + first_line}"
+        raise InputError(f"{path}: time is not increasing at {where} ({what}: t = {t[i + 1]} after {t[i]})")
 
 
 def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.10g") -> None:

@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .batch import DEFAULT_CHUNK_SIZE, map_chunked
+from .batch import DEFAULT_BLOCK_SIZE, DEFAULT_CHUNK_SIZE, map_chunked
 
 
 class TrajectoryMetrics(NamedTuple):
@@ -141,6 +141,7 @@ def trajectory_metrics(
         _reduce, (poses, pose_dots, pose_ddots), (robot,),
         chunk_size=_traj_chunk(chunk_size, np.shape(poses)[1]), devices=devices,
         dtype=_robot_dtype(robot), progress=progress,
+        block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, np.shape(poses)[1]),
     )
 
 
@@ -192,6 +193,7 @@ def parametric_trajectory_metrics(
     return map_chunked(
         _parametric_chunk(trajectory), (params.astype(dtype),), (robot, times.astype(dtype)),
         chunk_size=_traj_chunk(chunk_size, times.size), devices=devices, progress=progress,
+        block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, times.size),
     )
 
 
