@@ -157,3 +157,11 @@ def test_failed_second_output_leaves_neither(tmp_path, capsys, monkeypatch):
     err = capsys.readouterr().err.strip()
     assert code == 1 and err.startswith("ttrs: error:") and "No space left" in err and "\n" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("rate", ["inf", "nan", "0", "-5"])
+def test_simulate_rejects_a_rate_that_is_not_finite_and_positive(tmp_path, capsys, rate):
+    code = main(["simulate", f"--rate={rate}", "--out", str(tmp_path / "out.csv")])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and err.startswith("ttrs: error: --rate must be finite and > 0") and "\n" not in err
+    assert list(tmp_path.iterdir()) == []

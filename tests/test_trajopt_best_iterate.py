@@ -7,14 +7,13 @@ import casadi as ca
 import jax
 import numpy as np
 import pytest
-from scipy.interpolate import BSpline
+from test_trajopt_excitation import EVERY, independent_condition, spline_samples
 
 import ttrs_jax as tj
 import ttrs_jax.cli as cli
-from trajopt.cli import register
+from trajopt.cli import POSE_COLUMNS, register
 from trajopt.excitation import optimize_excitation, trajectory_condition_number
 from trajopt.free import (
-    DEGREE,
     FEASIBILITY_TOL,
     FreeLimits,
     IterateRecorder,
@@ -23,6 +22,7 @@ from trajopt.free import (
     _selection_note,
     _violation,
 )
+from ttrs_jax.io import read_csv_columns
 
 POSE = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
 T = 3.0
@@ -111,13 +111,10 @@ def test_selection_note_names_the_returned_point():
 
 
 def _resample(robot, control_points, n=3001):
-    """Independent dense sampling: scipy's BSpline on the control points, core inverse dynamics."""
-    k = control_points.shape[0]
-    inner = np.linspace(0, 1, k - DEGREE + 1)[1:-1]
-    spline = BSpline(np.r_[np.zeros(DEGREE + 1), inner, np.ones(DEGREE + 1)], control_points, DEGREE)
-    tau = np.linspace(0, 1, n)
-    poses, dots, ddots = spline(tau), spline(tau, 1) / T, spline(tau, 2) / T**2
-    return poses, dots, _batched_dynamics(robot, poses, dots, ddots)
+    """Independent dense sampling (the 1 kHz times): scipy's BSpline on the control points,
+    core inverse dynamics."""
+    poses, dots, ddots = spline_samples(control_points, T, np.linspace(0, T, n))
+    return poses, dots, ddots, _batched_dynamics(robot, poses, dots, ddots)
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +127,7 @@ def larger_budget():
 
 def test_larger_budget_is_feasible_on_an_independent_resampling(larger_budget):
     robot, (sol, cond, cond_start) = larger_budget
-    poses, dots, res = _resample(robot, sol.control_points)
+    poses, dots, ddots, res = _resample(robot, sol.control_points)
     state = res.joint_state
     q, qd = np.asarray(state.joints)[:, :6], np.asarray(state.joint_velocities)[:, :6]
     assert bool(np.all(res.valid))
@@ -144,9 +141,12 @@ def test_larger_budget_is_feasible_on_an_independent_resampling(larger_budget):
     np.testing.assert_allclose(poses[[0, -1]], [POSE, POSE], atol=1e-12)
     np.testing.assert_allclose(dots[[0, -1]], 0, atol=1e-10)
     assert all(v >= 0 for v in sol.margins.values())
-    # The reported condition number is that of the returned trajectory (every 7th sample).
-    assert cond == pytest.approx(trajectory_condition_number(robot, sol.trajectory, 7), rel=1e-12)
-    assert cond < cond_start / 10
+    # The reported condition number is that of the returned trajectory (every 7th sample),
+    # recomputed independently from the resampling.
+    assert cond == pytest.approx(trajectory_condition_number(robot, sol.trajectory, EVERY), rel=1e-12)
+    sl = slice(None, None, EVERY)
+    assert cond == pytest.approx(independent_condition(robot, poses[sl], dots[sl], ddots[sl]), rel=1e-8)
+    assert cond < cond_start / 100
 
 
 @pytest.fixture
@@ -164,7 +164,7 @@ def test_default_budget_returns_its_best_iterate_and_larger_budget_is_no_worse(
     """The same problem through ``ttrs optimize excite`` at the default 80 iterations per round:
     it succeeds (it failed before), says which iterate it returns, and the 150-iteration result
     is no worse."""
-    _, (sol150, cond150, _) = larger_budget
+    robot, (sol150, cond150, _) = larger_budget
     out = tmp_path / "excite.csv"
     rc = ttrs(["optimize", "excite", "--duration", str(T), "--max-velocity", "0.5",
                "--max-force", ",".join(map(str, FORCE)), "--stroke-min=-0.15,-0.15,-0.15,0.1,0.1,0.1",
@@ -175,3 +175,8 @@ def test_default_budget_returns_its_best_iterate_and_larger_budget_is_no_worse(
     assert "returning the best feasible iterate (round" in printed
     cond80 = float(printed.split("(output):")[1].split()[0])
     assert cond150 <= cond80
+    # The printed number (5 digits) is the condition number of the written trajectory.
+    cols = read_csv_columns(out, ["t"] + [p + c for p in ("", "d", "dd") for c in POSE_COLUMNS])
+    written = [np.column_stack([cols[p + c] for c in POSE_COLUMNS])[::EVERY] for p in ("", "d", "dd")]
+    assert cols["t"][-1] == pytest.approx(T, abs=1e-12)
+    assert cond80 == pytest.approx(independent_condition(robot, *written), rel=5e-5)

@@ -4,9 +4,11 @@ on its own output, waypoint paths, and failures that exit non-zero without writi
 import numpy as np
 import pytest
 
+import ttrs_jax as tj
 import ttrs_jax.cli as cli
 from trajopt.cli import register
 from ttrs_jax.io import read_csv_columns
+from ttrs_jax.robot import robot_to_toml
 
 COLUMNS = ("t,X,Y,Z,psi,theta,phi,dX,dY,dZ,dpsi,dtheta,dphi,ddX,ddY,ddZ,ddpsi,ddtheta,ddphi,"
            "Q1,Q2,Q3,Q4,Q5,Q6").split(",")
@@ -78,7 +80,7 @@ def test_timing_of_a_waypoint_path_and_minimum_time(ttrs, tmp_path, capsys):
 @pytest.mark.parametrize("argv, message", [
     (["--max-force", "2,2,2"], "admit no motion"),
     (["--duration", "1.0", "--max-force", "5,5,5"], "too short"),
-    (["--duration", "-1"], "duration must be > 0"),
+    (["--duration", "-1"], "--duration must be finite and > 0"),
     (["--duration", "4", "--actuators", "1,9"], "actuators"),
     ([], "give --duration"),
 ])
@@ -105,3 +107,86 @@ def test_free_trajectory_command(ttrs, tmp_path, capsys):
     assert ttrs(argv[:-2] + ["--max-velocity", "0.02", "--out", str(out)]) == 1
     assert "ttrs: error: free trajectory: IPOPT" in capsys.readouterr().err
     assert not out.exists()
+
+
+FREE = ["free", "--start", "0,0,0.5,0,0,0", "--end", "0,0,0.52,0,0,0", "--duration", "1"]
+EXCITE = ["excite", "--duration", "3", "--control-points", "10", "--samples", "30", "--max-iter", "3"]
+
+
+@pytest.mark.parametrize("argv, option", [
+    (EXCITE + ["--max-force=-5"], "--max-force"),
+    (EXCITE + ["--max-force", "nan"], "--max-force"),
+    (EXCITE + ["--max-tilt", "nan"], "--max-tilt"),
+    (EXCITE + ["--max-tilt=-0.1"], "--max-tilt"),
+    (EXCITE + ["--max-tilt", "4"], "--max-tilt"),  # cos(4) would allow a tilt of 2.28 rad
+    (FREE + ["--min-rod-sine", "nan"], "--min-rod-sine"),
+    (FREE + ["--min-conditioning=-0.1"], "--min-conditioning"),
+    (EXCITE + ["--max-iter=-1"], "--max-iter"),
+    (EXCITE + ["--rate", "0"], "--rate"),
+    (EXCITE + ["--rate=-5"], "--rate"),
+    (EXCITE + ["--rate", "nan"], "--rate"),
+    (["excite", "--duration=-1"], "--duration"),
+    (["excite", "--duration", "inf"], "--duration"),
+    (["timing", "--duration", "4", "--rate", "inf"], "--rate"),
+    (["timing", "--duration", "inf"], "--duration"),
+    (["timing", "--duration", "4", "--weights", "nan,1,1"], "--weights"),
+    (FREE + ["--rate", "inf"], "--rate"),
+    (FREE + ["--samples", "0"], "--samples"),
+    (FREE + ["--samples", "2"], "--samples"),  # fewer than the control points
+    (EXCITE + ["--control-points", "3"], "--control-points"),
+    (["timing", "--max-force", "20,20,20", "--weights", "1,2,3"], "--weights"),  # ignored there
+])
+def test_bad_numeric_options_are_one_line_errors_naming_the_option(ttrs, tmp_path, capsys, argv,
+                                                                    option):
+    out = tmp_path / "out.csv"
+    rc = ttrs(["optimize"] + argv + ["--out", str(out)])
+    captured = capsys.readouterr()
+    err = captured.err.strip()
+    assert rc == 1 and err.startswith(f"ttrs: error: {option} ") and "\n" not in err, err
+    assert captured.out == ""  # nothing ran (no IPOPT option dump either)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_following_the_minimum_duration_hint_succeeds(ttrs, tmp_path, capsys):
+    """The hint is the shortest duration whose 1 kHz output respects the given limits, found as
+    minimum-time mode finds it (rounded up), so asking for it succeeds; it used to come from the
+    limits already lowered between the nodes and fall just short."""
+    argv = ["optimize", "timing", "--max-force", "5.168,5.168,5.168", "--nodes", "50"]
+    assert ttrs(argv + ["--duration", str(T)]) == 1
+    err = capsys.readouterr().err
+    hint = float(err.split("need at least")[1].split()[0])
+    assert ttrs(argv) == 0  # minimum-time mode: the same minimum
+    fastest = float(capsys.readouterr().out.split("minimum duration T =")[1].split()[0])
+    assert T < fastest <= hint <= fastest * (1 + 1e-5)
+    out = tmp_path / "hint.csv"
+    assert ttrs(argv + ["--duration", str(hint), "--out", str(out)]) == 0
+    cols = read_csv_columns(out, ["t", "Q1", "Q2", "Q3"])
+    assert cols["t"][-1] == pytest.approx(hint, abs=1e-12)
+    assert max(np.abs(cols[f"Q{j}"]).max() for j in (1, 2, 3)) <= 5.168
+
+
+def test_timing_of_a_robot_with_no_load_prints_no_percentage(ttrs, tmp_path, capsys):
+    """All masses and g zero: the paper profile's peak is 0 (a percentage of it is undefined)."""
+    zero = {f: 0.0 * getattr(tj.paper_robot(), f) for f in (
+        "gravity", "horizontal_slider_masses", "vertical_slider_masses", "rod_mass",
+        "platform_mass", "payload_mass", "coulomb_friction", "viscous_friction")}
+    robot = tmp_path / "massless.toml"
+    robot.write_text(robot_to_toml(tj.paper_robot().replace(**zero)))
+    assert ttrs(["optimize", "timing", "--duration", "4", "--nodes", "20", "--robot", str(robot)]) == 0
+    printed = capsys.readouterr().out
+    assert float(printed.split("profile")[1].split()[0]) == 0.0 and "optimised is" not in printed
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--pose", "0,0,0.5,0,0.6,0"], "exciting trajectory: start pose tilts 0.6 rad, more than the "
+                                     "tilt limit 0.5 rad"),
+    (["--min-conditioning", "0.99"], "exciting trajectory: start pose is too close to a singularity"),
+    (["--max-force", "1"], "exciting trajectory: the static forces at the start pose"),
+])
+def test_excite_checks_the_pose_against_the_limits_before_solving(ttrs, tmp_path, capsys, argv,
+                                                                    message):
+    out = tmp_path / "excite.csv"
+    rc = ttrs(["optimize"] + EXCITE + argv + ["--out", str(out)])
+    captured = capsys.readouterr()
+    assert rc == 1 and message in captured.err, captured.err
+    assert "IPOPT" not in captured.out and not out.exists()

@@ -4,13 +4,36 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.interpolate import BSpline
 
 import ttrs_jax as tj
 from trajopt.excitation import log_condition, optimize_excitation, smooth_log_condition
-from trajopt.free import FreeLimits
+from trajopt.free import DEGREE, FreeLimits
+from ttrs_jax.io import InputError
 from ttrs_jax.parameters import PARAMETER_NAMES, parameter_regressor, parameter_vector, with_parameters
 
 POSE = [0.0, 0.0, 0.5, 0.0, 0.0, 0.0]
+EVERY = 7
+"""The condition number is reported on every 7th sample of the 1 kHz output (3001 // 400)."""
+
+
+def independent_condition(robot, poses, dots, ddots) -> float:
+    """np.linalg.cond (SVD) of the stacked regressor [Y(sample 1); ...], each parameter scaled
+    by its nominal |theta_i| (1 where it is 0): the reported number, recomputed without the
+    optimiser's stacking, scaling or eigenvalues."""
+    y = jax.vmap(parameter_regressor, (None, 0, 0, 0))(robot, *(jnp.asarray(v) for v in (poses, dots, ddots)))
+    theta = np.abs(np.asarray(parameter_vector(robot)))
+    return float(np.linalg.cond(np.asarray(y).reshape(-1, theta.size) * np.where(theta > 0, theta, 1.0)))
+
+
+def spline_samples(control_points, duration, t):
+    """Poses and their first two time derivatives at times t of the clamped quintic B-spline
+    (scipy's, not the optimiser's basis)."""
+    k = control_points.shape[0]
+    inner = np.linspace(0, 1, k - DEGREE + 1)[1:-1]
+    spline = BSpline(np.r_[np.zeros(DEGREE + 1), inner, np.ones(DEGREE + 1)], control_points, DEGREE)
+    tau = np.asarray(t) / duration
+    return spline(tau), spline(tau, 1) / duration, spline(tau, 2) / duration**2
 
 
 def test_forces_are_linear_in_the_parameters():
@@ -43,8 +66,17 @@ def test_exciting_trajectory_is_better_conditioned_and_within_limits():
     force_limits = np.array([30.0] * 3 + [40.0] * 3)
     sol, cond, cond_start = optimize_excitation(robot, POSE, 3.0, limits, force_limits=force_limits,
                                                 control_points=10, samples=30, max_iter=400)
-    assert cond < cond_start / 10
     traj = sol.trajectory
+    # The reported numbers are the condition numbers of the returned motion (resampled from its
+    # control points) and of the start trajectory, recomputed independently.
+    t = traj.t[::EVERY]
+    assert cond == pytest.approx(independent_condition(
+        robot, *spline_samples(sol.control_points, 3.0, t)), rel=1e-8)
+    base = sol.baseline  # ill-conditioned: eigenvalues of W^T W lose ~eps cond^2 (relative)
+    assert cond_start == pytest.approx(independent_condition(
+        robot, base.poses[::EVERY], base.pose_dots[::EVERY], base.pose_ddots[::EVERY]),
+        rel=20 * np.finfo(float).eps * cond_start**2)
+    assert cond < cond_start / 100
     assert set(sol.margins) >= {"stroke_min", "stroke_max", "velocity", "rod_sine", "force", "tilt"}
     tilt = np.arccos(np.cos(traj.poses[:, 4]) * np.cos(traj.poses[:, 5]))
     assert np.max(tilt) <= 0.5 + 1e-9
@@ -52,3 +84,18 @@ def test_exciting_trajectory_is_better_conditioned_and_within_limits():
     assert np.all(np.abs(traj.forces) <= force_limits)
     np.testing.assert_allclose(traj.poses[[0, -1]], [POSE, POSE], atol=1e-12)
     np.testing.assert_allclose(traj.pose_dots[[0, -1]], 0, atol=1e-10)
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"duration": -1.0}, "duration"), ({"duration": np.inf}, "duration"),
+    ({"rate": np.nan}, "rate"), ({"samples": 5}, "samples"), ({"max_iter": -1}, "max_iter"),
+    ({"force_limits": [-5.0] * 6}, "force limits"), ({"force_limits": [np.nan] * 6}, "force limits"),
+    ({"limits": FreeLimits(max_tilt=np.nan)}, "max_tilt"),
+    ({"limits": FreeLimits(min_rod_sine=np.nan)}, "min_rod_sine"),
+    ({"limits": FreeLimits(min_conditioning=-1.0)}, "min_conditioning"),
+])
+def test_bad_arguments_raise_input_errors(kwargs, message):
+    """Checked before any work (they used to end in IndexError, or CasADi/IPOPT errors)."""
+    args = {"duration": 3.0, "control_points": 10, "samples": 30, **kwargs}
+    with pytest.raises(InputError, match=message):
+        optimize_excitation(tj.paper_robot(), POSE, **args)

@@ -10,6 +10,7 @@ from scipy.interpolate import BSpline
 import ttrs_jax as tj
 from trajopt.free import DEGREE, FreeLimits, optimize_free
 from trajopt.timing import TimingError
+from ttrs_jax.io import InputError
 
 START = [0.04, -0.03, 0.5, 0.0, 0.0, 0.0]
 END = [-0.04, 0.03, 0.52, 0.05, 0.0, 0.0]
@@ -81,3 +82,14 @@ def test_impossible_limits_raise(robot):
         optimize_free(robot, START, END, T, limits=FreeLimits(max_velocity=[0.02] * 6), **SMALL)
     with pytest.raises(ValueError, match="start pose violates the stroke limits"):
         optimize_free(robot, START, END, T, limits=FreeLimits(stroke_min=[0.0] * 6), **SMALL)
+
+
+@pytest.mark.parametrize("limits, message", [
+    (FreeLimits(max_tilt=0.02), "free trajectory: end pose tilts 0.05 rad, more than the tilt limit 0.02 rad"),
+    (FreeLimits(min_conditioning=0.99), "free trajectory: start pose is too close to a singularity"),
+])
+def test_start_and_end_poses_are_checked_against_every_limit(robot, limits, message):
+    """Before any solve (a pose outside the tilt or singularity margin used to fail after the
+    whole search, with a vague message)."""
+    with pytest.raises(InputError, match=message):
+        optimize_free(robot, START, [0, 0, 0.5, 0, 0.05, 0], T, limits=limits, **SMALL)

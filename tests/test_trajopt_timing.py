@@ -11,6 +11,7 @@ import trajopt as to
 import ttrs_jax as tj
 from trajopt.path_dynamics import frictionless
 from trajopt.sampling import sample_paper_profile, sample_solution, sample_times, time_scaling_at
+from ttrs_jax.io import InputError
 from ttrs_jax.workspace import WorkspaceError
 
 T = 3 * np.pi / 2
@@ -207,6 +208,25 @@ def test_friction_is_included_and_checked_on_the_output(robot):
     assert abs(out.peak((1, 2, 3)) - sol.peak) < 2e-3 * sol.peak
     base = sample_paper_profile(rough, HELIX, T)
     assert sol.peak < base.peak((1, 2, 3))
+
+
+def test_minimum_time_peak_includes_friction(robot):
+    """With friction the reported peak of a minimum-time solution is the force the limits see
+    at the constraint points (it used to be the frictionless force, above the limit): the limit
+    is active at the optimum, and the 1 kHz output agrees with it."""
+    rough = robot.replace(coulomb_friction=[0.5] * 6, viscous_friction=[1.0] * 6)
+    sol = to.minimize_time(rough, HELIX, [8.0, 8.0, 8.0], (1, 2, 3), nodes=NODES)
+    assert not sol.convex
+    assert sol.peak == pytest.approx(8.0, rel=1e-6)
+    out = sample_solution(rough, HELIX, sol)
+    assert abs(out.peak((1, 2, 3)) - sol.peak) < 2e-3 * sol.peak
+
+
+@pytest.mark.parametrize("duration, rate", [(-1.0, 1000.0), (np.inf, 1000.0), (1.0, np.nan),
+                                            (1.0, 0.0), (1e9, 1000.0)])
+def test_sample_times_rejects_bad_arguments(duration, rate):
+    with pytest.raises(InputError, match="duration|rate"):
+        sample_times(duration, rate)
 
 
 def test_sample_times_end_exactly_at_the_duration():

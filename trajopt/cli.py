@@ -45,6 +45,33 @@ def _six(text, name):
     return v
 
 
+_RANGES = {  # option attribute: (lowest, highest, lowest excluded); lowest None: --control-points
+    "rate": (0.0, np.inf, True), "duration": (0.0, np.inf, True), "nodes": (2, np.inf, False),
+    "max_tilt": (0.0, np.pi, False), "min_rod_sine": (0.0, 1.0, False),
+    "min_conditioning": (0.0, 1.0, False), "max_iter": (0, np.inf, False),
+    "control_points": (7, np.inf, False), "samples": (None, np.inf, False),
+}
+
+
+def _check_options(args) -> None:
+    """Range checks of the numeric options the command has (``_RANGES``), before any work:
+    :class:`InputError` naming the first bad one."""
+    from .timing import check_range
+
+    for attr, (low, high, above) in _RANGES.items():
+        value = getattr(args, attr, None)
+        if value is not None:
+            low = args.control_points if low is None else low  # samples: one per control point
+            check_range("--" + attr.replace("_", "-"), value, low, high, above=above)
+
+
+def _positive(values, name):
+    """``values`` (None or numbers), checked finite and > 0 with the option ``name``."""
+    from .timing import check_range
+
+    return None if values is None else check_range(name, values, 0.0, above=True)
+
+
 def _free_limits(args):
     """:class:`trajopt.free.FreeLimits` from the limit options shared by ``free`` and ``excite``."""
     from .free import FreeLimits
@@ -87,21 +114,42 @@ def trajectory_columns(traj) -> dict:
     return columns
 
 
+def _minimum_duration_hint(fastest, robot, path, actuators, limits, args) -> str:
+    """The end of a 'duration too short' message: the shortest duration whose output respects
+    the user's ``limits`` (solved and checked as minimum-time mode does), rounded up."""
+    from .sampling import solve_within_limits
+    from .timing import TimingError
+
+    try:
+        t_min = solve_within_limits(fastest, robot, path, actuators, limits, args.rate)[0].duration
+    except TimingError as e:
+        return f"; minimum-time mode fails with these limits too ({e})"
+    if t_min <= args.duration:
+        return ("; the limits lowered for the forces between the nodes leave no motion of this "
+                "duration: use more --nodes")
+    scale = 10.0 ** (5 - int(np.floor(np.log10(t_min))))  # 6 significant digits, rounded up
+    return f"; the force limits need at least {np.ceil(t_min * scale) / scale:.6g} s"
+
+
 def _timing(args) -> int:
     from .sampling import sample_paper_profile, sample_solution, solve_within_limits
-    from .timing import minimize_peak, minimize_time
+    from .timing import DurationTooShort, TimingError, minimize_peak, minimize_time
 
+    _check_options(args)
     robot = _robot(args)
     path, source = _load_path(args.path)
     actuators = _numbers(args.actuators, "--actuators", int)
-    weights = _numbers(args.weights, "--weights") if args.weights else None
-    limits = _numbers(args.max_force, "--max-force") if args.max_force else None
-    if args.rate <= 0:
-        raise InputError(f"--rate must be > 0, got {args.rate}")
-    if args.nodes < 2:
-        raise InputError(f"--nodes must be >= 2, got {args.nodes}")
+    weights = _positive(_numbers(args.weights, "--weights") if args.weights else None, "--weights")
+    limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
+                       "--max-force")
+    if weights is not None and args.duration is None:
+        raise InputError("--weights applies to the minimum-peak mode (--duration) only")
     names = ",".join(f"Q{j}" for j in actuators)
     used = limits
+
+    def fastest(lim):
+        return minimize_time(robot, path, lim, actuators, args.nodes, args.hessian)
+
     if args.duration is not None:
         print(f"minimum-peak time scaling of {source}: T = {args.duration:.6g} s, "
               f"actuators {names}, {args.nodes} intervals")
@@ -114,12 +162,13 @@ def _timing(args) -> int:
             sol = solve(None)
             traj = sample_solution(robot, path, sol, args.rate)
         else:
-            sol, traj, used = solve_within_limits(solve, robot, path, actuators, limits, args.rate)
+            try:
+                sol, traj, used = solve_within_limits(solve, robot, path, actuators, limits, args.rate)
+            except DurationTooShort as e:
+                hint = _minimum_duration_hint(fastest, robot, path, actuators, limits, args)
+                raise TimingError(e.reason + hint) from None
     elif limits is not None:
-        sol, traj, used = solve_within_limits(
-            lambda lim: minimize_time(robot, path, lim, actuators, args.nodes, args.hessian),
-            robot, path, actuators, limits, args.rate)
-        weights = None
+        sol, traj, used = solve_within_limits(fastest, robot, path, actuators, limits, args.rate)
         print(f"minimum-time time scaling of {source}: |Q_j| <= {limits} N on {names}, "
               f"{args.nodes} intervals; minimum duration T = {sol.duration:.6g} s")
     else:
@@ -138,8 +187,8 @@ def _timing(args) -> int:
     print(f"  optimised, {args.rate:g} Hz output       {sampled:12.6f}   "
           f"(difference {sampled - sol.peak:+.3e})")
     paper = base.peak(actuators, weights)
-    print(f"  paper's lambda(t) profile          {paper:12.6f}   "
-          f"(optimised is {100 * (sampled - paper) / paper:+.2f} %)")
+    print(f"  paper's lambda(t) profile          {paper:12.6f}"  # no percentage of a zero peak
+          + (f"   (optimised is {100 * (sampled - paper) / paper:+.2f} %)" if paper > 0 else ""))
     if limits is not None:
         excess = np.max(np.abs(traj.forces[:, np.asarray(actuators) - 1]) - np.asarray(limits))
         print(f"  largest |Q_j| - Q_max_j on the output: {excess:+.3e} N")
@@ -157,13 +206,10 @@ def _timing(args) -> int:
 def _free(args) -> int:
     from .free import optimize_free
 
+    _check_options(args)
     robot = _robot(args)
-
-
-    if args.rate <= 0:
-        raise InputError(f"--rate must be > 0, got {args.rate}")
     actuators = _numbers(args.actuators, "--actuators", int)
-    weights = _numbers(args.weights, "--weights") if args.weights else None
+    weights = _positive(_numbers(args.weights, "--weights") if args.weights else None, "--weights")
     limits = _free_limits(args)
     sol = optimize_free(robot, _pose(args.start, "--start"), _pose(args.end, "--end"),
                         args.duration, [_pose(v, "--via") for v in args.via or ()], actuators,
@@ -193,13 +239,13 @@ def _free(args) -> int:
 def _excite(args) -> int:
     from .excitation import optimize_excitation
 
+    _check_options(args)
     robot = _robot(args)
     pose = _pose(args.pose, "--pose")
-
-
     limits = _free_limits(args)
     sol, cond, cond_start = optimize_excitation(
-        robot, pose, args.duration, limits, tuple(range(1, 7)), _six(args.max_force, "--max-force"),
+        robot, pose, args.duration, limits, tuple(range(1, 7)),
+        _positive(_six(args.max_force, "--max-force"), "--max-force"),
         (), args.control_points, args.samples, args.rate, args.max_iter)
     print(f"exciting trajectory at {pose} over T = {args.duration:.6g} s: IPOPT {sol.status}, "
           f"{sol.iterations} iterations in {sol.rounds} round(s), {sol.solve_time:.3g} s")

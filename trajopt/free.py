@@ -41,7 +41,7 @@ from ttrs_jax.dynamics import inverse_dynamics_detailed
 from ttrs_jax.io import InputError
 
 from .sampling import SampledTrajectory, sample_times
-from .timing import TimingError, _check_actuators
+from .timing import TimingError, _check_actuators, check_range
 
 DEGREE = 5
 
@@ -314,6 +314,10 @@ def _limit_vectors(limits: FreeLimits):
 
     lo, hi = vec(limits.stroke_min, -np.inf), vec(limits.stroke_max, np.inf)
     vmax = vec(limits.max_velocity, np.inf)
+    check_range("min_rod_sine", limits.min_rod_sine, 0.0, 1.0)
+    check_range("min_conditioning", limits.min_conditioning, 0.0, 1.0)
+    if limits.max_tilt is not None:
+        check_range("max_tilt", limits.max_tilt, 0.0, np.pi)
     if np.any(lo >= hi):
         raise InputError(f"stroke limits: min must be < max, got {lo.tolist()} / {hi.tolist()}")
     if np.any(vmax <= 0):
@@ -349,7 +353,7 @@ def optimize_free(robot, start, end, duration: float, vias: Sequence = (),
     max |Q_j| / w_j, subject to ``limits`` (:class:`FreeLimits`); see the module docstring.
 
     start, end, vias: poses [6]. control_points: K >= 7 + number of vias. samples: collocation
-    times M. Raises :class:`TimingError` when IPOPT fails or a limit cannot be met on the dense
+    times M >= K. Raises :class:`TimingError` when IPOPT fails or a limit cannot be met on the dense
     sampling, :class:`InputError` for bad arguments (e.g. start or end outside the limits).
     """
     return _optimize_spline(robot, start, end, duration, vias, actuators, weights, limits,
@@ -400,16 +404,21 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
     import casadi as ca
 
     limits = limits or FreeLimits()
-    duration = float(duration)
-    if not np.isfinite(duration) or duration <= 0:
-        raise InputError(f"duration must be > 0, got {duration}")
+    peak = objective == "peak"
+    label = "free trajectory" if peak else "exciting trajectory"
+    duration = float(check_range("duration", duration, 0.0, above=True))
+    check_range("max_iter", max_iter, 0.0)
     actuators, weights = _check_actuators(actuators, weights, "weights")
     weights = np.ones(len(actuators)) if weights is None else weights
+    if not peak:
+        q_max = (np.full(len(actuators), np.inf) if force_limits is None
+                 else _check_actuators(actuators, force_limits, "force limits")[1])
     start, end = (np.asarray(v, dtype=float).reshape(6) for v in (start, end))
     vias = [np.asarray(v, dtype=float).reshape(6) for v in vias]
     k = int(control_points)
     if k < 7 + len(vias):
         raise InputError(f"control points must be >= {7 + len(vias)}, got {k}")
+    check_range("samples", samples, k)  # fewer leave the spline free between them
     lo, hi, vmax = _limit_vectors(limits)
     dtype = jnp.asarray(robot.gravity).dtype
 
@@ -431,14 +440,27 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
                                jnp.asarray(duration, dtype=dtype))
 
     base_out = dense(guess)
-    for name, idx in (("start", 0), ("end", -1)):
-        res = jax.tree_util.tree_map(lambda v, i=idx: np.asarray(v)[i], base_out[3])
-        q = np.asarray(res.joint_state.joints)[:6]
-        if not bool(res.valid) or np.any(np.asarray(res.joint_state.rod_sines) < limits.min_rod_sine):
-            raise InputError(f"{name} pose is outside the workspace margin (sin u = "
-                             f"{np.round(np.asarray(res.joint_state.rod_sines), 4).tolist()})")
-        if np.any(q < lo) or np.any(q > hi):
-            raise InputError(f"{name} pose violates the stroke limits (q = {np.round(q, 4).tolist()})")
+    for name, idx in (("start", 0), ("end", -1)):  # at rest: every limit but the speed's
+        pose_i, _, _, res = jax.tree_util.tree_map(lambda v, i=idx: np.asarray(v)[[i]], base_out)
+        slack = {n: v[0] for n, v in _margins(pose_i, res, lo, hi, vmax, limits).items()}
+        q, sines = res.joint_state.joints[0, :6], res.joint_state.rod_sines[0]
+        if not bool(res.valid[0]) or np.any(slack["rod_sine"] < 0):
+            raise InputError(f"{label}: {name} pose is outside the workspace margin (sin u = "
+                             f"{np.round(sines, 4).tolist()})")
+        if np.any(slack["stroke_min"] < 0) or np.any(slack["stroke_max"] < 0):
+            raise InputError(f"{label}: {name} pose violates the stroke limits (q = "
+                             f"{np.round(q, 4).tolist()})")
+        if slack["conditioning"][0] < 0:
+            raise InputError(f"{label}: {name} pose is too close to a singularity (conditioning "
+                             f"{float(res.conditioning[0]):.4g} < {limits.min_conditioning:g})")
+        if "tilt" in slack and slack["tilt"][0] < 0:
+            tilt = float(np.arccos(np.asarray(_cos_tilt(jnp.asarray(pose_i)))[0]))
+            raise InputError(f"{label}: {name} pose tilts {tilt:.4g} rad, more than the tilt "
+                             f"limit {limits.max_tilt:g} rad")
+        static = np.abs(res.actuator_forces[0, np.asarray(actuators) - 1])
+        if not peak and np.any(static > q_max):
+            raise InputError(f"{label}: the static forces at the {name} pose "
+                             f"{np.round(static, 4).tolist()} N exceed the force limits")
 
     selected = jnp.asarray(np.asarray(actuators) - 1)
     inv_w = jnp.asarray(1.0 / weights, dtype=dtype)
@@ -468,7 +490,6 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
     sparsity = ca.Sparsity.triplet(n_out, n_free, r.tolist(), c.tolist())
     callback = _jax_callback(fun, jac, n_free, n_out, sparsity)
 
-    peak = objective == "peak"
     x = ca.MX.sym("x", n_free + (1 if peak else 0))
     free = x[:n_free]
     y = callback(free)
@@ -483,8 +504,6 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
         cond_cb = condition_callback(robot, fs, fe, basis, dur, n_free)
         f = cond_cb(free)
         g_parts = [y]
-        q_max = (np.full(na, np.inf) if force_limits is None
-                 else np.asarray(force_limits, dtype=float).reshape(na))
     b0_full = bspline_basis(k, np.arange(1, len(vias) + 1) / (len(vias) + 1))[0]
     via_rows = None
     if vias:
@@ -576,7 +595,7 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
         if not checked:
             if accepted:
                 break  # an earlier round's point stands
-            raise TimingError(f"free trajectory: IPOPT ended with {status} after {iterations} "
+            raise TimingError(f"{label}: IPOPT ended with {status} after {iterations} "
                               "iterations (limits too tight for the duration, or poses too far?)")
         accepted += [c for c in checked if c.feasible]
         # Warm start and tightening: the final point when IPOPT ended well, else the
@@ -589,11 +608,11 @@ def _optimize_spline(robot, start, end, duration, vias, actuators, weights, limi
             tighten[name] += 1.5 * np.maximum(-slack, 0.0)  # excess between the collocation times
     else:
         if not accepted and not lead.violated:
-            raise TimingError(f"free trajectory: the motion leaves the workspace after {rounds} rounds")
+            raise TimingError(f"{label}: the motion leaves the workspace after {rounds} rounds")
         if not accepted:
             name, (slack, where) = next(iter(lead.violated.items()))
             c = int(np.argmin(slack))
-            raise TimingError(f"free trajectory: {name} limit violated by {-slack[c]:.3g} at t = "
+            raise TimingError(f"{label}: {name} limit violated by {-slack[c]:.3g} at t = "
                               f"{dense_t[where[c]]:.4g} s (component {c + 1}) after {rounds} rounds")
     best = accepted[-1] if peak else min(accepted, key=lambda c: c.value)
     x0, points, out, margins = best.x, best.points, best.out, best.margins

@@ -13,11 +13,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ttrs_jax.dynamics import inverse_dynamics_detailed
+from ttrs_jax.io import InputError
 from ttrs_jax.trajectories import HELIX_DURATION, paper_lambda
 from ttrs_jax.workspace import check_results
 
 from .paths import path_derivatives
-from .timing import TimingSolution
+from .timing import TimingSolution, check_range
+
+MAX_SAMPLES = 10**7
+"""Largest number of output samples :func:`sample_times` makes (duration x rate)."""
 
 
 class SampledTrajectory(NamedTuple):
@@ -40,7 +44,15 @@ class SampledTrajectory(NamedTuple):
 
 
 def sample_times(duration: float, rate: float) -> np.ndarray:
-    """0, 1/rate, 2/rate, ... up to ``duration`` [s], with ``duration`` itself as the last sample."""
+    """0, 1/rate, 2/rate, ... up to ``duration`` [s], with ``duration`` itself as the last sample.
+
+    Raises :class:`ttrs_jax.io.InputError` unless both are finite and > 0 and make at most
+    :data:`MAX_SAMPLES` samples."""
+    duration = float(check_range("duration", duration, 0.0, above=True))
+    rate = float(check_range("rate", rate, 0.0, above=True))
+    if duration * rate >= MAX_SAMPLES:
+        raise InputError(f"duration {duration:g} s at rate {rate:g} Hz makes more than "
+                         f"{MAX_SAMPLES:.0e} output samples")
     n = int(np.floor(duration * rate + 1e-9)) + 1
     t = np.arange(n) / rate
     if duration - t[-1] > 1e-9 / rate:

@@ -48,13 +48,37 @@ class TimingError(InputError):
     """The time-scaling problem has no acceptable solution (infeasible, or IPOPT failed)."""
 
 
+class DurationTooShort(TimingError):
+    """:func:`minimize_peak`: the duration is too short for the force limits. ``reason``: the
+    message without its hint on the minimum duration."""
+
+    def __init__(self, reason: str, hint: str = ""):
+        super().__init__(reason + hint)
+        self.reason = reason
+
+
+def check_range(name: str, value, low: float, high: float = np.inf, *, above: bool = False):
+    """``value`` (a number or a sequence) unchanged if every entry is finite and in [low, high]
+    (``above``: low excluded), else :class:`InputError` naming ``name``."""
+    v = np.asarray(value, dtype=float)
+    if np.all(np.isfinite(v)) and np.all(v > low if above else v >= low) and np.all(v <= high):
+        return value
+    if np.isfinite(high):
+        bound = f"in {'(' if above else '['}{low:g}, {high:g}]"
+    else:
+        bound = f"{'>' if above else '>='} {low:g}"
+    shown = v.tolist() if v.ndim else value
+    raise InputError(f"{name} must be finite and {bound}, got {shown}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TimingSolution:
     """Result of :func:`minimize_peak` or :func:`minimize_time`.
 
     problem: "peak" or "time". s: [N + 1] nodes. b: [N + 1] sdot^2 [1/s^2]. a: [N] sddot on each
     interval [1/s^2]. duration: T of this time scaling [s] (from b). peak: max |Q_j| / w_j over the
-    chosen actuators at the constraint points [N, or N / w]. actuators: 1-based indices.
+    chosen actuators at the constraint points, friction included as the constraints have it
+    (+-|coulomb_j| where it switches) [N, or N / w]. actuators: 1-based indices.
     weights: [len(actuators)]. force_limits: [len(actuators)] or None. status: IPOPT's return
     status. iterations: IPOPT iterations. solve_time: wall time of the IPOPT call(s) [s].
     convex: False when friction made the problem non-convex (local optimum). time_multiplier:
@@ -94,6 +118,8 @@ class TimingNLP:
 
     nlp: {"x", "p", "f", "g"} MX expressions. solver: ``casadi.nlpsol`` IPOPT instance.
     rows: {name: slice} of the constraint vector g. n_points: 2 N + 1 force points.
+    check_forces: ``casadi.Function`` (x, p) -> (Q [3N, 6], Coulomb spread [3N, 6]) at the
+    constraint points, as the constraints see them (friction included).
     """
 
     nodes: int
@@ -105,6 +131,7 @@ class TimingNLP:
     solver: object
     rows: dict
     n_points: int
+    check_forces: object
 
 
 def _index_points(nodes: int):
@@ -220,8 +247,11 @@ def timing_nlp(nodes: int, actuators: tuple[int, ...], limit_actuators: tuple[in
         "ipopt.bound_relax_factor": 0.0,  # feasible to rounding, as the KKT test checks
     }
     solver = ca.nlpsol("timing", "ipopt", nlp, opts)
+    all_forces = [force(j) for j in range(6)]  # (Q_j, spread_j); spread 0.0 without friction
+    check_forces = ca.Function("timing_forces", [x, p], [ca.horzcat(*[q for q, _ in all_forces]),
+                                                         ca.horzcat(*[0 * q + w for q, w in all_forces])])
     return TimingNLP(n, tuple(actuators), tuple(limit_actuators), objective, friction, nlp,
-                     solver, rows, n_pts)
+                     solver, rows, n_pts, check_forces)
 
 
 def _check_actuators(actuators, values, name):
@@ -233,9 +263,7 @@ def _check_actuators(actuators, values, name):
     values = np.asarray(values, dtype=float).reshape(-1)
     if values.size != len(actuators):
         raise InputError(f"{name}: {values.size} value(s) for {len(actuators)} actuator(s)")
-    if not np.all(np.isfinite(values)) or np.any(values <= 0):
-        raise InputError(f"{name} must be finite and > 0, got {values.tolist()}")
-    return actuators, values
+    return actuators, check_range(name, values, 0.0, above=True)
 
 
 def _coefficients(robot, path, nodes: int):
@@ -341,18 +369,18 @@ def _duration(b, nodes):
 
 
 def _solution(problem, nlp, sol, stats, elapsed, iters, ts, bounds, p, actuators, weights,
-              limits, coef):
+              limits):
     n = nlp.nodes
     x = np.asarray(sol["x"], dtype=float).ravel()
     b, a = x[: n + 1] / ts**2, x[n + 1: 2 * n + 1] / ts**2
     b = np.maximum(b, 0.0)
     lam_g = np.asarray(sol["lam_g"], dtype=float).ravel()
-    forces = _scaled_forces(coef, x[: n + 1], x[n + 1: 2 * n + 1], ts)
-    idx = np.asarray(actuators) - 1
     if problem == "peak":
         peak = float(x[-1])
-    else:  # frictionless forces at the constraint points (friction: use the sampled output)
-        peak = float(np.max(np.abs(forces[:, idx]) / weights))
+    else:  # |Q_j| + Coulomb spread at the constraint points, as the limits see them
+        q, spread = (np.asarray(v, dtype=float) for v in nlp.check_forces(x, p))
+        idx = np.asarray(actuators) - 1
+        peak = float(np.max((np.abs(q) + spread)[:, idx] / weights))
     mult = float(lam_g[nlp.rows["duration"]][0]) if problem == "peak" else float("nan")
     lbx, ubx, lbg, ubg = bounds
     return TimingSolution(
@@ -378,12 +406,11 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
 
     actuators: 1-based actuator numbers whose peak is minimised. weights: w_j (default 1).
     force_limits: optional |Q_j| <= Q_max_j [N] on the same actuators; a duration too short for
-    them raises :class:`TimingError` naming the minimum duration. Raises :class:`TimingError`
-    when IPOPT does not converge, :class:`WorkspaceError` for a path leaving the workspace.
+    them raises :class:`DurationTooShort` naming the minimum duration at the nodes. Raises
+    :class:`TimingError` when IPOPT does not converge, :class:`WorkspaceError` for a path leaving
+    the workspace.
     """
-    duration = float(duration)
-    if not np.isfinite(duration) or duration <= 0:
-        raise InputError(f"duration must be > 0, got {duration}")
+    duration = float(check_range("duration", duration, 0.0, above=True))
     if int(nodes) < 2:
         raise InputError(f"nodes must be >= 2, got {nodes}")
     actuators, weights = _check_actuators(actuators, weights, "weights")
@@ -422,12 +449,12 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
                 hint = f"; the force limits need at least {fastest.duration:.6g} s"
             except TimingError:
                 hint = "; the force limits admit no motion along this path"
-            raise TimingError(f"duration {duration:g} s is too short for the force limits "
-                              f"(IPOPT: {status}){hint}")
+            raise DurationTooShort(f"duration {duration:g} s is too short for the force limits "
+                                   f"(IPOPT: {status})", hint)
         raise TimingError(f"minimum-peak time scaling failed: IPOPT ended with {status} "
                           f"after {iters} iterations")
     return _solution("peak", nlp, sol, stats, elapsed, iters, ts, bounds, p, actuators, weights,
-                     limits, coef)
+                     limits)
 
 
 def _time_scale_guess(coef, actuators, limits, nodes):
@@ -476,4 +503,4 @@ def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3
         raise TimingError(f"minimum-time time scaling failed: IPOPT ended with {status} after "
                           f"{int(stats['iter_count'])} iterations{why}")
     return _solution("time", nlp, sol, stats, elapsed, int(stats["iter_count"]), ts, bounds, p,
-                     actuators, np.ones(len(actuators)), limits, coef)
+                     actuators, np.ones(len(actuators)), limits)

@@ -55,8 +55,8 @@ def _simulate(args) -> int:
 
     robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
     if args.trajectory == "helix":
-        if args.rate <= 0:
-            raise InputError(f"--rate must be > 0, got {args.rate}")
+        if not np.isfinite(args.rate) or args.rate <= 0:
+            raise InputError(f"--rate must be finite and > 0, got {args.rate}")
         n = int(np.floor(float(tj.HELIX_DURATION) * args.rate + 1e-9)) + 1
         t = np.arange(n) / args.rate
         poses, pose_dots, pose_ddots = (np.asarray(a) for a in tj.sample_trajectory(tj.paper_helix, t))
