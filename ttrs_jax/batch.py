@@ -54,6 +54,9 @@ DEFAULT_CHUNK_SIZE = 1 << 14
 DEFAULT_BLOCK_SIZE = 1024
 """Samples per block of :func:`batch_inverse_dynamics`'s closed-form model on CPU devices with
 multi-output fusion (``map_chunked(block_size=...)``; ``benchmarks/results.md``)."""
+BLOCKED_CHUNK_SIZE = 1 << 16
+"""Default samples per chunk when blocks are used (the blocks keep the intermediates in cache, so
+larger chunks only amortise the per-call cost: 1.1-1.15x over 16384, ``benchmarks/results.md``)."""
 
 _MIN_BUCKET = 64
 
@@ -211,14 +214,20 @@ def _in_blocks(fn, n_replicated: int, block_size: int):
     return blocked
 
 
+def _on_cpu(mesh) -> bool:
+    return all(d.platform == "cpu" for d in mesh.devices.flat)
+
+
+def _effective_block_size(mesh, block_size: int | None) -> int | None:
+    """``block_size`` where blocks pay off (CPU devices with multi-output fusion), else None."""
+    return block_size if block_size and _on_cpu(mesh) and multi_output_fusion_active() else None
+
+
 def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | None = None):
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
-    on_cpu = all(d.platform == "cpu" for d in mesh.devices.flat)
-    options = dict(CPU_COMPILER_OPTIONS) if on_cpu else {}
-    if not (on_cpu and block_size and multi_output_fusion_active()):
-        block_size = None
+    options = dict(CPU_COMPILER_OPTIONS) if _on_cpu(mesh) else {}
     devices = tuple(d.id for d in mesh.devices.flat)
     key = (fn, devices, n_replicated, n_batched, tuple(sorted(options.items())), block_size)
     if key not in _COMPILED:
@@ -253,7 +262,7 @@ def map_chunked(
     batched: Sequence[Any],
     replicated: Sequence[Any] = (),
     *,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     devices: Sequence[Any] | None = None,
     dtype: Any = None,
     progress: Callable[[int], None] | None = None,
@@ -272,6 +281,7 @@ def map_chunked(
       and sent with every chunk, so keep them small.
     chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
       count. The last chunk is padded by repeating the last item; padded results are dropped.
+      Default :data:`DEFAULT_CHUNK_SIZE`, or :data:`BLOCKED_CHUNK_SIZE` when blocks are used.
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
@@ -290,11 +300,19 @@ def map_chunked(
         raise ValueError("empty batch")
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
+    block_size = _effective_block_size(mesh, block_size)
+    if chunk_size is None:
+        chunk_size = BLOCKED_CHUNK_SIZE if block_size else DEFAULT_CHUNK_SIZE
     length = _chunk_length(n, chunk_size, n_dev)
-    jitted = _compiled(fn, mesh, len(replicated), len(batched), block_size)[0]
-    # Host (NumPy) arguments go straight into the jitted call, which places them by its
-    # in_shardings: much cheaper per call than jax.device_put of every leaf (~0.4 ms at N = 1e3).
+    jitted, rep_sharding, data_sharding = _compiled(fn, mesh, len(replicated), len(batched), block_size)
+    # One chunk: host (NumPy) arguments go straight into the jitted call, which places them by its
+    # in_shardings (cheaper than jax.device_put of every leaf, ~0.4 ms at N = 1e3). Several chunks:
+    # the replicated arguments are placed once, and each chunk by an explicit device_put (measured
+    # 1.2-1.3x faster per chunk than host arguments with two devices, benchmarks/results.md).
     replicated = jax.tree_util.tree_map(np.asarray, tuple(replicated))
+    several = n > length
+    if several:
+        replicated = jax.device_put(replicated, rep_sharding)
 
     def host_chunk(b, start):
         stop = min(start + length, n)
@@ -306,7 +324,10 @@ def map_chunked(
         return a
 
     def launch(start):
-        return start, jitted(*replicated, *(host_chunk(b, start) for b in batched))
+        chunk = [host_chunk(b, start) for b in batched]
+        if several:
+            chunk = [jax.device_put(a, data_sharding) for a in chunk]
+        return start, jitted(*replicated, *chunk)
 
     probe = [host_chunk(b, 0) for b in batched]
     shapes = _output_shapes(fn, replicated, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe])
@@ -434,7 +455,7 @@ def batch_inverse_dynamics(
     pose_dots,
     pose_ddots,
     *,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     method: str = "fast",
     devices: Sequence[Any] | None = None,
     progress: Callable[[int], None] | None = None,
@@ -460,7 +481,7 @@ def batch_inverse_dynamics_detailed(
     pose_dots,
     pose_ddots,
     *,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     method: str = "fast",
     devices: Sequence[Any] | None = None,
     progress: Callable[[int], None] | None = None,
