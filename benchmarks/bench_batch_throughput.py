@@ -40,7 +40,8 @@ def _parse():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", default="1e3,1e4,1e5,1e6")
     p.add_argument("--devices", type=int, default=None, help="JAX CPU host devices (default: JAX's, one)")
-    p.add_argument("--max-peer-size", type=float, default=1e6, help="largest N for the NumPy/CasADi peers")
+    p.add_argument("--max-peer-size", type=float, default=1e6, help="largest N for the CasADi C peer")
+    p.add_argument("--max-numpy-size", type=float, default=1e6, help="largest N for the NumPy peer (its temporaries: ~2 GB per 1e6)")
     p.add_argument("--max-reference-size", type=float, default=1e5, help="largest N for the vmap reference")
     p.add_argument("--max-pinocchio-size", type=float, default=1e4, help="largest N for the Pinocchio peer (per-sample Python loop)")
     p.add_argument("--skip", default="", help="comma list of: peers,workload,gradient,chunks")
@@ -81,7 +82,7 @@ import ttrs_jax as tj  # noqa: E402
 from ttrs_jax.batch import batch_inverse_dynamics  # noqa: E402
 
 
-def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4):
+def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4, max_numpy=1e6):
     robot64 = tj.paper_robot()
     robot32 = robot64.astype(jnp.float32)
     rows = []
@@ -108,10 +109,11 @@ def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4):
         if n <= max_ref:
             row["jax_vmap_reference_f64"] = n / best_time(
                 lambda: batch_inverse_dynamics(robot64, poses, dots, ddots, method="reference"))
-        if with_peers and n <= max_peer:
+        if with_peers and n <= min(max_peer, max_numpy):
             q = numpy_peer(poses, dots, ddots)
             row["numpy_max_abs_diff"] = float(np.max(np.abs(q - ref)))
             row["numpy"] = n / best_time(lambda: numpy_peer(poses, dots, ddots), repeats=2, min_time=0.2)
+        if with_peers and n <= max_peer:
             x = np.concatenate([poses, dots, ddots], axis=1)
             reps = max(3, int(2e6 // n))
             rate1, q = casadi_peer.run(bins["serial"], x, 1, reps=reps)
@@ -230,7 +232,7 @@ def main():
     print(json.dumps(results["machine"]), flush=True)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
     results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip,
-                                       args.max_pinocchio_size)
+                                       args.max_pinocchio_size, args.max_numpy_size)
     if "chunks" not in skip:
         results["chunks"] = chunk_scaling()
     if "gradient" not in skip:

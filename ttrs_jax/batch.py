@@ -12,24 +12,22 @@ numbers as ``vmap(inverse_dynamics)`` to round-off, about 1e-13 N in float64).
 
 All cores on a CPU
 ------------------
-Nothing is needed by default: XLA's CPU backend splits every large elementwise loop of the
-closed-form formulation over its thread pool, so one CPU device already keeps all cores busy
-(measured 1.4-1.8 of 2 cores, and the same throughput as two host devices; see
-``benchmarks/results.md``). Sharding over several host devices is available and tested: call
-:func:`use_all_cpu_cores` before the first JAX computation of the process, or set the
-environment before Python starts::
+Fastest: call :func:`use_multi_output_fusion` and :func:`use_all_cpu_cores` before the first JAX
+computation of the process (both set process-wide XLA options, which the library never touches on
+import). With multi-output fusion XLA stores shared intermediates once instead of recomputing them
+in every loop, and each device computes its share of a chunk block by block (``lax.map`` over
+:data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache) on one core, hence one host device per
+core: 1.6x XLA's defaults at N >= 1e6 on 2 cores, and 1.6-1.7x for the trajectory metrics
+(``benchmarks/results.md``, runs L-N). The blocks are used only where a probe compile shows
+multi-output fusions (:func:`multi_output_fusion_active`): without them blocks are slower.
+
+Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
+thread pool (1.4-1.8 of 2 cores). The device count can also be set before Python starts::
 
     XLA_FLAGS=--xla_force_host_platform_device_count=$(nproc) python my_script.py
 
 CPU executables are compiled with :data:`CPU_COMPILER_OPTIONS` (512-bit vectors where the CPU
 has them), passed to ``jax.jit`` for these functions only.
-
-Fastest on a CPU: call :func:`use_multi_output_fusion` before the first JAX computation (``ttrs
-batch`` does). XLA then stores shared intermediates once instead of recomputing them in every
-loop, and each device computes its share of a chunk block by block (``lax.map`` over
-:data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache): 1.3-2x (``benchmarks/results.md``).
-Without that setting the blocks would be slower, so they are used only when a probe compile
-shows multi-output fusions (:func:`multi_output_fusion_active`).
 
 On GPUs nothing is needed either: every local GPU is used.
 
@@ -54,9 +52,10 @@ DEFAULT_CHUNK_SIZE = 1 << 14
 DEFAULT_BLOCK_SIZE = 1024
 """Samples per block of :func:`batch_inverse_dynamics`'s closed-form model on CPU devices with
 multi-output fusion (``map_chunked(block_size=...)``; ``benchmarks/results.md``)."""
-BLOCKED_CHUNK_SIZE = 1 << 16
+BLOCKED_CHUNK_SIZE = 1 << 17
 """Default samples per chunk when blocks are used (the blocks keep the intermediates in cache, so
-larger chunks only amortise the per-call cost: 1.1-1.15x over 16384, ``benchmarks/results.md``)."""
+larger chunks only amortise the per-call cost: 1.16x over 16384 at N = 1e6, run L in
+``benchmarks/results.md``)."""
 
 _MIN_BUCKET = 64
 
@@ -76,7 +75,7 @@ def use_all_cpu_cores(count: int | None = None) -> bool:
     ``import ttrs_jax`` are fine): it sets ``jax_num_cpu_devices``. Does nothing, returning
     False, when the backend is already initialised or when ``XLA_FLAGS`` already sets
     ``--xla_force_host_platform_device_count`` (the user's choice wins). GPUs are unaffected.
-    Entry points call it (``ttrs batch``); library functions never do.
+    Scripts call it (see the README's batch section); library functions never do.
     """
     if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", ""):
         return False
@@ -100,7 +99,8 @@ def use_multi_output_fusion() -> bool:
     recomputes its whole expression tree (the closed-form model: ~3900 flops per sample, against
     ~1000 with multi-output fusion). With it, :func:`batch_inverse_dynamics` and the trajectory
     metrics compute each device's share of a chunk in cache-sized blocks (``map_chunked``'s
-    ``block_size``), measured 1.3-2x faster (``benchmarks/results.md``).
+    ``block_size``) on one core: use it with :func:`use_all_cpu_cores` (together 1.6x at
+    N >= 1e6 on 2 cores, ``benchmarks/results.md``).
 
     A process-wide backend setting (it goes into ``XLA_FLAGS``, which XLA reads once, when its
     backend starts): call it before the first JAX computation (``import jax`` and ``import

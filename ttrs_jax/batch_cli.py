@@ -154,7 +154,7 @@ def summarize(metrics, worst: int = 5) -> str:
 def _batch(args) -> int:
     import ttrs_jax as tj
 
-    tj.use_multi_output_fusion()  # before the first JAX computation: 1.9-2.1x (benchmarks/results.md)
+    tj.use_multi_output_fusion()  # before the first JAX computation: the blocked batch path
 
     from .io import write_csv
     from .trajectory_metrics import metrics_columns, trajectory_metrics
