@@ -278,10 +278,11 @@ def map_chunked(
       :func:`ttrs_jax.fast_dynamics.pack_pairs`, which makes XLA compute both in one loop).
     batched: arrays (NumPy, memory maps or JAX) with a common leading length N >= 1.
     replicated: pytrees of arrays passed whole to every device (e.g. the robot); converted to NumPy
-      and sent with every chunk, so keep them small.
+      and placed on the devices once per call, so keep them small.
     chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
       count. The last chunk is padded by repeating the last item; padded results are dropped.
-      Default :data:`DEFAULT_CHUNK_SIZE`, or :data:`BLOCKED_CHUNK_SIZE` when blocks are used.
+      Default :data:`DEFAULT_CHUNK_SIZE`; with blocks N / 8 within DEFAULT_CHUNK_SIZE ..
+      :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy and the compute).
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
@@ -302,7 +303,9 @@ def map_chunked(
     n_dev = mesh.devices.size
     block_size = _effective_block_size(mesh, block_size)
     if chunk_size is None:
-        chunk_size = BLOCKED_CHUNK_SIZE if block_size else DEFAULT_CHUNK_SIZE
+        chunk_size = DEFAULT_CHUNK_SIZE
+        if block_size:  # big chunks, but about 8 of them at least, so that transfers overlap
+            chunk_size = min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, n // 8))
     length = _chunk_length(n, chunk_size, n_dev)
     jitted, rep_sharding, data_sharding = _compiled(fn, mesh, len(replicated), len(batched), block_size)
     # One chunk: host (NumPy) arguments go straight into the jitted call, which places them by its
