@@ -360,3 +360,18 @@ def test_unusable_report_folder_fails_before_the_fit(tmp_path, capsys):
         err = capsys.readouterr().err
         assert rc == 1 and match in err and err.count("\n") == 1 and ".ttrs_report" not in err
         assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "robot.toml"]
+
+
+def test_unwritable_out_fails_before_the_fit(tmp_path, capsys):
+    """Regression: --out in a place root may not write (os.access says yes to root) failed only
+    after the fit; the log here does not exist, so only an up-front check can answer."""
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+    (tmp_path / "afile").write_text("x")
+    cases = [(tmp_path / "nofolder" / "id.toml", "does not exist")]
+    if Path("/proc").is_dir():
+        cases.append((Path("/proc/ttrs_id.toml"), "folder /proc is not writable"))
+    for out, match in cases:
+        rc = _cli_main(tmp_path, "--out", str(out))
+        err = capsys.readouterr().err
+        assert rc == 1 and match in err and err.count("\n") == 1, err
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "robot.toml"]

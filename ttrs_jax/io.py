@@ -32,7 +32,9 @@ def _plain_permissions(path: Path) -> None:
 
 def check_output_paths(*paths: str | os.PathLike | None) -> None:
     """Raise :class:`InputError` now, before any work, for an output file that could not be
-    written: its folder missing or not writable, or a folder in its place (``None`` is skipped)."""
+    written: its folder missing or not writable, or a folder in its place (``None`` is skipped).
+    Probed by making and removing a temporary file beside it (``os.access`` says yes to root on
+    read-only and virtual file systems)."""
     for path in paths:
         if path is None:
             continue
@@ -42,8 +44,12 @@ def check_output_paths(*paths: str | os.PathLike | None) -> None:
             raise InputError(f"{path}: is a folder, expected a file name")
         if not folder.is_dir():
             raise InputError(f"{path}: folder {folder} does not exist")
-        if not os.access(folder, os.W_OK | os.X_OK):
-            raise InputError(f"{path}: folder {folder} is not writable")
+        try:
+            handle, probe = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.")
+            os.close(handle)
+            os.unlink(probe)
+        except OSError:
+            raise InputError(f"{path}: folder {folder} is not writable") from None
 
 
 def check_output_folder(path: str | os.PathLike) -> Path:
