@@ -72,6 +72,11 @@ def _positive(values, name):
     return None if values is None else check_range(name, values, 0.0, above=True)
 
 
+def _weights(args):
+    """``--weights`` (None when absent), each finite and > 0."""
+    return _positive(_numbers(args.weights, "--weights") if args.weights else None, "--weights")
+
+
 def _free_limits(args):
     """:class:`trajopt.free.FreeLimits` from the limit options shared by ``free`` and ``excite``."""
     from .free import FreeLimits
@@ -139,7 +144,7 @@ def _timing(args) -> int:
     robot = _robot(args)
     path, source = _load_path(args.path)
     actuators = _numbers(args.actuators, "--actuators", int)
-    weights = _positive(_numbers(args.weights, "--weights") if args.weights else None, "--weights")
+    weights = _weights(args)
     limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
                        "--max-force")
     if weights is not None and args.duration is None:
@@ -209,7 +214,7 @@ def _free(args) -> int:
     _check_options(args)
     robot = _robot(args)
     actuators = _numbers(args.actuators, "--actuators", int)
-    weights = _positive(_numbers(args.weights, "--weights") if args.weights else None, "--weights")
+    weights = _weights(args)
     limits = _free_limits(args)
     sol = optimize_free(robot, _pose(args.start, "--start"), _pose(args.end, "--end"),
                         args.duration, [_pose(v, "--via") for v in args.via or ()], actuators,
