@@ -30,11 +30,20 @@ def _plain_permissions(path: Path) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
+def _writable_error(folder: Path, name: str) -> str | None:
+    """None if a temporary folder can be made (and removed) in ``folder``, else the reason.
+    A real probe: ``os.access`` says yes to root on read-only and virtual file systems."""
+    try:
+        os.rmdir(tempfile.mkdtemp(dir=folder, prefix=f".{name}."))
+    except OSError as e:
+        return e.strerror or str(e)
+    return None
+
+
 def check_output_paths(*paths: str | os.PathLike | None) -> None:
     """Raise :class:`InputError` now, before any work, for an output file that could not be
-    written: its folder missing or not writable, or a folder in its place (``None`` is skipped).
-    Probed by making and removing a temporary file beside it (``os.access`` says yes to root on
-    read-only and virtual file systems)."""
+    written: its folder missing or not writable (probed, :func:`_writable_error`), or a folder
+    in its place (``None`` is skipped)."""
     for path in paths:
         if path is None:
             continue
@@ -44,19 +53,14 @@ def check_output_paths(*paths: str | os.PathLike | None) -> None:
             raise InputError(f"{path}: is a folder, expected a file name")
         if not folder.is_dir():
             raise InputError(f"{path}: folder {folder} does not exist")
-        try:
-            handle, probe = tempfile.mkstemp(dir=folder, prefix=f".{path.name}.")
-            os.close(handle)
-            os.unlink(probe)
-        except OSError:
-            raise InputError(f"{path}: folder {folder} is not writable") from None
+        if _writable_error(folder, path.name) is not None:
+            raise InputError(f"{path}: folder {folder} is not writable")
 
 
 def check_output_folder(path: str | os.PathLike) -> Path:
     """Raise :class:`InputError` now, before any work, unless the output folder ``path`` can be
     made: an existing folder, or a new one (with its missing parents) under a writable folder.
-    Probed by making and removing a temporary folder in the nearest existing folder (os.access
-    says yes to root on read-only and virtual file systems). Returns that folder, where
+    Probed in the nearest existing folder (:func:`_writable_error`). Returns that folder, where
     temporary files for ``path`` can go (same file system, nothing created above it)."""
     path = Path(path)
     if path.exists() and not path.is_dir():
@@ -66,10 +70,9 @@ def check_output_folder(path: str | os.PathLike) -> Path:
         base = base.parent
     if not base.is_dir():
         raise InputError(f"{path}: {base} is a file, not a folder")
-    try:
-        os.rmdir(tempfile.mkdtemp(dir=base, prefix=f".{path.name}."))
-    except OSError as e:
-        raise InputError(f"{path}: cannot write in {base} ({e.strerror})") from None
+    reason = _writable_error(base, path.name)
+    if reason is not None:
+        raise InputError(f"{path}: cannot write in {base} ({reason})")
     return base
 
 
