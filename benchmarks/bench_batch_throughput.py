@@ -15,6 +15,9 @@ before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked b
 
 - jax fast f64 / f32: ``ttrs_jax.batch_inverse_dynamics`` end to end (host NumPy in, host NumPy
   out, chunked and sharded over all devices), closed-form SoA formulation;
+- jax fast f64 resident: the compiled chunk function of ``batch_inverse_dynamics`` on chunks
+  already on the devices, outputs left there (``resident_rate``), the conditions of the C loop,
+  which reads and writes arrays in memory;
 - jax vmap reference f64: ``vmap(inverse_dynamics)`` through the same batching (method="reference");
 - numpy: the same equations as vectorised NumPy (``jaxpr_peers.numpy_inverse_dynamics``);
 - casadi C: the same equations in CasADi SX, generated C, gcc -O3 -march=native, C loop on
@@ -82,6 +85,26 @@ import ttrs_jax as tj  # noqa: E402
 from ttrs_jax.batch import batch_inverse_dynamics  # noqa: E402
 
 
+def resident_rate(robot, poses, dots, ddots) -> float:
+    """Evaluations/s of batch_inverse_dynamics's compiled chunk function with every chunk already
+    on the devices and the outputs left there (chunks and blocks as ``map_chunked`` makes them;
+    placement not timed): the conditions of the C loop, which reads and writes arrays in memory.
+    Uses the batch module's internals on purpose, to separate the computation from the copies."""
+    from ttrs_jax import batch
+
+    mesh = batch.local_mesh()
+    block = batch._effective_block_size(mesh, batch.DEFAULT_BLOCK_SIZE)
+    n = len(poses)
+    length = batch._chunk_length(n, batch._default_chunk_size(n, block), mesh.devices.size, block)
+    jitted, rep, data = batch._compiled(batch._FORCES["fast"], mesh, 1, 3, block)
+    replicated = jax.device_put((np.bool_(True), jax.tree_util.tree_map(np.asarray, robot)), rep)
+    padded = -(-n // length) * length
+    chunks = [[jax.device_put(a[start:start + length], data)
+               for a in (np.concatenate([x, np.repeat(x[-1:], padded - n, axis=0)]) for x in (poses, dots, ddots))]
+              for start in range(0, padded, length)]
+    return n / best_time(lambda: jax.block_until_ready([jitted(*replicated, *c) for c in chunks]))
+
+
 def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4, max_numpy=1e6):
     robot64 = tj.paper_robot()
     robot32 = robot64.astype(jnp.float32)
@@ -103,6 +126,7 @@ def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4, max_nump
         row = {"N": n}
         ref = batch_inverse_dynamics(robot64, poses, dots, ddots)
         row["jax_fast_f64"] = n / best_time(lambda: batch_inverse_dynamics(robot64, poses, dots, ddots))
+        row["jax_fast_f64_resident"] = resident_rate(robot64, poses, dots, ddots)
         q32 = batch_inverse_dynamics(robot32, poses, dots, ddots)
         row["f32_max_rel_err"] = float(np.max(np.abs(q32 - ref)) / np.max(np.abs(ref)))
         row["jax_fast_f32"] = n / best_time(lambda: batch_inverse_dynamics(robot32, poses, dots, ddots))
@@ -246,21 +270,23 @@ def main():
 
 
 def print_table(results):
-    print("\n| N | jax fast f64 | jax fast f32 | jax vmap ref f64 | numpy | casadi C 1 thr | casadi C all cores |"
-          " pinocchio per sample | jax f64 / casadi 1 thr | jax f64 / casadi all | jax f64 / pinocchio | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print("\n| N | jax fast f64 | jax fast f64 resident | jax fast f32 | jax vmap ref f64 | numpy | casadi C 1 thr |"
+          " casadi C all cores | pinocchio per sample | jax f64 / casadi 1 thr | jax f64 / casadi all |"
+          " jax f64 resident / casadi all | jax f64 / pinocchio | load |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
     def m(x):
         return "" if x is None else f"{x / 1e6:.3f}"
 
+    def ratio(a, b, digits=2):
+        return f"{a / b:.{digits}f}" if a and b else ""
+
     for r in results["throughput"]:
-        c1, ca = r.get("casadi_c_1thread"), r.get("casadi_c_openmp_all")
-        ratio1 = f"{r['jax_fast_f64'] / c1:.2f}" if c1 else ""
-        ratioa = f"{r['jax_fast_f64'] / ca:.2f}" if ca else ""
-        pn = r.get("pinocchio_per_sample")
-        ratiop = f"{r['jax_fast_f64'] / pn:.0f}" if pn else ""
-        print(f"| {r['N']:.0e} | {m(r['jax_fast_f64'])} | {m(r['jax_fast_f32'])} | {m(r.get('jax_vmap_reference_f64'))}"
-              f" | {m(r.get('numpy'))} | {m(c1)} | {m(ca)} | {m(pn)} | {ratio1} | {ratioa} | {ratiop} | {r['loadavg']:.1f} |")
+        c1, ca, pn = r.get("casadi_c_1thread"), r.get("casadi_c_openmp_all"), r.get("pinocchio_per_sample")
+        f64, resident = r["jax_fast_f64"], r.get("jax_fast_f64_resident")
+        print(f"| {r['N']:.0e} | {m(f64)} | {m(resident)} | {m(r['jax_fast_f32'])} | {m(r.get('jax_vmap_reference_f64'))}"
+              f" | {m(r.get('numpy'))} | {m(c1)} | {m(ca)} | {m(pn)} | {ratio(f64, c1)} | {ratio(f64, ca)}"
+              f" | {ratio(resident, ca)} | {ratio(f64, pn, 0)} | {r['loadavg']:.1f} |")
     print("(M evaluations/s)")
 
 

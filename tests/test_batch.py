@@ -356,7 +356,7 @@ _BLOCKS_SCRIPT = textwrap.dedent("""
     print("took_effect", tj.use_multi_output_fusion(), tj.use_multi_output_fusion())
     jax.config.update("jax_enable_x64", True)
     print("active", batch.multi_output_fusion_active(), len(jax.devices()))
-    batch._BLOCK_SIZES["fast"] = 96  # blocks that do not divide the devices' shares
+    batch._BLOCK_SIZES["fast"] = 96  # chunks of 4000 are rounded to whole blocks on every device
     rng = np.random.default_rng(0)
     n = 5001
     poses = np.column_stack([rng.uniform(-.08, .08, (n, 2)), rng.uniform(.35, .6, n), rng.uniform(-.3, .3, (n, 3))])
@@ -377,7 +377,8 @@ _BLOCKS_SCRIPT = textwrap.dedent("""
 @pytest.mark.parametrize("devices", [1, 4])
 def test_multi_output_fusion_blocks_equal_the_reference(devices):
     """use_multi_output_fusion takes effect once, before the backend starts; the blocked batch
-    path it enables (lax.map per device, padded last block) gives the reference numbers."""
+    path it enables (lax.map per device, chunks rounded to whole blocks, padded last chunk) gives
+    the reference numbers."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
@@ -509,3 +510,45 @@ def test_cli_batch_bad_input(tmp_path, case, message, capsys):
     err = capsys.readouterr().err
     assert err.startswith("ttrs: error: ") and message in err and err.count("\n") == 1, err
     assert not out.exists() and not any(p.name.startswith(".") for p in tmp_path.iterdir())
+
+
+def test_chunk_length_holds_whole_blocks_on_every_device():
+    """Chunks are multiples of devices x block when they hold more than one block per device (so
+    that lax.map needs no padding), of the device count otherwise; small N use a power of two."""
+    from ttrs_jax.batch import _chunk_length
+
+    assert _chunk_length(10**6, 125_000, 2, 256) == 125_440  # 245 blocks of 256 per device
+    assert _chunk_length(10**6, 125_000, 2, None) == 125_000
+    assert _chunk_length(10**6, 125_000, 3, None) == 125_001
+    assert _chunk_length(1000, 16384, 2, 256) == 1024  # one chunk of 512 per device: no blocks
+    assert _chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
+    assert _chunk_length(300, 300, 1, None) == 300
+
+
+def test_block_size_follows_the_level_2_cache():
+    """L2 / 2 KiB per sample as a power of two within 256 .. 1024 (256 when unknown)."""
+    from ttrs_jax.batch import DEFAULT_BLOCK_SIZE, block_size_for_cache
+
+    sizes = [None, 0, 256 << 10, 512 << 10, 1 << 20, 1536 << 10, 2 << 20, 32 << 20]
+    assert [block_size_for_cache(s) for s in sizes] == [256, 256, 256, 256, 512, 512, 1024, 1024]
+    assert DEFAULT_BLOCK_SIZE in (256, 512, 1024)
+
+
+def test_replicated_arguments_are_cached_by_value_not_by_identity():
+    """map_chunked places replicated arguments once per value: the same array changed in place
+    gives new results (never a stale cached copy), equal values reuse the placement."""
+    from ttrs_jax import batch
+
+    w = np.array([1.0, 2.0])
+    x = np.arange(8.0).reshape(4, 2)
+
+    def scaled(w, a):
+        return a * w[None, :]
+
+    np.testing.assert_array_equal(map_chunked(scaled, (x,), (w,)), x * w)
+    w[1] = 5.0  # in place: same object, new value
+    np.testing.assert_array_equal(map_chunked(scaled, (x,), (w,)), x * np.array([1.0, 5.0]))
+    mesh = batch.local_mesh()
+    rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    assert batch._placed((w.copy(),), rep) is batch._placed((w,), rep)
+    assert batch._placed((w + 1,), rep) is not batch._placed((w,), rep)

@@ -17,8 +17,8 @@ computation of the process (both set process-wide XLA options, which the library
 import). With multi-output fusion XLA stores shared intermediates once instead of recomputing them
 in every loop, and each device computes its share of a chunk block by block (``lax.map`` over
 :data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache) on one core, hence one host device per
-core: 1.6x XLA's defaults at N >= 1e6 on 2 cores, and 1.6-1.7x for the trajectory metrics
-(``benchmarks/results.md``, runs L-N). The blocks are used only where a probe compile shows
+core: 1.4-1.5x XLA's defaults at N >= 1e6 on 2 cores, and 2.4x for the trajectory metrics
+(``benchmarks/results.md``, runs O-R). The blocks are used only where a probe compile shows
 multi-output fusions (:func:`multi_output_fusion_active`): without them blocks are slower.
 
 Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
@@ -49,9 +49,37 @@ DEFAULT_CHUNK_SIZE = 1 << 14
 """Samples per chunk (all devices together): big enough to amortise dispatch (see
 ``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory."""
 
-DEFAULT_BLOCK_SIZE = 1024
+def _per_core_l2_bytes() -> int | None:
+    """Size of the level-2 cache of CPU 0 [bytes] from Linux sysfs, or None where unknown."""
+    import glob
+
+    for folder in sorted(glob.glob("/sys/devices/system/cpu/cpu0/cache/index*")):
+        try:
+            with open(f"{folder}/level") as level, open(f"{folder}/size") as size:
+                if level.read().strip() == "2":
+                    text = size.read().strip().upper()
+                    scale = {"K": 1 << 10, "M": 1 << 20}.get(text[-1:], 1)
+                    return int(text.rstrip("KM")) * scale
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def block_size_for_cache(l2_bytes: int | None) -> int:
+    """Samples per block for a per-core L2 cache of ``l2_bytes``: one sample's intermediates
+    take about 2 KiB, so L2 / 2 KiB as a power of two within 256 .. 1024, and 256 where the size
+    is unknown. Measured best (2 host devices, blocks of 128-2048): 1024 on an Intel VM with
+    2 MiB of L2 per core, 256 (1.3x over 1024) on an AMD EPYC VM with 512 KiB
+    (``benchmarks/results.md``)."""
+    if not l2_bytes:
+        return 256
+    return 1 << min(10, max(8, (int(l2_bytes) // 2048).bit_length() - 1))
+
+
+DEFAULT_BLOCK_SIZE = block_size_for_cache(_per_core_l2_bytes())
 """Samples per block of :func:`batch_inverse_dynamics`'s closed-form model on CPU devices with
-multi-output fusion (``map_chunked(block_size=...)``; ``benchmarks/results.md``)."""
+multi-output fusion (``map_chunked(block_size=...)``): :func:`block_size_for_cache` of this
+machine's level-2 cache."""
 BLOCKED_CHUNK_SIZE = 1 << 17
 """Default samples per chunk when blocks are used (the blocks keep the intermediates in cache, so
 larger chunks only amortise the per-call cost: 1.16x over 16384 at N = 1e6, run L in
@@ -99,7 +127,7 @@ def use_multi_output_fusion() -> bool:
     recomputes its whole expression tree (the closed-form model: ~3900 flops per sample, against
     ~1000 with multi-output fusion). With it, :func:`batch_inverse_dynamics` and the trajectory
     metrics compute each device's share of a chunk in cache-sized blocks (``map_chunked``'s
-    ``block_size``) on one core: use it with :func:`use_all_cpu_cores` (together 1.6x at
+    ``block_size``) on one core: use it with :func:`use_all_cpu_cores` (together 1.4-1.6x at
     N >= 1e6 on 2 cores, ``benchmarks/results.md``).
 
     A process-wide backend setting (it goes into ``XLA_FLAGS``, which XLA reads once, when its
@@ -158,14 +186,15 @@ def _abstract_key(tree) -> tuple:
 
 
 def _output_shapes(fn, replicated, probe):
-    """``jax.eval_shape(fn, *replicated, *probe)``, cached per function, pytree structure, leaf
-    shapes and dtypes, and x64 mode: tracing the function again on every call costs ~1 ms."""
+    """Output shapes of the compiled ``_columns_stacked(fn)`` for ``replicated`` (``keep`` first)
+    and ``probe`` (``jax.eval_shape``), cached per function, pytree structure, leaf shapes and
+    dtypes, and x64 mode: tracing the function again on every call costs ~1 ms."""
     import jax
 
     key = (fn, _abstract_key(tuple(replicated)), _abstract_key(tuple(probe)), bool(jax.config.jax_enable_x64))
     shapes = _SHAPES.get(key)
     if shapes is None:
-        shapes = jax.eval_shape(fn, *replicated, *probe)
+        shapes = jax.eval_shape(_columns_stacked(fn), *replicated, *probe)
         if len(_SHAPES) >= _MAX_SHAPES:
             _SHAPES.clear()
         _SHAPES[key] = shapes
@@ -195,21 +224,20 @@ _MULTI_OUTPUT_FUSION: bool | None = None
 
 def _in_blocks(fn, n_replicated: int, block_size: int):
     """``fn`` applied to consecutive blocks of ``block_size`` items by ``lax.map`` (one device's
-    share of a chunk; the last block padded by repeating the last item)."""
+    share of a chunk, a multiple of ``block_size`` by :func:`_chunk_length`, or at most one block)."""
     import jax
-    import jax.numpy as jnp
 
     def blocked(*args):
         replicated, batched = args[:n_replicated], args[n_replicated:]
         n = batched[0].shape[0]
         if n <= block_size:
             return fn(*replicated, *batched)
-        count = -(-n // block_size)
-        pad = count * block_size - n
-        blocks = [jnp.concatenate([b, jnp.repeat(b[-1:], pad, axis=0)]) if pad else b for b in batched]
-        blocks = [b.reshape((count, block_size) + b.shape[1:]) for b in blocks]
+        count = n // block_size
+        if count * block_size != n:
+            raise ValueError(f"a share of {n} items is not a whole number of blocks of {block_size}")
+        blocks = [b.reshape((count, block_size) + b.shape[1:]) for b in batched]
         out = jax.lax.map(lambda bs: fn(*replicated, *bs), blocks)
-        return jax.tree_util.tree_map(lambda y: y.reshape((count * block_size,) + y.shape[2:])[:n], out)
+        return jax.tree_util.tree_map(lambda y: y.reshape((n,) + y.shape[2:]), out)
 
     return blocked
 
@@ -223,7 +251,29 @@ def _effective_block_size(mesh, block_size: int | None) -> int | None:
     return block_size if block_size and _on_cpu(mesh) and multi_output_fusion_active() else None
 
 
+def _columns_stacked(fn):
+    """``fn`` with every plain tuple of [chunk] columns in its output stacked on the device into
+    one [chunk, k] array (a complex column gives two: real, imaginary), behind a leading ``keep``
+    argument (a runtime True). The columns are stored first (:func:`ttrs_jax.fast_dynamics.materialize`
+    on ``keep``): a stack of unstored columns makes XLA's CPU backend compute every column inside
+    one concatenate loop (measured 200x slower). Stacked rows go to the host as one contiguous
+    copy per device share, instead of k strided column writes per chunk on the host."""
+    import jax
+    import jax.numpy as jnp
+
+    from .fast_dynamics import materialize, unpack_pairs
+
+    def stacked(keep, *args):
+        def stack(leaf):
+            return jnp.stack(unpack_pairs(materialize(leaf, keep)), axis=1) if _is_columns(leaf) else leaf
+
+        return jax.tree_util.tree_map(stack, fn(*args), is_leaf=_is_columns)
+
+    return stacked
+
+
 def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | None = None):
+    """The jitted, sharded ``_columns_stacked(fn)`` (``block_size``: blocks per device), cached."""
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
@@ -233,10 +283,11 @@ def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | Non
     if key not in _COMPILED:
         rep = NamedSharding(mesh, PartitionSpec())
         data = NamedSharding(mesh, PartitionSpec("batch"))
-        local = fn
+        local = _columns_stacked(fn)
+        n_replicated += 1  # keep
         if block_size:  # each device loops over its own share (shard_map), block by block
             local = jax.shard_map(
-                _in_blocks(fn, n_replicated, block_size), mesh=mesh,
+                _in_blocks(local, n_replicated, block_size), mesh=mesh,
                 in_specs=(PartitionSpec(),) * n_replicated + (PartitionSpec("batch"),) * n_batched,
                 out_specs=PartitionSpec("batch"),
             )
@@ -249,12 +300,41 @@ def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | Non
     return _COMPILED[key]
 
 
-def _chunk_length(n: int, chunk_size: int, n_devices: int) -> int:
-    """Chunk length: a multiple of the device count, at most ~chunk_size, and for small N the next
-    power of two >= N (so varying small N reuse a few compilations)."""
+_PLACED: dict[Any, Any] = {}
+_MAX_PLACED = 32
+
+
+def _placed(replicated, sharding):
+    """``replicated`` (pytrees of arrays) placed on ``sharding``'s devices, cached by value (leaf
+    bytes, shapes, dtypes, tree structure): a robot has ~15 leaves, whose transfers cost ~0.8 ms
+    per call, most of a call at N = 1e3."""
+    import jax
+
+    leaves, treedef = jax.tree_util.tree_flatten(jax.tree_util.tree_map(np.asarray, replicated))
+    key = (treedef, sharding, tuple((a.dtype.str, a.shape, a.tobytes()) for a in leaves))
+    placed = _PLACED.get(key)
+    if placed is None:
+        if len(_PLACED) >= _MAX_PLACED:
+            _PLACED.clear()
+        placed = _PLACED[key] = jax.device_put(jax.tree_util.tree_unflatten(treedef, leaves), sharding)
+    return placed
+
+
+def _default_chunk_size(n: int, block_size: int | None) -> int:
+    """:data:`DEFAULT_CHUNK_SIZE`; with blocks, big chunks but about 8 of them at least, so that
+    the transfers overlap the computation (N / 8 within DEFAULT_CHUNK_SIZE .. BLOCKED_CHUNK_SIZE)."""
+    return min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, n // 8)) if block_size else DEFAULT_CHUNK_SIZE
+
+
+def _chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | None) -> int:
+    """Chunk length: a multiple of the device count (and of the blocks of all devices, when a
+    chunk holds more than one block per device, so that only the last chunk is padded), at most
+    ~chunk_size, and for small N the next power of two >= N (so varying small N reuse a few
+    compilations)."""
     bucket = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
     length = min(max(1, int(chunk_size)), bucket)
-    return -(-length // n_devices) * n_devices
+    multiple = n_devices * block_size if block_size and length > n_devices * block_size else n_devices
+    return -(-length // multiple) * multiple
 
 
 def map_chunked(
@@ -273,14 +353,16 @@ def map_chunked(
 
     fn: a pure function whose every output has the chunk's leading axis (e.g. a ``vmap``); it
       is jitted once per chunk shape and mesh (reuse the same function object to hit the cache).
-      An output that is a plain tuple of [chunk] arrays comes back as one [N, k] array; a complex
-      array in such a tuple is two columns, its real and imaginary parts (the packing of
-      :func:`ttrs_jax.fast_dynamics.pack_pairs`, which makes XLA compute both in one loop).
+      An output that is a plain tuple of [chunk] arrays comes back as one [N, k] array (stacked
+      on the devices, :func:`_columns_stacked`); a complex array in such a tuple is two columns,
+      its real and imaginary parts (the packing of :func:`ttrs_jax.fast_dynamics.pack_pairs`,
+      which makes XLA compute both in one loop).
     batched: arrays (NumPy, memory maps or JAX) with a common leading length N >= 1.
     replicated: pytrees of arrays passed whole to every device (e.g. the robot); converted to NumPy
-      and placed on the devices once per call, so keep them small.
+      and placed on the devices once per value (cached across calls), so keep them small.
     chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
-      count. The last chunk is padded by repeating the last item; padded results are dropped.
+      count (with blocks, of the device count times ``block_size``). The last chunk is padded by
+      repeating the last item; padded results are dropped.
       Default :data:`DEFAULT_CHUNK_SIZE`; with blocks N / 8 within DEFAULT_CHUNK_SIZE ..
       :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy and the compute).
     dtype: cast floating inputs to it on the host (default: keep).
@@ -302,20 +384,14 @@ def map_chunked(
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
     block_size = _effective_block_size(mesh, block_size)
-    if chunk_size is None:
-        chunk_size = DEFAULT_CHUNK_SIZE
-        if block_size:  # big chunks, but about 8 of them at least, so that transfers overlap
-            chunk_size = min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, n // 8))
-    length = _chunk_length(n, chunk_size, n_dev)
+    length = _chunk_length(n, chunk_size or _default_chunk_size(n, block_size), n_dev, block_size)
     jitted, rep_sharding, data_sharding = _compiled(fn, mesh, len(replicated), len(batched), block_size)
-    # One chunk: host (NumPy) arguments go straight into the jitted call, which places them by its
-    # in_shardings (cheaper than jax.device_put of every leaf, ~0.4 ms at N = 1e3). Several chunks:
-    # the replicated arguments are placed once, and each chunk by an explicit device_put (measured
-    # 1.2-1.3x faster per chunk than host arguments with two devices, benchmarks/results.md).
-    replicated = jax.tree_util.tree_map(np.asarray, tuple(replicated))
+    # The replicated arguments are placed on the devices once per value (_placed). One chunk: its
+    # host (NumPy) arrays go straight into the jitted call, which places them by its in_shardings.
+    # Several chunks: each by an explicit device_put (measured 1.2-1.3x faster per chunk than host
+    # arguments with two devices, benchmarks/results.md).
+    replicated = _placed((np.bool_(True),) + tuple(replicated), rep_sharding)
     several = n > length
-    if several:
-        replicated = jax.device_put(replicated, rep_sharding)
 
     def host_chunk(b, start):
         stop = min(start + length, n)
@@ -334,36 +410,18 @@ def map_chunked(
 
     probe = [host_chunk(b, 0) for b in batched]
     shapes = _output_shapes(fn, replicated, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe])
-    # A plain tuple of [chunk] arrays in the output is a set of columns: assembled on the host
-    # into one [N, k] array (cheaper than stacking inside XLA, see fast_dynamics).
-    leaves, treedef = jax.tree_util.tree_flatten(shapes, is_leaf=_is_columns)
-
-    def allocate(s):
-        if _is_columns(s):
-            width = sum(2 if _is_complex(c) else 1 for c in s)
-            real = np.result_type(*(np.zeros((), c.dtype).real for c in s))
-            return np.empty((n, width) + tuple(s[0].shape[1:]), dtype=real)
-        return np.empty((n,) + tuple(s.shape[1:]), dtype=s.dtype)
-
-    outputs = [allocate(s) for s in leaves]
+    leaves, treedef = jax.tree_util.tree_flatten(shapes)
+    outputs = [np.empty((n,) + tuple(s.shape[1:]), dtype=s.dtype) for s in leaves]
 
     def collect(pending):
         start, result = pending
         stop = min(start + length, n)
-        leaves = jax.tree_util.tree_flatten(result, is_leaf=_is_columns)[0]
-        for out, leaf in zip(outputs, leaves, strict=True):
-            if _is_columns(leaf):
-                j = 0
-                for column in leaf:
-                    column = np.asarray(column)[: stop - start]
-                    if _is_complex(column):
-                        out[start:stop, j], out[start:stop, j + 1] = column.real, column.imag
-                        j += 2
-                    else:
-                        out[start:stop, j] = column
-                        j += 1
-            else:
-                out[start:stop] = np.asarray(leaf)[: stop - start]
+        for out, leaf in zip(outputs, jax.tree_util.tree_leaves(result), strict=True):
+            for shard in leaf.addressable_shards:  # one contiguous copy per device's share
+                first = start + (shard.index[0].start or 0)
+                last = min(first + shard.data.shape[0], stop)
+                if last > first:
+                    out[first:last] = np.asarray(shard.data)[: last - first]
         if progress is not None:
             progress(stop - start)
 
@@ -379,10 +437,6 @@ def map_chunked(
 
 def _is_columns(x) -> bool:
     return type(x) is tuple and len(x) > 0 and all(hasattr(c, "shape") for c in x)
-
-
-def _is_complex(x) -> bool:
-    return np.issubdtype(x.dtype, np.complexfloating)
 
 
 class BatchResult(NamedTuple):
