@@ -306,8 +306,8 @@ _MAX_PLACED = 32
 
 def _placed(replicated, sharding):
     """``replicated`` (pytrees of arrays) placed on ``sharding``'s devices, cached by value (leaf
-    bytes, shapes, dtypes, tree structure): a robot has ~15 leaves, whose transfers cost ~0.8 ms
-    per call, most of a call at N = 1e3."""
+    bytes, shapes, dtypes, tree structure): a robot has ~15 leaves, whose transfers cost ~0.4 ms
+    per call (a call at N = 1e3 went from 1.04 to 0.64 ms)."""
     import jax
 
     leaves, treedef = jax.tree_util.tree_flatten(jax.tree_util.tree_map(np.asarray, replicated))
