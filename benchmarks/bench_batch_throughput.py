@@ -93,7 +93,7 @@ def resident_rate(robot, poses, dots, ddots) -> float:
     from ttrs_jax import batch
 
     mesh = batch.local_mesh()
-    block = batch._effective_block_size(mesh, batch.DEFAULT_BLOCK_SIZE)
+    block = batch._effective_block_size(mesh, batch._BLOCK_SIZES["fast"])
     n = len(poses)
     length = batch._chunk_length(n, batch._default_chunk_size(n, block), mesh.devices.size, block)
     jitted, rep, data = batch._compiled(batch._FORCES["fast"], mesh, 1, 3, block)

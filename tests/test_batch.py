@@ -520,7 +520,9 @@ def test_chunk_length_holds_whole_blocks_on_every_device():
     assert _chunk_length(10**6, 125_000, 2, 256) == 125_440  # 245 blocks of 256 per device
     assert _chunk_length(10**6, 125_000, 2, None) == 125_000
     assert _chunk_length(10**6, 125_000, 3, None) == 125_001
-    assert _chunk_length(1000, 16384, 2, 256) == 1024  # one chunk of 512 per device: no blocks
+    assert _chunk_length(1000, 16384, 2, 256) == 1024  # 512 per device: whole blocks already
+    assert _chunk_length(1000, 16384, 2, 512) == 1024  # one block per device: not rounded
+    assert _chunk_length(1000, 16384, 2, 384) == 1536  # 2 blocks of 384 per device
     assert _chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
     assert _chunk_length(300, 300, 1, None) == 300
 
@@ -552,3 +554,58 @@ def test_replicated_arguments_are_cached_by_value_not_by_identity():
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     assert batch._placed((w.copy(),), rep) is batch._placed((w,), rep)
     assert batch._placed((w + 1,), rep) is not batch._placed((w,), rep)
+
+
+def test_level_2_cache_is_read_from_sysfs_and_shared_among_its_cpus(tmp_path):
+    """sysfs sizes with K/M suffixes, divided among the CPUs of shared_cpu_list; unreadable or
+    missing entries give None (then block_size_for_cache picks 256)."""
+    from ttrs_jax.batch import _per_core_l2_bytes
+
+    def cache(index, level, size, shared=None):
+        folder = tmp_path / f"index{index}"
+        folder.mkdir()
+        (folder / "level").write_text(f"{level}\n")
+        (folder / "size").write_text(f"{size}\n")
+        if shared is not None:
+            (folder / "shared_cpu_list").write_text(f"{shared}\n")
+
+    assert _per_core_l2_bytes(str(tmp_path)) is None
+    cache(0, 1, "32K", "0")
+    cache(2, 2, "2M", "0-1")
+    assert _per_core_l2_bytes(str(tmp_path)) == 1 << 20
+    (tmp_path / "index2" / "shared_cpu_list").write_text("0,4-6\n")
+    assert _per_core_l2_bytes(str(tmp_path)) == (2 << 20) // 4
+    (tmp_path / "index2" / "shared_cpu_list").unlink()
+    (tmp_path / "index2" / "size").write_text("512K\n")
+    assert _per_core_l2_bytes(str(tmp_path)) == 512 << 10
+    (tmp_path / "index2" / "size").write_text("garbled\n")
+    assert _per_core_l2_bytes(str(tmp_path)) is None
+
+
+def test_placed_values_follow_the_x64_setting():
+    """A replicated float64 value placed while x64 was off (as float32) is not reused with x64 on."""
+    w = np.array([1.0, 1e-10])
+    x = np.ones((4, 2))
+
+    def shifted(w, a):
+        return a + w[None, :]
+
+    jax.config.update("jax_enable_x64", False)
+    try:
+        map_chunked(shifted, (x,), (w,))
+    finally:
+        jax.config.update("jax_enable_x64", True)
+    out = map_chunked(shifted, (x,), (w,))
+    assert out.dtype == np.float64 and out[0, 1] - 1.0 == pytest.approx(1e-10, rel=1e-6)
+
+
+def test_mixed_column_types_promote_as_numpy():
+    """A tuple of int64 and float32 columns comes back in NumPy's common type (float64)."""
+    x = np.array([[223456789, 0], [1, 2]], dtype=np.int64)
+
+    def columns(a):
+        return (a[:, 0], a[:, 1].astype(jnp.float32))
+
+    out = map_chunked(columns, (x,))
+    assert out.dtype == np.float64
+    np.testing.assert_array_equal(out[:, 0], x[:, 0])

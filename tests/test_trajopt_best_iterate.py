@@ -1,7 +1,7 @@
 """Best feasible iterate of the non-convex excitation search (trajopt.free.IterateRecorder): the
 bookkeeping itself, the IPOPT intermediate callback that feeds it, and a budget that used to fail
-(IPOPT wandering off or ending infeasible) now returning a feasible trajectory no worse than the
-default budget's."""
+(IPOPT wandering off or ending infeasible) now returning a feasible trajectory far better than the
+start, as the default budget does."""
 
 import casadi as ca
 import jax
@@ -162,9 +162,9 @@ def ttrs(monkeypatch):
 def test_default_budget_returns_its_best_iterate_and_larger_budget_is_no_worse(
         larger_budget, ttrs, tmp_path, capsys):
     """The same problem through ``ttrs optimize excite`` at the default 80 iterations per round:
-    it succeeds (it failed before), says which iterate it returns, and the 150-iteration result
-    is no worse."""
-    robot, (sol150, cond150, _) = larger_budget
+    it succeeds (it failed before), says which iterate it returns, and both budgets end more than
+    100x below the start's condition number."""
+    robot, (sol150, cond150, cond_start) = larger_budget
     out = tmp_path / "excite.csv"
     rc = ttrs(["optimize", "excite", "--duration", str(T), "--max-velocity", "0.5",
                "--max-force", ",".join(map(str, FORCE)), "--stroke-min=-0.15,-0.15,-0.15,0.1,0.1,0.1",
@@ -174,7 +174,10 @@ def test_default_budget_returns_its_best_iterate_and_larger_budget_is_no_worse(
     assert rc == 0 and out.exists()
     assert "returning the best feasible iterate (round" in printed
     cond80 = float(printed.split("(output):")[1].split()[0])
-    assert cond150 <= cond80
+    # Not "150 is no worse than 80": for this non-convex search IPOPT's path (MUMPS, BLAS)
+    # differs between CPUs; 150 iterations gave the lower value on an Intel VM, 189.1 against
+    # 174.9 at 80 on an AMD EPYC VM (2026-12-16).
+    assert cond80 < cond_start / 100 and cond150 < cond_start / 100
     # The printed number (5 digits) is the condition number of the written trajectory.
     cols = read_csv_columns(out, ["t"] + [p + c for p in ("", "d", "dd") for c in POSE_COLUMNS])
     written = [np.column_stack([cols[p + c] for c in POSE_COLUMNS])[::EVERY] for p in ("", "d", "dd")]

@@ -49,17 +49,35 @@ DEFAULT_CHUNK_SIZE = 1 << 14
 """Samples per chunk (all devices together): big enough to amortise dispatch (see
 ``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory."""
 
-def _per_core_l2_bytes() -> int | None:
-    """Size of the level-2 cache of CPU 0 [bytes] from Linux sysfs, or None where unknown."""
+def _cpu_count_in(cpu_list: str) -> int:
+    """Number of CPUs in a Linux CPU list such as ``"0-3,8"``."""
+    count = 0
+    for part in cpu_list.strip().split(","):
+        first, _, last = part.partition("-")
+        count += int(last or first) - int(first) + 1
+    return count
+
+
+def _per_core_l2_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") -> int | None:
+    """Level-2 cache of CPU 0 [bytes] divided among the CPUs that share it (Linux sysfs), or None
+    where unknown."""
     import glob
 
-    for folder in sorted(glob.glob("/sys/devices/system/cpu/cpu0/cache/index*")):
+    for folder in sorted(glob.glob(f"{cache_dir}/index*")):
         try:
-            with open(f"{folder}/level") as level, open(f"{folder}/size") as size:
-                if level.read().strip() == "2":
-                    text = size.read().strip().upper()
-                    scale = {"K": 1 << 10, "M": 1 << 20}.get(text[-1:], 1)
-                    return int(text.rstrip("KM")) * scale
+            with open(f"{folder}/level") as level:
+                if level.read().strip() != "2":
+                    continue
+            with open(f"{folder}/size") as size:
+                text = size.read().strip().upper()
+            scale = {"K": 1 << 10, "M": 1 << 20}.get(text[-1:], 1)
+            total = int(text.rstrip("KM")) * scale
+            try:
+                with open(f"{folder}/shared_cpu_list") as shared:
+                    sharing = _cpu_count_in(shared.read())
+            except OSError:
+                sharing = 1
+            return total // max(1, sharing)
         except (OSError, ValueError):
             continue
     return None
@@ -251,13 +269,14 @@ def _effective_block_size(mesh, block_size: int | None) -> int | None:
     return block_size if block_size and _on_cpu(mesh) and multi_output_fusion_active() else None
 
 
-def _columns_stacked(fn):
+def _columns_stacked(fn, store: bool = True):
     """``fn`` with every plain tuple of [chunk] columns in its output stacked on the device into
-    one [chunk, k] array (a complex column gives two: real, imaginary), behind a leading ``keep``
-    argument (a runtime True). The columns are stored first (:func:`ttrs_jax.fast_dynamics.materialize`
-    on ``keep``): a stack of unstored columns makes XLA's CPU backend compute every column inside
-    one concatenate loop (measured 200x slower). Stacked rows go to the host as one contiguous
-    copy per device share, instead of k strided column writes per chunk on the host."""
+    one [chunk, k] array of NumPy's common type (a complex column gives two: real, imaginary),
+    behind a leading ``keep`` argument (a runtime True). With ``store`` (CPU devices) the columns
+    are stored first (:func:`ttrs_jax.fast_dynamics.materialize` on ``keep``): a stack of unstored
+    columns makes XLA's CPU backend compute every column inside one concatenate loop (measured 200x
+    slower). Stacked rows go to the host as one contiguous copy per device share, instead of k
+    strided column writes per chunk on the host."""
     import jax
     import jax.numpy as jnp
 
@@ -265,7 +284,11 @@ def _columns_stacked(fn):
 
     def stacked(keep, *args):
         def stack(leaf):
-            return jnp.stack(unpack_pairs(materialize(leaf, keep)), axis=1) if _is_columns(leaf) else leaf
+            if not _is_columns(leaf):
+                return leaf
+            real = np.result_type(*(np.zeros((), c.dtype).real for c in leaf))
+            columns = unpack_pairs(materialize(leaf, keep) if store else leaf)
+            return jnp.stack([c.astype(jax.dtypes.canonicalize_dtype(real)) for c in columns], axis=1)
 
         return jax.tree_util.tree_map(stack, fn(*args), is_leaf=_is_columns)
 
@@ -283,7 +306,7 @@ def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | Non
     if key not in _COMPILED:
         rep = NamedSharding(mesh, PartitionSpec())
         data = NamedSharding(mesh, PartitionSpec("batch"))
-        local = _columns_stacked(fn)
+        local = _columns_stacked(fn, store=_on_cpu(mesh))
         n_replicated += 1  # keep
         if block_size:  # each device loops over its own share (shard_map), block by block
             local = jax.shard_map(
@@ -311,7 +334,8 @@ def _placed(replicated, sharding):
     import jax
 
     leaves, treedef = jax.tree_util.tree_flatten(jax.tree_util.tree_map(np.asarray, replicated))
-    key = (treedef, sharding, tuple((a.dtype.str, a.shape, a.tobytes()) for a in leaves))
+    key = (treedef, sharding, bool(jax.config.jax_enable_x64),  # float64 values become float32 without x64
+           tuple((a.dtype.str, a.shape, a.tobytes()) for a in leaves))
     placed = _PLACED.get(key)
     if placed is None:
         if len(_PLACED) >= _MAX_PLACED:
@@ -384,7 +408,9 @@ def map_chunked(
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
     block_size = _effective_block_size(mesh, block_size)
-    length = _chunk_length(n, chunk_size or _default_chunk_size(n, block_size), n_dev, block_size)
+    if chunk_size is None:
+        chunk_size = _default_chunk_size(n, block_size)
+    length = _chunk_length(n, chunk_size, n_dev, block_size)
     jitted, rep_sharding, data_sharding = _compiled(fn, mesh, len(replicated), len(batched), block_size)
     # The replicated arguments are placed on the devices once per value (_placed). One chunk: its
     # host (NumPy) arrays go straight into the jitted call, which places them by its in_shardings.
