@@ -186,10 +186,12 @@ WORKLOAD = textwrap.dedent("""
     params = np.column_stack([rng.uniform(0.8, 1.2, n_traj), rng.uniform(-0.05, 0.05, n_traj),
                               rng.uniform(0, 0.2, n_traj), rng.uniform(0, 0.2, n_traj)])
     times = np.linspace(0.0, float(tj.HELIX_DURATION) / 1.2, n_samples)
-    parametric_trajectory_metrics(tj.paper_robot(), family, times, params[:200])  # compile (same chunk shape)
+    # The default chunk depends on N: the warm-up uses the full run's, so it compiles that shape.
+    chunk = tj.batch.default_samples_per_chunk(n_traj * n_samples)
+    parametric_trajectory_metrics(tj.paper_robot(), family, times, params[:200], chunk_size=chunk)
     rss0 = peak_rss_mib()
     t0 = time.perf_counter()
-    m = parametric_trajectory_metrics(tj.paper_robot(), family, times, params)
+    m = parametric_trajectory_metrics(tj.paper_robot(), family, times, params)  # the default chunk
     dt = time.perf_counter() - t0
     rss = peak_rss_mib()
     print(json.dumps({"n_traj": n_traj, "n_samples": n_samples, "seconds": dt,

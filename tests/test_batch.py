@@ -609,3 +609,14 @@ def test_mixed_column_types_promote_as_numpy():
     out = map_chunked(columns, (x,))
     assert out.dtype == np.float64
     np.testing.assert_array_equal(out[:, 0], x[:, 0])
+
+
+def test_default_chunks_are_few_powers_of_two():
+    """With blocks the default chunk follows N (about 8 chunks) but only as a power of two within
+    16384 .. 131072, so varying N compile at most 4 chunk shapes; without blocks it is 16384."""
+    from ttrs_jax.batch import BLOCKED_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, _default_chunk_size
+
+    sizes = {_default_chunk_size(n, 256) for n in range(1, 3_000_000, 7919)}
+    assert sizes == {DEFAULT_CHUNK_SIZE, 2 * DEFAULT_CHUNK_SIZE, 4 * DEFAULT_CHUNK_SIZE, BLOCKED_CHUNK_SIZE}
+    assert _default_chunk_size(10**6, 256) == BLOCKED_CHUNK_SIZE >= 10**6 // 8
+    assert _default_chunk_size(10**6, None) == DEFAULT_CHUNK_SIZE

@@ -17,8 +17,8 @@ computation of the process (both set process-wide XLA options, which the library
 import). With multi-output fusion XLA stores shared intermediates once instead of recomputing them
 in every loop, and each device computes its share of a chunk block by block (``lax.map`` over
 :data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache) on one core, hence one host device per
-core: 1.4-1.5x XLA's defaults at N >= 1e6 on 2 cores, and 2.4x for the trajectory metrics
-(``benchmarks/results.md``, runs O-R). The blocks are used only where a probe compile shows
+core: 1.4-1.5x XLA's defaults at N >= 1e6 on 2 cores, and 3.4x for the trajectory metrics
+(``benchmarks/results.md``, runs O-S). The blocks are used only where a probe compile shows
 multi-output fusions (:func:`multi_output_fusion_active`): without them blocks are slower.
 
 Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
@@ -346,8 +346,21 @@ def _placed(replicated, sharding):
 
 def _default_chunk_size(n: int, block_size: int | None) -> int:
     """:data:`DEFAULT_CHUNK_SIZE`; with blocks, big chunks but about 8 of them at least, so that
-    the transfers overlap the computation (N / 8 within DEFAULT_CHUNK_SIZE .. BLOCKED_CHUNK_SIZE)."""
-    return min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, n // 8)) if block_size else DEFAULT_CHUNK_SIZE
+    the transfers overlap the computation: the power of two at or above N / 8 within
+    DEFAULT_CHUNK_SIZE .. BLOCKED_CHUNK_SIZE (a power of two, so that varying N reuse 4 shapes
+    instead of compiling one per N; at N = 1e6, 131072 ran at 8.05 M/s and 65536 at 7.23, median
+    of 5)."""
+    if not block_size:
+        return DEFAULT_CHUNK_SIZE
+    return min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, 1 << (max(1, n // 8) - 1).bit_length()))
+
+
+def default_samples_per_chunk(n_samples: int, devices: Sequence[Any] | None = None) -> int:
+    """Samples per chunk that :func:`map_chunked` picks for the closed-form model's ``n_samples``
+    on ``devices`` (default all local): :data:`DEFAULT_CHUNK_SIZE`, or with blocks (CPU devices with
+    multi-output fusion) a power of two near N / 8 up to :data:`BLOCKED_CHUNK_SIZE`. For callers
+    whose items are groups of samples (the trajectory metrics)."""
+    return _default_chunk_size(n_samples, _effective_block_size(local_mesh(devices), DEFAULT_BLOCK_SIZE))
 
 
 def _chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | None) -> int:
@@ -387,8 +400,9 @@ def map_chunked(
     chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
       count (with blocks, of the device count times ``block_size``). The last chunk is padded by
       repeating the last item; padded results are dropped.
-      Default :data:`DEFAULT_CHUNK_SIZE`; with blocks N / 8 within DEFAULT_CHUNK_SIZE ..
-      :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy and the compute).
+      Default :data:`DEFAULT_CHUNK_SIZE`; with blocks the power of two at or above N / 8 within
+      DEFAULT_CHUNK_SIZE .. :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy
+      and the compute).
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each

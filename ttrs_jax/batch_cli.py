@@ -25,7 +25,6 @@ import numpy as np
 from .io import InputError, check_times
 
 _KEYS = ("t", "poses", "pose_dots", "pose_ddots")
-_SPLINE_BLOCK = 256  # trajectories per spline evaluation (bounds the host memory)
 
 
 class _SplineDerivative:
@@ -154,7 +153,10 @@ def summarize(metrics, worst: int = 5) -> str:
 def _batch(args) -> int:
     import ttrs_jax as tj
 
-    tj.use_multi_output_fusion()  # before the first JAX computation: the blocked batch path
+    # Before the first JAX computation: the blocked batch path, one CPU device per core (each
+    # device's blocked loop runs on one core). GPUs are unaffected.
+    tj.use_multi_output_fusion()
+    tj.use_all_cpu_cores()
 
     from .io import write_csv
     from .trajectory_metrics import metrics_columns, trajectory_metrics
@@ -164,7 +166,14 @@ def _batch(args) -> int:
     robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
     _, poses, pose_dots, pose_ddots = load_trajectories(args.trajectories)
     update, close = _progress_bar(poses.shape[0])
-    kwargs = {} if args.chunk_size is None else {"chunk_size": args.chunk_size}
+    chunk_size = args.chunk_size
+    if chunk_size is None and any(isinstance(d, _SplineDerivative) for d in (pose_dots, pose_ddots)):
+        # Splines on the host are the slow part then, and cost more per sample in bigger chunks
+        # (3,000 x 1,000 samples: 7.2 s with 16384 samples per chunk, 8.3 s with the default).
+        from .batch import DEFAULT_CHUNK_SIZE
+
+        chunk_size = DEFAULT_CHUNK_SIZE
+    kwargs = {} if chunk_size is None else {"chunk_size": chunk_size}
     try:
         metrics = trajectory_metrics(robot, poses, pose_dots, pose_ddots, progress=update, **kwargs)
     finally:
@@ -184,11 +193,12 @@ def register(subparsers) -> None:
         "(keys: poses [n_traj, n_samples, 6]; t [n_samples] or [n_traj, n_samples]; optional "
         "pose_dots, pose_ddots of the shape of poses, else cubic-spline derivatives from t), "
         "reduced to one CSV row of metrics per trajectory. Uses every local device (GPUs; on CPU "
-        "XLA threads use the cores).",
+        "one JAX device per core).",
     )
     p.add_argument("trajectories", metavar="TRAJ.npz", help="trajectories (.npz, keys above)")
     p.add_argument("--out", required=True, help="output CSV, one row per trajectory")
     p.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
     p.add_argument("--chunk-size", type=int, default=None,
-                   help="samples per chunk over all devices (default 16384)")
+                   help="samples per chunk over all devices (default 16384, or with derivatives "
+                   "in the file and the blocked CPU path N / 8 up to 131072)")
     p.set_defaults(func=_batch)

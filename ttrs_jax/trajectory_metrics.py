@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .batch import DEFAULT_BLOCK_SIZE, DEFAULT_CHUNK_SIZE, map_chunked
+from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked
 
 
 class TrajectoryMetrics(NamedTuple):
@@ -116,20 +116,30 @@ def _traj_chunk(chunk_size: int, n_samples: int) -> int:
     return max(1, int(chunk_size) // max(1, n_samples))
 
 
+def _trajectories_per_chunk(chunk_size: int | None, n_traj: int, n_samples: int, devices) -> int:
+    """Trajectories per chunk for ``chunk_size`` samples (default
+    :func:`ttrs_jax.batch.default_samples_per_chunk`: with blocks, the 10,000 x 1,000 workload ran
+    1.5x faster with 131072 samples per chunk than with 16384, ``benchmarks/results.md``)."""
+    if chunk_size is None:
+        chunk_size = default_samples_per_chunk(n_traj * n_samples, devices)
+    return _traj_chunk(chunk_size, n_samples)
+
+
 def trajectory_metrics(
     robot,
     poses,
     pose_dots,
     pose_ddots,
     *,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     devices=None,
     progress: Callable[[int], None] | None = None,
 ) -> TrajectoryMetrics:
     """:class:`TrajectoryMetrics` of sampled trajectories: poses, pose_dots, pose_ddots
     [n_traj, n_samples, 6] (pose = X, Y, Z [m], Z-Y-X Euler angles [rad], and their plain time
     derivatives). ``chunk_size`` counts samples: about chunk_size / n_samples trajectories per
-    chunk. ``progress`` is called with the number of trajectories finished."""
+    chunk (default :func:`ttrs_jax.batch.default_samples_per_chunk`). ``progress`` is called with
+    the number of trajectories finished."""
     for name, a in (("poses", poses), ("pose_dots", pose_dots), ("pose_ddots", pose_ddots)):
         if len(np.shape(a)) != 3 or np.shape(a)[2] != 6:
             raise ValueError(f"{name} must have shape (n_traj, n_samples, 6), got {np.shape(a)}")
@@ -139,7 +149,7 @@ def trajectory_metrics(
         raise ValueError("trajectories need at least one sample each, got n_samples = 0")
     return map_chunked(
         _reduce, (poses, pose_dots, pose_ddots), (robot,),
-        chunk_size=_traj_chunk(chunk_size, np.shape(poses)[1]), devices=devices,
+        chunk_size=_trajectories_per_chunk(chunk_size, *np.shape(poses)[:2], devices), devices=devices,
         dtype=_robot_dtype(robot), progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, np.shape(poses)[1]),
     )
@@ -175,7 +185,7 @@ def parametric_trajectory_metrics(
     times,
     params,
     *,
-    chunk_size: int = DEFAULT_CHUNK_SIZE,
+    chunk_size: int | None = None,
     devices=None,
     progress: Callable[[int], None] | None = None,
 ) -> TrajectoryMetrics:
@@ -192,7 +202,8 @@ def parametric_trajectory_metrics(
     dtype = _robot_dtype(robot)
     return map_chunked(
         _parametric_chunk(trajectory), (params.astype(dtype),), (robot, times.astype(dtype)),
-        chunk_size=_traj_chunk(chunk_size, times.size), devices=devices, progress=progress,
+        chunk_size=_trajectories_per_chunk(chunk_size, params.shape[0], times.size, devices), devices=devices,
+        progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, times.size),
     )
 
