@@ -98,10 +98,13 @@ def resident_rate(robot, poses, dots, ddots) -> float:
     length = batch._chunk_length(n, batch._default_chunk_size(n, block), mesh.devices.size, block)
     jitted, rep, data = batch._compiled(batch._FORCES["fast"], mesh, 1, 3, block)
     replicated = jax.device_put((np.bool_(True), jax.tree_util.tree_map(np.asarray, robot)), rep)
-    padded = -(-n // length) * length
-    chunks = [[jax.device_put(a[start:start + length], data)
-               for a in (np.concatenate([x, np.repeat(x[-1:], padded - n, axis=0)]) for x in (poses, dots, ddots))]
-              for start in range(0, padded, length)]
+    share = length // mesh.devices.size
+    chunks = []
+    for shares in batch._chunk_plan(n, length, mesh.devices.size):
+        chunk = [jax.device_put(batch._chunk_rows(x, shares, share), data) for x in (poses, dots, ddots)]
+        if block:  # blocks per device, as map_chunked passes them
+            chunk.insert(0, jax.device_put(batch._blocks_per_device(shares, block), data))
+        chunks.append(chunk)
     return n / best_time(lambda: jax.block_until_ready([jitted(*replicated, *c) for c in chunks]))
 
 

@@ -365,10 +365,13 @@ _BLOCKS_SCRIPT = textwrap.dedent("""
     ref = np.asarray(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(robot, poses, dots, ddots))
     blocked = batch.batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=4000)
     detailed = batch.batch_inverse_dynamics_detailed(robot, poses, dots, ddots, chunk_size=4000)
+    # Inputs that start 1-3 rows past a 64-byte boundary (aligned chunks from another offset).
+    shifted = max(np.max(np.abs(batch.batch_inverse_dynamics(robot, poses[k:], dots[k:], ddots[k:],
+                                                             chunk_size=1000) - ref[k:])) for k in range(1, 4))
     trajs = [x[:3700].reshape(37, 100, 6) for x in (poses, dots, ddots)]
     metrics = trajectory_metrics(robot, *trajs, chunk_size=1600)  # 16 per chunk, blocks of 10
     whole = jax.jit(_reduce)(robot, *trajs)
-    print("max_diff", np.max(np.abs(blocked - ref)), np.max(np.abs(detailed.actuator_forces - ref)),
+    print("max_diff", max(np.max(np.abs(blocked - ref)), shifted), np.max(np.abs(detailed.actuator_forces - ref)),
           max(np.max(np.abs(np.asarray(a, float) - np.asarray(np.stack(b, 1) if type(b) is tuple else b, float)))
               for a, b in zip(metrics, whole, strict=True)))
 """)
@@ -377,8 +380,9 @@ _BLOCKS_SCRIPT = textwrap.dedent("""
 @pytest.mark.parametrize("devices", [1, 4])
 def test_multi_output_fusion_blocks_equal_the_reference(devices):
     """use_multi_output_fusion takes effect once, before the backend starts; the blocked batch
-    path it enables (lax.map per device, chunks rounded to whole blocks, padded last chunk) gives
-    the reference numbers."""
+    path it enables (a loop over blocks per device, chunks rounded to whole blocks, the last chunk
+    split over the devices with its padding blocks skipped, inputs at any alignment) gives the
+    reference numbers."""
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
     if devices > 1:
         env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
@@ -521,19 +525,23 @@ def test_chunk_length_holds_whole_blocks_on_every_device():
     assert _chunk_length(10**6, 125_000, 2, None) == 125_000
     assert _chunk_length(10**6, 125_000, 3, None) == 125_001
     assert _chunk_length(1000, 16384, 2, 256) == 1024  # 512 per device: whole blocks already
-    assert _chunk_length(1000, 16384, 2, 512) == 1024  # one block per device: not rounded
+    assert _chunk_length(1000, 16384, 2, 512) == 1016  # one block per device: not rounded
+    assert _chunk_length(1016, 16384, 2, None) == 1016  # a power of two less 8 >= N
+    assert _chunk_length(1017, 16384, 1, None) == 2040
     assert _chunk_length(1000, 16384, 2, 384) == 1536  # 2 blocks of 384 per device
     assert _chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
     assert _chunk_length(300, 300, 1, None) == 300
 
 
 def test_block_size_follows_the_level_2_cache():
-    """L2 / 2 KiB per sample as a power of two within 256 .. 1024 (256 when unknown)."""
+    """L2 / 1 KiB per sample as a power of two within 256 .. 1024, less 8 (504 when unknown), so
+    that a block of float64 is an odd multiple of 64 bytes (no 4 KiB aliasing between arrays)."""
     from ttrs_jax.batch import DEFAULT_BLOCK_SIZE, block_size_for_cache
 
-    sizes = [None, 0, 256 << 10, 512 << 10, 1 << 20, 1536 << 10, 2 << 20, 32 << 20]
-    assert [block_size_for_cache(s) for s in sizes] == [256, 256, 256, 256, 512, 512, 1024, 1024]
-    assert DEFAULT_BLOCK_SIZE in (256, 512, 1024)
+    sizes = [None, 0, 128 << 10, 256 << 10, 512 << 10, 768 << 10, 1 << 20, 2 << 20, 32 << 20]
+    assert [block_size_for_cache(s) for s in sizes] == [504, 504, 248, 248, 504, 504, 1016, 1016, 1016]
+    assert DEFAULT_BLOCK_SIZE in (248, 504, 1016)
+    assert all((b * 8 // 64) % 2 == 1 for b in (248, 504, 1016))
 
 
 def test_replicated_arguments_are_cached_by_value_not_by_identity():
@@ -558,7 +566,7 @@ def test_replicated_arguments_are_cached_by_value_not_by_identity():
 
 def test_level_2_cache_is_read_from_sysfs_and_shared_among_its_cpus(tmp_path):
     """sysfs sizes with K/M suffixes, divided among the CPUs of shared_cpu_list; unreadable or
-    missing entries give None (then block_size_for_cache picks 256)."""
+    missing entries give None (then block_size_for_cache picks 504)."""
     from ttrs_jax.batch import _per_core_l2_bytes
 
     def cache(index, level, size, shared=None):
@@ -613,10 +621,57 @@ def test_mixed_column_types_promote_as_numpy():
 
 def test_default_chunks_are_few_powers_of_two():
     """With blocks the default chunk follows N (about 8 chunks) but only as a power of two within
-    16384 .. 131072, so varying N compile at most 4 chunk shapes; without blocks it is 16384."""
+    16384 .. 131072, so varying N compile at most 4 chunk shapes; without blocks it is 16376."""
     from ttrs_jax.batch import BLOCKED_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, _default_chunk_size
 
     sizes = {_default_chunk_size(n, 256) for n in range(1, 3_000_000, 7919)}
-    assert sizes == {DEFAULT_CHUNK_SIZE, 2 * DEFAULT_CHUNK_SIZE, 4 * DEFAULT_CHUNK_SIZE, BLOCKED_CHUNK_SIZE}
+    assert sizes == {BLOCKED_CHUNK_SIZE // 8, BLOCKED_CHUNK_SIZE // 4, BLOCKED_CHUNK_SIZE // 2, BLOCKED_CHUNK_SIZE}
+    assert DEFAULT_CHUNK_SIZE == 16376
     assert _default_chunk_size(10**6, 256) == BLOCKED_CHUNK_SIZE >= 10**6 // 8
     assert _default_chunk_size(10**6, None) == DEFAULT_CHUNK_SIZE
+
+
+def test_chunk_plan_covers_every_item_once():
+    """Whole chunks start at the aligning offset; the rest and the first ``offset`` items form one
+    last chunk split evenly over the devices; never more chunks than ceil(n / length)."""
+    from ttrs_jax.batch import _chunk_plan
+
+    for n, length, devices, offset in [(10, 4, 1, 1), (9, 4, 2, 1), (9, 4, 2, 2), (8, 4, 2, 1), (13, 4, 2, 3),
+                                       (1, 4, 4, 0), (2, 4, 4, 1), (1000, 252, 4, 3), (999, 96, 3, 2)]:
+        plan = _chunk_plan(n, length, devices, offset)
+        items = [i for shares in plan for share in shares for a, b in share for i in range(a, b)]
+        assert sorted(items) == list(range(n)), (n, length, devices, offset)
+        assert len(plan) <= -(-n // length)
+        assert all(len(shares) == devices for shares in plan)
+        assert all(sum(b - a for a, b in share) <= length // devices for shares in plan for share in shares)
+        sizes = [sum(b - a for a, b in share) for share in plan[-1]]
+        assert max(sizes) - min(sizes) <= 1  # the last chunk is balanced
+    assert _chunk_plan(10, 4, 1, 1)[0] == (((1, 5),),)  # one device, one range
+    assert _chunk_plan(9, 4, 2, 2) == _chunk_plan(9, 4, 2, 0)  # the rest (5) would not fit a chunk
+
+
+def test_aligned_chunks_are_placed_without_a_copy():
+    """_aligned_offset finds the first row on a 64-byte boundary, and jax.device_put places such
+    a host slice without copying it (what map_chunked relies on to skip the input copies)."""
+    from ttrs_jax.batch import _aligned_offset
+
+    base = np.zeros((1003, 6))
+    for k in range(4):
+        a = base[k:]
+        offset = _aligned_offset((a, a[:, :]), a.dtype)
+        assert a[offset:].ctypes.data % 64 == 0 and 0 <= offset < 4
+        placed = jax.device_put(a[offset:offset + 512], jax.devices()[0])
+        assert placed.unsafe_buffer_pointer() == a[offset:].ctypes.data
+    assert _aligned_offset((base.astype(np.float32),), np.float64) == 0  # cast on the host: no offset
+    assert _aligned_offset((base[:, ::2],), None) == 0  # not contiguous
+
+
+def test_blocks_past_the_count_are_skipped():
+    """_in_blocks computes only the first ``blocks[0]`` blocks of a share; the rest stay zero."""
+    from ttrs_jax.batch import _in_blocks
+
+    calls = jax.jit(_in_blocks(lambda x: x * 2.0 + 1.0, 0, 4))
+    x = jnp.arange(12.0)
+    np.testing.assert_array_equal(calls(jnp.array([3]), x), x * 2 + 1)
+    np.testing.assert_array_equal(calls(jnp.array([2]), x), np.r_[x[:8] * 2 + 1, np.zeros(4)])
+    np.testing.assert_array_equal(calls(jnp.array([0]), x), np.zeros(12))

@@ -45,9 +45,12 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-DEFAULT_CHUNK_SIZE = 1 << 14
-"""Samples per chunk (all devices together): big enough to amortise dispatch (see
-``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory."""
+DEFAULT_CHUNK_SIZE = (1 << 14) - 8
+"""Samples per chunk without blocks (all devices together): big enough to amortise dispatch (see
+``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory; 8 short of
+a power of two, so that the chunk's intermediate arrays do not lie a multiple of 4 KiB apart
+(N = 1e6, one device, XLA's default fusion, best / median of 5: 16384 6.2 / 5.9 M/s, 16376
+7.1 / 6.4, see :func:`block_size_for_cache`)."""
 
 def _cpu_count_in(cpu_list: str) -> int:
     """Number of CPUs in a Linux CPU list such as ``"0-3,8"``."""
@@ -84,14 +87,19 @@ def _per_core_l2_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") ->
 
 
 def block_size_for_cache(l2_bytes: int | None) -> int:
-    """Samples per block for a per-core L2 cache of ``l2_bytes``: one sample's intermediates
-    take about 2 KiB, so L2 / 2 KiB as a power of two within 256 .. 1024, and 256 where the size
-    is unknown. Measured best (2 host devices, blocks of 128-2048): 1024 on an Intel VM with
-    2 MiB of L2 per core, 256 (1.3x over 1024) on an AMD EPYC VM with 512 KiB
-    (``benchmarks/results.md``)."""
+    """Samples per block for a per-core L2 cache of ``l2_bytes``: the power of two nearest below
+    L2 / 1 KiB within 256 .. 1024, less 8 (504 where the size is unknown).
+
+    Less 8 because a block's float64 arrays are then an odd multiple of 64 bytes long: XLA lays
+    the block's intermediates out back to back, and at a power of two they sit a multiple of 4 KiB
+    apart, where loads and stores of one fused loop alias in the L1 cache and in the CPU's
+    store-to-load check. Measured on an AMD EPYC VM (512 KiB L2 per core, 2 host devices, one
+    chunk of ~131072 on the devices, best / median of 16-20 rounds): blocks of 256 11.5 / 10.3 M/s,
+    248 12.3 / 11.1, 456 15.7 / 14.8, 504 14.7 / 13.4, 512 7.6 / 6.8, 1016 13.7 / 12.3, 1024
+    8.2-8.7 (``benchmarks/results.md``)."""
     if not l2_bytes:
-        return 256
-    return 1 << min(10, max(8, (int(l2_bytes) // 2048).bit_length() - 1))
+        return 504
+    return (1 << min(10, max(8, (int(l2_bytes) // 1024).bit_length() - 1))) - 8
 
 
 DEFAULT_BLOCK_SIZE = block_size_for_cache(_per_core_l2_bytes())
@@ -99,9 +107,10 @@ DEFAULT_BLOCK_SIZE = block_size_for_cache(_per_core_l2_bytes())
 multi-output fusion (``map_chunked(block_size=...)``): :func:`block_size_for_cache` of this
 machine's level-2 cache."""
 BLOCKED_CHUNK_SIZE = 1 << 17
-"""Default samples per chunk when blocks are used (the blocks keep the intermediates in cache, so
-larger chunks only amortise the per-call cost: 1.16x over 16384 at N = 1e6, run L in
-``benchmarks/results.md``)."""
+"""Largest default samples per chunk when blocks are used (the blocks keep the intermediates in
+cache, so larger chunks only amortise the per-call cost: 1.16x over 16384 at N = 1e6, run L in
+``benchmarks/results.md``); rounded up to whole blocks by :func:`_chunk_length`."""
+_MIN_BLOCKED_CHUNK_SIZE = 1 << 14
 
 _MIN_BUCKET = 64
 
@@ -241,21 +250,33 @@ _MULTI_OUTPUT_FUSION: bool | None = None
 
 
 def _in_blocks(fn, n_replicated: int, block_size: int):
-    """``fn`` applied to consecutive blocks of ``block_size`` items by ``lax.map`` (one device's
-    share of a chunk, a multiple of ``block_size`` by :func:`_chunk_length`, or at most one block)."""
+    """``fn`` applied block by block (``block_size`` items) to one device's share of a chunk (a
+    multiple of ``block_size`` by :func:`_chunk_length`, or at most one block), in a loop that
+    stops after ``blocks[0]`` blocks (a runtime [1] int32 after the replicated arguments): the
+    blocks past the share's real items are not computed (their rows stay zero). The last chunk of
+    N = 1e6 in chunks of 131072 is 37 % padding."""
     import jax
+    import jax.numpy as jnp
 
     def blocked(*args):
-        replicated, batched = args[:n_replicated], args[n_replicated:]
+        replicated, blocks, batched = args[:n_replicated], args[n_replicated], args[n_replicated + 1:]
         n = batched[0].shape[0]
         if n <= block_size:
             return fn(*replicated, *batched)
         count = n // block_size
         if count * block_size != n:
             raise ValueError(f"a share of {n} items is not a whole number of blocks of {block_size}")
-        blocks = [b.reshape((count, block_size) + b.shape[1:]) for b in batched]
-        out = jax.lax.map(lambda bs: fn(*replicated, *bs), blocks)
-        return jax.tree_util.tree_map(lambda y: y.reshape((n,) + y.shape[2:]), out)
+        one = [jax.ShapeDtypeStruct((block_size,) + b.shape[1:], b.dtype) for b in batched]
+        shapes = jax.eval_shape(lambda *bs: fn(*replicated, *bs), *one)
+        rows = jax.tree_util.tree_map(lambda x: jnp.zeros((n,) + x.shape[1:], x.dtype), shapes)
+
+        def block(i, rows):
+            start = i * block_size
+            y = fn(*replicated, *(jax.lax.dynamic_slice_in_dim(b, start, block_size) for b in batched))
+            return jax.tree_util.tree_map(
+                lambda r, v: jax.lax.dynamic_update_slice_in_dim(r, v, start, 0), rows, y)
+
+        return jax.lax.fori_loop(0, jnp.clip(blocks[0], 0, count), block, rows)
 
     return blocked
 
@@ -296,7 +317,9 @@ def _columns_stacked(fn, store: bool = True):
 
 
 def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | None = None):
-    """The jitted, sharded ``_columns_stacked(fn)`` (``block_size``: blocks per device), cached."""
+    """The jitted, sharded ``_columns_stacked(fn)``, cached. With ``block_size``, blocks per device
+    (:func:`_in_blocks`), and a [devices] int32 argument before the batched ones: how many blocks
+    each device computes."""
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
 
@@ -309,10 +332,11 @@ def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | Non
         local = _columns_stacked(fn, store=_on_cpu(mesh))
         n_replicated += 1  # keep
         if block_size:  # each device loops over its own share (shard_map), block by block
+            n_batched += 1  # blocks to compute per device
             local = jax.shard_map(
                 _in_blocks(local, n_replicated, block_size), mesh=mesh,
                 in_specs=(PartitionSpec(),) * n_replicated + (PartitionSpec("batch"),) * n_batched,
-                out_specs=PartitionSpec("batch"),
+                out_specs=PartitionSpec("batch"), check_vma=False,  # the loop's zero rows are per device
             )
         _COMPILED[key] = (
             jax.jit(local, in_shardings=(rep,) * n_replicated + (data,) * n_batched, out_shardings=data,
@@ -347,12 +371,11 @@ def _placed(replicated, sharding):
 def _default_chunk_size(n: int, block_size: int | None) -> int:
     """:data:`DEFAULT_CHUNK_SIZE`; with blocks, big chunks but about 8 of them at least, so that
     the transfers overlap the computation: the power of two at or above N / 8 within
-    DEFAULT_CHUNK_SIZE .. BLOCKED_CHUNK_SIZE (a power of two, so that varying N reuse 4 shapes
-    instead of compiling one per N; at N = 1e6, 131072 ran at 8.05 M/s and 65536 at 7.23, median
-    of 5)."""
+    16384 .. BLOCKED_CHUNK_SIZE (one of 4 sizes, so that varying N reuse 4 shapes instead of
+    compiling one per N; at N = 1e6, 131072 ran at 8.05 M/s and 65536 at 7.23, median of 5)."""
     if not block_size:
         return DEFAULT_CHUNK_SIZE
-    return min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, 1 << (max(1, n // 8) - 1).bit_length()))
+    return min(BLOCKED_CHUNK_SIZE, max(_MIN_BLOCKED_CHUNK_SIZE, 1 << (max(1, n // 8) - 1).bit_length()))
 
 
 def default_samples_per_chunk(n_samples: int, devices: Sequence[Any] | None = None) -> int:
@@ -366,12 +389,100 @@ def default_samples_per_chunk(n_samples: int, devices: Sequence[Any] | None = No
 def _chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | None) -> int:
     """Chunk length: a multiple of the device count (and of the blocks of all devices, when a
     chunk holds more than one block per device, so that only the last chunk is padded), at most
-    ~chunk_size, and for small N the next power of two >= N (so varying small N reuse a few
-    compilations)."""
-    bucket = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
+    ~chunk_size, and for small N the next power of two less 8 >= N (so varying small N reuse a few
+    compilations; less 8 against 4 KiB aliasing, :func:`block_size_for_cache`)."""
+    bucket = max(_MIN_BUCKET, 1 << int(n + 7).bit_length()) - 8
     length = min(max(1, int(chunk_size)), bucket)
     multiple = n_devices * block_size if block_size and length > n_devices * block_size else n_devices
     return -(-length // multiple) * multiple
+
+
+_ALIGNMENT = 64
+"""Host memory that XLA's CPU client places without a copy must start on a 64-byte boundary."""
+
+
+def _aligned_offset(batched, dtype) -> int:
+    """First item from which the chunks of as many ``batched`` arrays as possible start on
+    64-byte boundaries, so that ``jax.device_put`` places them on CPU devices without a copy (it
+    aliases aligned host memory; NumPy's large arrays start 16 bytes past a boundary). 0 where no
+    array qualifies (not a C-contiguous NumPy array of the computing dtype)."""
+    votes: dict[int, int] = {}
+    for b in batched:
+        if not (isinstance(b, np.ndarray) and b.flags.c_contiguous and b.ndim >= 1 and b.shape[0] > 0):
+            continue
+        if dtype is not None and np.issubdtype(b.dtype, np.floating) and b.dtype != np.dtype(dtype):
+            continue  # cast on the host: a new array anyway
+        row, address = b.strides[0] if b.ndim > 1 else b.itemsize, b.ctypes.data
+        for offset in range(_ALIGNMENT):
+            if (address + offset * row) % _ALIGNMENT == 0:
+                votes[offset] = votes.get(offset, 0) + 1
+                break
+    return max(votes, key=lambda o: (votes[o], -o)) if votes else 0
+
+
+Shares = tuple[tuple[tuple[int, int], ...], ...]
+"""One chunk of :func:`map_chunked`: per device, the (start, stop) ranges of the input items in
+its share, in order (the share is padded to the chunk length / devices)."""
+
+
+def _split_rows(ranges, parts: int) -> Shares:
+    """``ranges`` of items cut into ``parts`` consecutive pieces of nearly equal size."""
+    total = sum(stop - start for start, stop in ranges)
+    bounds = [total * k // parts for k in range(parts + 1)]
+    pieces = []
+    for lo, hi in zip(bounds[:-1], bounds[1:], strict=True):
+        piece, position = [], 0
+        for start, stop in ranges:
+            first, last = max(lo, position), min(hi, position + stop - start)
+            if last > first:
+                piece.append((start + first - position, start + last - position))
+            position += stop - start
+        pieces.append(tuple(piece))
+    return tuple(pieces)
+
+
+def _chunk_plan(n: int, length: int, n_devices: int, offset: int = 0) -> list[Shares]:
+    """Every chunk's :data:`Shares`: whole chunks of ``length`` items from ``offset`` (aligned by
+    :func:`_aligned_offset`), then one chunk with the rest and the first ``offset`` items, split
+    evenly over the devices (each device computes only the blocks its items need). ``offset`` is
+    dropped where the rest would not fit one chunk."""
+    share = length // n_devices
+    starts = range(offset, n - length + 1, length)
+    rest = [(a, b) for a, b in ((offset + len(starts) * length, n), (0, offset)) if b > a]
+    if offset and sum(b - a for a, b in rest) > length:
+        return _chunk_plan(n, length, n_devices)
+    plan = [tuple(((s + d * share, s + (d + 1) * share),) for d in range(n_devices)) for s in starts]
+    return plan + [_split_rows(rest, n_devices)] if rest else plan
+
+
+def _chunk_rows(b, shares: Shares, share_length: int):
+    """The rows of ``b`` that ``shares`` name, as one chunk: a view where they are one range
+    (placed without a copy when aligned), else a copy with each share padded by repeating its
+    last row (an empty share: ``b``'s first row)."""
+    first, last = shares[0][0][0] if shares[0] else 0, shares[-1][-1][1] if shares[-1] else 0
+    if all(len(s) == 1 for s in shares) and last - first == share_length * len(shares) and all(
+            s[0][1] == t[0][0] for s, t in zip(shares[:-1], shares[1:], strict=True)):
+        return np.asarray(b[first:last])
+    parts = []
+    for share in shares:
+        rows = [np.asarray(b[start:stop]) for start, stop in share] or [np.asarray(b[:1])]
+        rows = rows[0] if len(rows) == 1 else np.concatenate(rows)
+        parts += [rows, np.repeat(rows[-1:], share_length - rows.shape[0], axis=0)]
+    return np.concatenate(parts)
+
+
+def _blocks_per_device(shares: Shares, block_size: int) -> np.ndarray:
+    """[devices] int32: how many blocks of its share each device computes (:func:`_in_blocks`
+    skips the blocks that hold only padding)."""
+    return np.asarray([-(-sum(b - a for a, b in share) // block_size) for share in shares], np.int32)
+
+
+def _scatter_share(out, rows, ranges) -> None:
+    """Write a device's rows of a chunk to ``out`` at the share's ``ranges`` (padding dropped)."""
+    position = 0
+    for start, stop in ranges:
+        out[start:stop] = rows[position:position + stop - start]
+        position += stop - start
 
 
 def map_chunked(
@@ -432,42 +543,46 @@ def map_chunked(
     # arguments with two devices, benchmarks/results.md).
     replicated = _placed((np.bool_(True),) + tuple(replicated), rep_sharding)
     several = n > length
+    share_length = length // n_dev
+    plan = _chunk_plan(n, length, n_dev, _aligned_offset(batched, dtype) if several else 0)
+    placed_blocks: dict[bytes, Any] = {}
 
-    def host_chunk(b, start):
-        stop = min(start + length, n)
-        a = np.asarray(b[start:stop])
+    def blocks_of(shares):
+        count = _blocks_per_device(shares, block_size)
+        key = count.tobytes()
+        if key not in placed_blocks:
+            placed_blocks[key] = jax.device_put(count, data_sharding) if several else count
+        return [placed_blocks[key]]
+
+    def host_chunk(b, shares):
+        a = _chunk_rows(b, shares, share_length)
         if dtype is not None and np.issubdtype(a.dtype, np.floating):
             a = a.astype(dtype, copy=False)
-        if stop - start < length:
-            a = np.concatenate([a, np.repeat(a[-1:], length - (stop - start), axis=0)])
         return a
 
-    def launch(start):
-        chunk = [host_chunk(b, start) for b in batched]
-        if several:
+    def launch(shares):
+        chunk = [host_chunk(b, shares) for b in batched]
+        if several:  # an aligned host slice is placed without a copy (see _aligned_offset)
             chunk = [jax.device_put(a, data_sharding) for a in chunk]
-        return start, jitted(*replicated, *chunk)
+        return shares, jitted(*replicated, *(blocks_of(shares) if block_size else ()), *chunk)
 
-    probe = [host_chunk(b, 0) for b in batched]
+    probe = [host_chunk(b, plan[0]) for b in batched]
     shapes = _output_shapes(fn, replicated, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe])
     leaves, treedef = jax.tree_util.tree_flatten(shapes)
     outputs = [np.empty((n,) + tuple(s.shape[1:]), dtype=s.dtype) for s in leaves]
 
     def collect(pending):
-        start, result = pending
-        stop = min(start + length, n)
+        shares, result = pending
         for out, leaf in zip(outputs, jax.tree_util.tree_leaves(result), strict=True):
             for shard in leaf.addressable_shards:  # one contiguous copy per device's share
-                first = start + (shard.index[0].start or 0)
-                last = min(first + shard.data.shape[0], stop)
-                if last > first:
-                    out[first:last] = np.asarray(shard.data)[: last - first]
+                share = shares[(shard.index[0].start or 0) // share_length]
+                _scatter_share(out, np.asarray(shard.data), share)
         if progress is not None:
-            progress(stop - start)
+            progress(sum(b - a for share in shares for a, b in share))
 
     pending = None
-    for start in range(0, n, length):
-        current = launch(start)  # dispatched asynchronously: overlaps the copy-back of the previous
+    for shares in plan:
+        current = launch(shares)  # dispatched asynchronously: overlaps the copy-back of the previous
         if pending is not None:
             collect(pending)
         pending = current
