@@ -528,6 +528,7 @@ def test_chunk_length_holds_whole_blocks_on_every_device():
     assert _chunk_length(1000, 16384, 2, 512) == 1016  # one block per device: not rounded
     assert _chunk_length(1016, 16384, 2, None) == 1016  # a power of two less 8 >= N
     assert _chunk_length(1017, 16384, 1, None) == 2040
+    assert _chunk_length(1000, 16384, 2, 504) == 1008  # the bucket (1016) would hold 2 blocks per device
     assert _chunk_length(1000, 16384, 2, 384) == 1536  # 2 blocks of 384 per device
     assert _chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
     assert _chunk_length(300, 300, 1, None) == 300

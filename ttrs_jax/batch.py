@@ -393,7 +393,12 @@ def _chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | Non
     compilations; less 8 against 4 KiB aliasing, :func:`block_size_for_cache`)."""
     bucket = max(_MIN_BUCKET, 1 << int(n + 7).bit_length()) - 8
     length = min(max(1, int(chunk_size)), bucket)
-    multiple = n_devices * block_size if block_size and length > n_devices * block_size else n_devices
+    multiple = n_devices
+    if block_size and length > n_devices * block_size:
+        if n <= n_devices * block_size:  # one block per device holds them
+            length = n_devices * block_size
+        else:
+            multiple = n_devices * block_size
     return -(-length // multiple) * multiple
 
 
@@ -410,8 +415,8 @@ def _aligned_offset(batched, dtype) -> int:
     for b in batched:
         if not (isinstance(b, np.ndarray) and b.flags.c_contiguous and b.ndim >= 1 and b.shape[0] > 0):
             continue
-        if dtype is not None and np.issubdtype(b.dtype, np.floating) and b.dtype != np.dtype(dtype):
-            continue  # cast on the host: a new array anyway
+        if _chunk_dtype(b, dtype) != b.dtype:
+            continue  # cast on the host into an aligned array anyway (_chunk_rows)
         row, address = b.strides[0] if b.ndim > 1 else b.itemsize, b.ctypes.data
         for offset in range(_ALIGNMENT):
             if (address + offset * row) % _ALIGNMENT == 0:
@@ -455,20 +460,40 @@ def _chunk_plan(n: int, length: int, n_devices: int, offset: int = 0) -> list[Sh
     return plan + [_split_rows(rest, n_devices)] if rest else plan
 
 
-def _chunk_rows(b, shares: Shares, share_length: int):
-    """The rows of ``b`` that ``shares`` name, as one chunk: a view where they are one range
-    (placed without a copy when aligned), else a copy with each share padded by repeating its
-    last row (an empty share: ``b``'s first row)."""
+def _aligned_empty(shape, dtype) -> np.ndarray:
+    """An uninitialised NumPy array whose data starts on a 64-byte boundary (placed on CPU devices
+    without a copy)."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    raw = np.empty(nbytes + _ALIGNMENT, np.uint8)
+    start = -raw.ctypes.data % _ALIGNMENT
+    return raw[start:start + nbytes].view(dtype).reshape(shape)
+
+
+def _chunk_dtype(b, dtype) -> np.dtype:
+    """The dtype of ``b``'s chunks: ``dtype`` for floating ``b`` when given, else ``b``'s."""
+    return np.dtype(dtype) if dtype is not None and np.issubdtype(b.dtype, np.floating) else np.dtype(b.dtype)
+
+
+def _chunk_rows(b, shares: Shares, share_length: int, dtype=None):
+    """The rows of ``b`` that ``shares`` name, as one chunk of ``dtype`` (floating ``b`` only;
+    default: keep): a view where they are one range of ``b`` needing no cast (placed without a copy
+    when aligned), else an aligned copy with each share padded by repeating its last row (an empty
+    share: ``b``'s first row)."""
+    target = _chunk_dtype(b, dtype)
+    cast = target != b.dtype
     first, last = shares[0][0][0] if shares[0] else 0, shares[-1][-1][1] if shares[-1] else 0
-    if all(len(s) == 1 for s in shares) and last - first == share_length * len(shares) and all(
+    if not cast and all(len(s) == 1 for s in shares) and last - first == share_length * len(shares) and all(
             s[0][1] == t[0][0] for s, t in zip(shares[:-1], shares[1:], strict=True)):
         return np.asarray(b[first:last])
-    parts = []
-    for share in shares:
-        rows = [np.asarray(b[start:stop]) for start, stop in share] or [np.asarray(b[:1])]
-        rows = rows[0] if len(rows) == 1 else np.concatenate(rows)
-        parts += [rows, np.repeat(rows[-1:], share_length - rows.shape[0], axis=0)]
-    return np.concatenate(parts)
+    out = _aligned_empty((share_length * len(shares),) + tuple(b.shape[1:]), target)
+    for d, share in enumerate(shares):
+        position = d * share_length
+        for start, stop in share or ((0, 1),):
+            out[position:position + stop - start] = np.asarray(b[start:stop])
+            position += stop - start
+        out[position:(d + 1) * share_length] = out[position - 1]
+    return out
 
 
 def _blocks_per_device(shares: Shares, block_size: int) -> np.ndarray:
@@ -554,20 +579,14 @@ def map_chunked(
             placed_blocks[key] = jax.device_put(count, data_sharding) if several else count
         return [placed_blocks[key]]
 
-    def host_chunk(b, shares):
-        a = _chunk_rows(b, shares, share_length)
-        if dtype is not None and np.issubdtype(a.dtype, np.floating):
-            a = a.astype(dtype, copy=False)
-        return a
-
     def launch(shares):
-        chunk = [host_chunk(b, shares) for b in batched]
+        chunk = [_chunk_rows(b, shares, share_length, dtype) for b in batched]
         if several:  # an aligned host slice is placed without a copy (see _aligned_offset)
             chunk = [jax.device_put(a, data_sharding) for a in chunk]
         return shares, jitted(*replicated, *(blocks_of(shares) if block_size else ()), *chunk)
 
-    probe = [host_chunk(b, plan[0]) for b in batched]
-    shapes = _output_shapes(fn, replicated, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in probe])
+    probe = [jax.ShapeDtypeStruct((length,) + tuple(b.shape[1:]), _chunk_dtype(b, dtype)) for b in batched]
+    shapes = _output_shapes(fn, replicated, probe)
     leaves, treedef = jax.tree_util.tree_flatten(shapes)
     outputs = [np.empty((n,) + tuple(s.shape[1:]), dtype=s.dtype) for s in leaves]
 
