@@ -1,10 +1,12 @@
 """Batch evaluation: the one place where batching, chunking and sharding live.
 
 :func:`map_chunked` streams a batch of N items through every local device in fixed-size chunks:
-each chunk is padded to a multiple of the device count, split across the devices with
-``jax.sharding`` (a 1-D mesh, axis ``"batch"``), computed by one compiled function, and copied
-back into a preallocated host array while the next chunk is already running. Peak memory is
-therefore the output plus a few chunks, independent of N; the inputs may be NumPy memory maps.
+each chunk is split across the devices with ``jax.sharding`` (a 1-D mesh, axis ``"batch"``),
+computed by one compiled function, and copied back into a preallocated host array while the next
+chunk is already running. Whole chunks start on a 64-byte boundary of the inputs, where
+``jax.device_put`` places them without a copy; the last chunk (the rest, padded) is assembled on
+the host. Peak memory is therefore the output plus a few chunks, independent of N; the inputs may
+be NumPy memory maps.
 
 :func:`batch_inverse_dynamics` applies it to the lumped inverse dynamics (eq. 2-13), by default
 through the closed-form structure-of-arrays formulation :mod:`ttrs_jax.fast_dynamics` (same
@@ -15,10 +17,10 @@ All cores on a CPU
 Fastest: call :func:`use_multi_output_fusion` and :func:`use_all_cpu_cores` before the first JAX
 computation of the process (both set process-wide XLA options, which the library never touches on
 import). With multi-output fusion XLA stores shared intermediates once instead of recomputing them
-in every loop, and each device computes its share of a chunk block by block (``lax.map`` over
+in every loop, and each device computes its share of a chunk block by block (a loop over
 :data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache) on one core, hence one host device per
-core: 1.4-1.5x XLA's defaults at N >= 1e6 on 2 cores, and 3.4x for the trajectory metrics
-(``benchmarks/results.md``, runs O-S). The blocks are used only where a probe compile shows
+core: 1.7-1.9x XLA's defaults at N >= 1e6 on 2 cores, and 3.4x for the trajectory metrics
+(``benchmarks/results.md``, runs T-W). The blocks are used only where a probe compile shows
 multi-output fusions (:func:`multi_output_fusion_active`): without them blocks are slower.
 
 Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
@@ -154,7 +156,7 @@ def use_multi_output_fusion() -> bool:
     recomputes its whole expression tree (the closed-form model: ~3900 flops per sample, against
     ~1000 with multi-output fusion). With it, :func:`batch_inverse_dynamics` and the trajectory
     metrics compute each device's share of a chunk in cache-sized blocks (``map_chunked``'s
-    ``block_size``) on one core: use it with :func:`use_all_cpu_cores` (together 1.4-1.6x at
+    ``block_size``) on one core: use it with :func:`use_all_cpu_cores` (together 1.7-1.9x at
     N >= 1e6 on 2 cores, ``benchmarks/results.md``).
 
     A process-wide backend setting (it goes into ``XLA_FLAGS``, which XLA reads once, when its
@@ -253,8 +255,8 @@ def _in_blocks(fn, n_replicated: int, block_size: int):
     """``fn`` applied block by block (``block_size`` items) to one device's share of a chunk (a
     multiple of ``block_size`` by :func:`_chunk_length`, or at most one block), in a loop that
     stops after ``blocks[0]`` blocks (a runtime [1] int32 after the replicated arguments): the
-    blocks past the share's real items are not computed (their rows stay zero). The last chunk of
-    N = 1e6 in chunks of 131072 is 37 % padding."""
+    blocks past the share's real items are not computed (their rows stay zero; at N = 1e6 in
+    chunks of 131072 the last chunk is 37 % padding). As fast as ``lax.map`` over the blocks."""
     import jax
     import jax.numpy as jnp
 
@@ -534,15 +536,16 @@ def map_chunked(
     replicated: pytrees of arrays passed whole to every device (e.g. the robot); converted to NumPy
       and placed on the devices once per value (cached across calls), so keep them small.
     chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
-      count (with blocks, of the device count times ``block_size``). The last chunk is padded by
-      repeating the last item; padded results are dropped.
+      count (with blocks, of the device count times ``block_size``). The last chunk's items are
+      spread evenly over the devices, each share padded by repeating its last item; padded
+      results are dropped (with blocks, padding-only blocks are not computed).
       Default :data:`DEFAULT_CHUNK_SIZE`; with blocks the power of two at or above N / 8 within
-      DEFAULT_CHUNK_SIZE .. :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy
-      and the compute).
+      16384 .. :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy and the
+      compute).
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
-      device computes its share of a chunk in blocks of this many items (``lax.map``), whose
+      device computes its share of a chunk in blocks of this many items (:func:`_in_blocks`), whose
       intermediates stay in cache; ignored otherwise (without that fusion, blocks are slower).
     """
     import jax
