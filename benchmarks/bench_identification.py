@@ -21,6 +21,7 @@ jax.config.update("jax_enable_x64", True)
 import ttrs_jax as tj  # noqa: E402
 from identification import identify, read_log, simulate_log, true_test_robot  # noqa: E402
 from identification.log import write_log_npz  # noqa: E402
+from identification.regressor import DEFAULT_CHUNK_SIZE  # noqa: E402
 from ttrs_jax.io import write_csv  # noqa: E402
 
 
@@ -39,7 +40,7 @@ def main():
     parser.add_argument("--minutes", type=float, nargs="+", default=[1, 10, 60])
     parser.add_argument("--decimate", type=int, default=1)
     parser.add_argument("--format", choices=["npz", "csv"], default="npz")
-    parser.add_argument("--chunk-size", type=int, default=8192)
+    parser.add_argument("--chunk-size", type=int, default=DEFAULT_CHUNK_SIZE)
     args = parser.parse_args()
     truth, prior = true_test_robot(), tj.paper_robot()
     warm = simulate_log(truth, np.arange(3000) / 1000.0)

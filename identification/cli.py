@@ -17,6 +17,7 @@ def _identify(args) -> int:
 
     from .log import read_log
     from .pipeline import DEFAULT_MASS_PRIOR_FLOOR, identify, mass_prior_std
+    from .regressor import DEFAULT_CHUNK_SIZE
     from .report import (
         condition_caution,
         payload_inertia_text,
@@ -42,8 +43,9 @@ def _identify(args) -> int:
         mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
     log = read_log(args.log)
     progress = not args.no_progress and len(log) > 100_000
+    chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
     result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
-                      decimate=args.decimate, chunk_size=args.chunk_size, progress=progress,
+                      decimate=args.decimate, chunk_size=chunk_size, progress=progress,
                       mass_prior=args.mass_prior, mass_prior_floor=floor,
                       check_pose_columns=not args.ignore_pose,
                       payload_inertia=args.payload_inertia, payload_radius=args.payload_radius)
@@ -109,7 +111,8 @@ def register(subparsers) -> None:
                    help="fraction of the log (at its end) held out for validation (default 0.2)")
     p.add_argument("--decimate", type=int, default=1,
                    help="use every D-th sample (faster; std grow about sqrt(D)) (default 1)")
-    p.add_argument("--chunk-size", type=int, default=8192, help="samples per chunk (default 8192)")
+    p.add_argument("--chunk-size", type=int, default=None,
+                   help="samples per chunk (default 8184: identification.regressor.DEFAULT_CHUNK_SIZE)")
     p.add_argument("--mass-prior", type=float, default=None, metavar="REL",
                    help="use the robot file's masses as a Gaussian prior with relative std REL "
                    "(e.g. 0.2 = 20 %%; > 0): MAP estimate, masses the log cannot determine get "

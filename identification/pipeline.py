@@ -32,7 +32,7 @@ from ttrs_jax.parameters import PARAMETER_TABLES, parameter_vector, with_paramet
 from .estimate import Estimate, ExcitationError, estimate
 from .filtering import differentiate, trim_samples
 from .log import POSE_COLUMNS, MotionLog
-from .regressor import accumulate
+from .regressor import DEFAULT_CHUNK_SIZE, accumulate
 
 MIN_FIT_SAMPLES = 100
 DEFAULT_MASS_PRIOR_FLOOR = 0.01
@@ -162,7 +162,7 @@ def identify(
     cutoff: float | None = None,
     holdout: float = 0.2,
     decimate: int = 1,
-    chunk_size: int = 8192,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
     progress: bool = False,
     plot_seconds: float = 5.0,
     mass_prior: float | None = None,

@@ -41,6 +41,12 @@ from ttrs_jax.io import InputError
 from ttrs_jax.parameters import N_PARAMETERS, parameter_vector, with_parameters
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
 
+DEFAULT_CHUNK_SIZE = (1 << 13) - 8
+"""Samples per chunk of :func:`accumulate` (and ``ttrs identify --chunk-size``): 8 short of a
+power of two, so that the chunk's intermediate arrays do not lie a multiple of 4 KiB apart (see
+``ttrs_jax.batch.block_size_for_cache``). A 10-minute log (600,000 samples), whole
+``identify``, best / median of 3: 8192 1.01-1.09 / 1.11-1.15 s, 8184 0.78-0.84 / 0.86-1.03 s."""
+
 N_MASSES = 9
 """theta[:9] are the masses (kg), theta[9:] the friction coefficients."""
 MID_STRIDE = 8
@@ -253,7 +259,7 @@ def accumulate(
     accelerations,
     forces,
     *,
-    chunk_size: int = 8192,
+    chunk_size: int = DEFAULT_CHUNK_SIZE,
     progress: bool = False,
     source: str = "log",
     index_offset: int = 0,
