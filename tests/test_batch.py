@@ -188,7 +188,7 @@ def test_map_chunked_progress_and_memmap(tmp_path):
     out = map_chunked(lambda a: (a[:, 0] * 2, a[:, 1]), (x,), chunk_size=300, progress=done.append)
     np.testing.assert_array_equal(out[:, 0], 2 * np.asarray(x[:, 0]))
     np.testing.assert_array_equal(out[:, 1], x[:, 1])
-    assert done == [300, 300, 300, 100]
+    assert done == [304, 304, 304, 88]  # chunks of 300 are 16 x 19 items (_chunk_length)
 
 
 def test_complex_columns_are_two_real_columns():
@@ -306,7 +306,7 @@ _SHARDING_SCRIPT = textwrap.dedent("""
     poses = np.column_stack([rng.uniform(-.08, .08, (n, 2)), rng.uniform(.35, .6, n), rng.uniform(-.3, .3, (n, 3))])
     dots, ddots = rng.normal(size=(n, 6)), rng.normal(size=(n, 6))
     robot = tj.paper_robot()
-    sharded = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250)  # 252 per chunk, 63 per device
+    sharded = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250)  # 320 per chunk, 80 per device
     single = batch_inverse_dynamics(robot, poses, dots, ddots, chunk_size=250, devices=jax.devices()[:1])
     ref = np.asarray(jax.vmap(tj.inverse_dynamics, (None, 0, 0, 0))(robot, poses, dots, ddots))
     # The reference method shards too (it once hung here through batched LAPACK calls).
@@ -517,21 +517,23 @@ def test_cli_batch_bad_input(tmp_path, case, message, capsys):
 
 
 def test_chunk_length_holds_whole_blocks_on_every_device():
-    """Chunks are multiples of devices x block when they hold more than one block per device (so
-    that lax.map needs no padding), of the device count otherwise; small N use a power of two."""
+    """Chunks are whole blocks on every device when they hold more than one block per device (so
+    the loop needs no padding); otherwise each device gets 16 x an odd number of items (64-byte
+    aligned shares that are never a power of two), at most one block; small N use a power of two."""
     from ttrs_jax.batch import _chunk_length
 
     assert _chunk_length(10**6, 125_000, 2, 256) == 125_440  # 245 blocks of 256 per device
-    assert _chunk_length(10**6, 125_000, 2, None) == 125_000
-    assert _chunk_length(10**6, 125_000, 3, None) == 125_001
-    assert _chunk_length(1000, 16384, 2, 256) == 1024  # 512 per device: whole blocks already
-    assert _chunk_length(1000, 16384, 2, 512) == 1016  # one block per device: not rounded
-    assert _chunk_length(1016, 16384, 2, None) == 1016  # a power of two less 8 >= N
-    assert _chunk_length(1017, 16384, 1, None) == 2040
-    assert _chunk_length(1000, 16384, 2, 504) == 1008  # the bucket (1016) would hold 2 blocks per device
+    assert _chunk_length(1000, 16384, 2, 256) == 1024  # 2 blocks of 256 per device
     assert _chunk_length(1000, 16384, 2, 384) == 1536  # 2 blocks of 384 per device
     assert _chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
-    assert _chunk_length(300, 300, 1, None) == 300
+    assert _chunk_length(1000, 16384, 2, 504) == 1008  # the bucket (1024) would hold 2 blocks per device
+    assert _chunk_length(1000, 16384, 2, 512) == 1024  # one block per device: not rounded up past it
+    assert _chunk_length(10**6, 125_000, 2, None) == 2 * 16 * 3907
+    assert _chunk_length(10**6, 16384, 1, None) == 16400
+    assert _chunk_length(300, 300, 1, None) == 304
+    for n, chunk, devices in [(1, 1, 1), (5, 3, 2), (1001, 250, 4), (10**6, 16384, 3), (70_000, 65536, 2)]:
+        share = _chunk_length(n, chunk, devices, None) // devices
+        assert share % 16 == 0 and (share // 16) % 2 == 1 and share * devices >= min(chunk, n)
 
 
 def test_block_size_follows_the_level_2_cache():
@@ -622,12 +624,11 @@ def test_mixed_column_types_promote_as_numpy():
 
 def test_default_chunks_are_few_powers_of_two():
     """With blocks the default chunk follows N (about 8 chunks) but only as a power of two within
-    16384 .. 131072, so varying N compile at most 4 chunk shapes; without blocks it is 16376."""
+    16384 .. 131072, so varying N compile at most 4 chunk shapes; without blocks it is 16384."""
     from ttrs_jax.batch import BLOCKED_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, _default_chunk_size
 
     sizes = {_default_chunk_size(n, 256) for n in range(1, 3_000_000, 7919)}
-    assert sizes == {BLOCKED_CHUNK_SIZE // 8, BLOCKED_CHUNK_SIZE // 4, BLOCKED_CHUNK_SIZE // 2, BLOCKED_CHUNK_SIZE}
-    assert DEFAULT_CHUNK_SIZE == 16376
+    assert sizes == {DEFAULT_CHUNK_SIZE, 2 * DEFAULT_CHUNK_SIZE, 4 * DEFAULT_CHUNK_SIZE, BLOCKED_CHUNK_SIZE}
     assert _default_chunk_size(10**6, 256) == BLOCKED_CHUNK_SIZE >= 10**6 // 8
     assert _default_chunk_size(10**6, None) == DEFAULT_CHUNK_SIZE
 
@@ -676,3 +677,12 @@ def test_blocks_past_the_count_are_skipped():
     np.testing.assert_array_equal(calls(jnp.array([3]), x), x * 2 + 1)
     np.testing.assert_array_equal(calls(jnp.array([2]), x), np.r_[x[:8] * 2 + 1, np.zeros(4)])
     np.testing.assert_array_equal(calls(jnp.array([0]), x), np.zeros(12))
+
+
+def test_map_chunked_accepts_nested_sequences():
+    """Plain Python sequences are batched like the arrays NumPy makes of them."""
+    np.testing.assert_array_equal(map_chunked(lambda a: a * 2.0 + 1.0, ([1.0, 2.0, 3.0],)), [3.0, 5.0, 7.0])
+    pose, rest = [[0.0, 0.0, 0.45, 0.0, 0.0, 0.0]] * 3, [[0.0] * 6] * 3
+    forces = batch_inverse_dynamics(tj.paper_robot(), pose, rest, rest)
+    expected = batch_inverse_dynamics(tj.paper_robot(), np.asarray(pose), np.zeros((3, 6)), np.zeros((3, 6)))
+    np.testing.assert_array_equal(forces, expected)

@@ -47,12 +47,10 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-DEFAULT_CHUNK_SIZE = (1 << 14) - 8
+DEFAULT_CHUNK_SIZE = 1 << 14
 """Samples per chunk without blocks (all devices together): big enough to amortise dispatch (see
-``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory; 8 short of
-a power of two, so that the chunk's intermediate arrays do not lie a multiple of 4 KiB apart
-(N = 1e6, one device, XLA's default fusion, best / median of 5: 16384 6.2 / 5.9 M/s, 16376
-7.1 / 6.4, see :func:`block_size_for_cache`)."""
+``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory; rounded by
+:func:`_chunk_length` to 16 x an odd number of samples per device (16400 on one device)."""
 
 def _cpu_count_in(cpu_list: str) -> int:
     """Number of CPUs in a Linux CPU list such as ``"0-3,8"``."""
@@ -389,19 +387,22 @@ def default_samples_per_chunk(n_samples: int, devices: Sequence[Any] | None = No
 
 
 def _chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | None) -> int:
-    """Chunk length: a multiple of the device count (and of the blocks of all devices, when a
-    chunk holds more than one block per device, so that only the last chunk is padded), at most
-    ~chunk_size, and for small N the next power of two less 8 >= N (so varying small N reuse a few
-    compilations; less 8 against 4 KiB aliasing, :func:`block_size_for_cache`)."""
-    bucket = max(_MIN_BUCKET, 1 << int(n + 7).bit_length()) - 8
+    """Chunk length, about ``chunk_size`` (for small N the next power of two >= N, so that varying
+    small N reuse a few compilations), as the devices' shares: whole blocks of ``block_size`` on
+    every device when a share holds more than one block, else 16 x an odd number of items per
+    device (at most one block). Odd, so that a share's arrays never lie a multiple of 4 KiB apart
+    (:func:`block_size_for_cache`; XLA's default fusion, one device, N = 1e6, best / median of 5:
+    16384 6.2 / 5.9 M/s, 16376 7.1 / 6.4); 16, so that aligned shares of items of 4 bytes or
+    more start on 64-byte boundaries (placed without a copy, :func:`_aligned_offset`)."""
+    bucket = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
     length = min(max(1, int(chunk_size)), bucket)
-    multiple = n_devices
     if block_size and length > n_devices * block_size:
-        if n <= n_devices * block_size:  # one block per device holds them
-            length = n_devices * block_size
-        else:
+        if n > n_devices * block_size:
             multiple = n_devices * block_size
-    return -(-length // multiple) * multiple
+            return -(-length // multiple) * multiple
+        return n_devices * block_size  # one block per device holds them
+    share = 16 * (-(-length // (16 * n_devices)) | 1)
+    return n_devices * (min(share, block_size) if block_size else share)
 
 
 _ALIGNMENT = 64
@@ -453,11 +454,11 @@ def _chunk_plan(n: int, length: int, n_devices: int, offset: int = 0) -> list[Sh
     :func:`_aligned_offset`), then one chunk with the rest and the first ``offset`` items, split
     evenly over the devices (each device computes only the blocks its items need). ``offset`` is
     dropped where the rest would not fit one chunk."""
+    if offset and (n <= length or (n - offset) % length + offset > length):
+        offset = 0
     share = length // n_devices
     starts = range(offset, n - length + 1, length)
     rest = [(a, b) for a, b in ((offset + len(starts) * length, n), (0, offset)) if b > a]
-    if offset and sum(b - a for a, b in rest) > length:
-        return _chunk_plan(n, length, n_devices)
     plan = [tuple(((s + d * share, s + (d + 1) * share),) for d in range(n_devices)) for s in starts]
     return plan + [_split_rows(rest, n_devices)] if rest else plan
 
@@ -483,11 +484,10 @@ def _chunk_rows(b, shares: Shares, share_length: int, dtype=None):
     when aligned), else an aligned copy with each share padded by repeating its last row (an empty
     share: ``b``'s first row)."""
     target = _chunk_dtype(b, dtype)
-    cast = target != b.dtype
-    first, last = shares[0][0][0] if shares[0] else 0, shares[-1][-1][1] if shares[-1] else 0
-    if not cast and all(len(s) == 1 for s in shares) and last - first == share_length * len(shares) and all(
-            s[0][1] == t[0][0] for s, t in zip(shares[:-1], shares[1:], strict=True)):
-        return np.asarray(b[first:last])
+    if target == b.dtype and all(len(s) == 1 for s in shares):  # one range? (shares are in order)
+        first, last = shares[0][0][0], shares[-1][0][1]
+        if last - first == share_length * len(shares):
+            return np.asarray(b[first:last])
     out = _aligned_empty((share_length * len(shares),) + tuple(b.shape[1:]), target)
     for d, share in enumerate(shares):
         position = d * share_length
@@ -558,6 +558,7 @@ def map_chunked(
             raise ValueError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
     if n < 1:
         raise ValueError("empty batch")
+    batched = [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched]
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
     block_size = _effective_block_size(mesh, block_size)

@@ -199,6 +199,6 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="output CSV, one row per trajectory")
     p.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
     p.add_argument("--chunk-size", type=int, default=None,
-                   help="samples per chunk over all devices (default 16376; with derivatives in "
+                   help="samples per chunk over all devices (default 16384; with derivatives in "
                    "the file, on the blocked CPU path, a power of two near N / 8 up to 131072)")
     p.set_defaults(func=_batch)
