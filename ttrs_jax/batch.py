@@ -110,7 +110,6 @@ BLOCKED_CHUNK_SIZE = 1 << 17
 """Largest default samples per chunk when blocks are used (the blocks keep the intermediates in
 cache, so larger chunks only amortise the per-call cost: 1.16x over 16384 at N = 1e6, run L in
 ``benchmarks/results.md``); rounded up to whole blocks by :func:`_chunk_length`."""
-_MIN_BLOCKED_CHUNK_SIZE = 1 << 14
 
 _MIN_BUCKET = 64
 
@@ -371,11 +370,12 @@ def _placed(replicated, sharding):
 def _default_chunk_size(n: int, block_size: int | None) -> int:
     """:data:`DEFAULT_CHUNK_SIZE`; with blocks, big chunks but about 8 of them at least, so that
     the transfers overlap the computation: the power of two at or above N / 8 within
-    16384 .. BLOCKED_CHUNK_SIZE (one of 4 sizes, so that varying N reuse 4 shapes instead of
-    compiling one per N; at N = 1e6, 131072 ran at 8.05 M/s and 65536 at 7.23, median of 5)."""
+    DEFAULT_CHUNK_SIZE .. BLOCKED_CHUNK_SIZE (one of 4 sizes, so that varying N reuse 4 shapes
+    instead of compiling one per N; at N = 1e6, 131072 ran at 8.05 M/s and 65536 at 7.23, median
+    of 5)."""
     if not block_size:
         return DEFAULT_CHUNK_SIZE
-    return min(BLOCKED_CHUNK_SIZE, max(_MIN_BLOCKED_CHUNK_SIZE, 1 << (max(1, n // 8) - 1).bit_length()))
+    return min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, 1 << (max(1, n // 8) - 1).bit_length()))
 
 
 def default_samples_per_chunk(n_samples: int, devices: Sequence[Any] | None = None) -> int:
@@ -535,13 +535,13 @@ def map_chunked(
     batched: arrays (NumPy, memory maps or JAX) with a common leading length N >= 1.
     replicated: pytrees of arrays passed whole to every device (e.g. the robot); converted to NumPy
       and placed on the devices once per value (cached across calls), so keep them small.
-    chunk_size: items per chunk over all devices together; rounded up to a multiple of the device
-      count (with blocks, of the device count times ``block_size``). The last chunk's items are
+    chunk_size: items per chunk over all devices together; rounded up to equal shares per device
+      (16 x an odd number of items, or whole blocks, :func:`_chunk_length`). The last chunk's items are
       spread evenly over the devices, each share padded by repeating its last item; padded
       results are dropped (with blocks, padding-only blocks are not computed).
       Default :data:`DEFAULT_CHUNK_SIZE`; with blocks the power of two at or above N / 8 within
-      16384 .. :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy and the
-      compute).
+      DEFAULT_CHUNK_SIZE .. :data:`BLOCKED_CHUNK_SIZE` (a single padded chunk would idle the copy
+      and the compute).
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
