@@ -2,13 +2,13 @@
 positions and actuator forces (``ttrs identify``). Depends on :mod:`ttrs_jax`, never the reverse."""
 
 # The parameter vector is defined in the core library; re-exported here for convenience.
+from ttrs_jax.errors import ExcitationError, PoseMismatchError
 from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector, with_parameters
 
 from .estimate import (
     BaseParameters,
     Combination,
     Estimate,
-    ExcitationError,
     base_parameters,
     cramer_rao_std,
     estimate,

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import sys
 
+from ttrs_jax.checks import add_robot_option
+
 
 def _identify(args) -> int:
     import contextlib
@@ -102,7 +104,7 @@ def register(subparsers) -> None:
         "(or, with --mass-prior, get the posterior of a Gaussian prior on the file's masses).",
     )
     p.add_argument("log", help="log file (.csv, .npz or .parquet)")
-    p.add_argument("--robot", required=True, help="robot file (TOML) with the known geometry")
+    add_robot_option(p, required=True)
     p.add_argument("--out", required=True, help="identified robot file to write (TOML)")
     p.add_argument("--report", help="folder for plots and summary.md")
     p.add_argument("--cutoff", type=float, default=None,

@@ -52,7 +52,7 @@ import jax.scipy.optimize
 import numpy as np
 import scipy.linalg
 
-from ttrs_jax.io import InputError
+from ttrs_jax.errors import ExcitationError, InputError
 from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES, PARAMETER_UNITS
 
 from .regressor import NormalEquations
@@ -78,10 +78,6 @@ noise, 3.5 std off with 0.02 N; on a 3 s exciting log (condition number 660) wit
 PRIOR_DOMINATED_RATIO = 0.5
 """With a prior, an estimate whose posterior std exceeds this fraction of its prior std is named
 prior-dominated (the log reduced the prior's variance by less than a factor 4)."""
-
-
-class ExcitationError(InputError):
-    """The log does not excite the dynamics enough to identify anything."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -27,6 +27,8 @@ import math
 import numpy as np
 from scipy.signal import butter, sosfiltfilt
 
+from ttrs_jax.errors import InputError
+
 FILTER_ORDER = 4
 MAX_DEFAULT_CUTOFF_HZ = 50.0
 
@@ -44,7 +46,7 @@ def trim_samples(sample_rate: float, cutoff: float) -> int:
 def lowpass(x: np.ndarray, sample_rate: float, cutoff: float) -> np.ndarray:
     """Zero-phase Butterworth low-pass of x [N, ...] along axis 0 (``sosfiltfilt``)."""
     if not 0 < cutoff < 0.5 * sample_rate:
-        raise ValueError(f"cut-off {cutoff} Hz must lie in (0, {0.5 * sample_rate:g}) Hz (Nyquist)")
+        raise InputError(f"cut-off {cutoff} Hz must lie in (0, {0.5 * sample_rate:g}) Hz (Nyquist)")
     sos = butter(FILTER_ORDER, cutoff, btype="low", fs=sample_rate, output="sos")
     return sosfiltfilt(sos, x, axis=0)
 

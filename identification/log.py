@@ -18,11 +18,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ttrs_jax.io import InputError, check_header, check_times, read_csv_columns
+from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
+from ttrs_jax.errors import InputError
+from ttrs_jax.io import check_header, check_times, read_csv_columns
 
-JOINT_COLUMNS = tuple(f"q{j}" for j in range(1, 7))
-FORCE_COLUMNS = tuple(f"Q{j}" for j in range(1, 7))
-POSE_COLUMNS = ("X", "Y", "Z", "psi", "theta", "phi")
 REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
 
 MIN_SAMPLES = 200

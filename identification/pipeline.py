@@ -26,12 +26,13 @@ import jax.numpy as jnp
 import numpy as np
 
 import ttrs_jax as tj
-from ttrs_jax.io import InputError
+from ttrs_jax.checks import POSE_COLUMNS
+from ttrs_jax.errors import ExcitationError, InputError, PoseMismatchError
 from ttrs_jax.parameters import PARAMETER_TABLES, parameter_vector, with_parameters
 
-from .estimate import Estimate, ExcitationError, estimate
+from .estimate import Estimate, estimate
 from .filtering import differentiate, trim_samples
-from .log import POSE_COLUMNS, MotionLog
+from .log import MotionLog
 from .regressor import DEFAULT_CHUNK_SIZE, accumulate
 
 MIN_FIT_SAMPLES = 100
@@ -45,10 +46,6 @@ system agree to well under a millimetre on a robot whose geometry matches its fi
 POSE_TOLERANCE_ANGLE = 0.05
 """Largest accepted |measured - forward-kinematics| of psi, theta, phi [rad] (about 3 deg)."""
 _POSE_UNITS = ("m", "m", "m", "rad", "rad", "rad")
-
-
-class PoseMismatchError(InputError):
-    """The measured pose columns disagree grossly with the forward kinematics of the joints."""
 
 
 @dataclasses.dataclass(frozen=True)

@@ -5,6 +5,8 @@ trajectories between poses, and exciting trajectories for identification. Depend
 never the reverse.
 """
 
+from ttrs_jax.errors import DurationTooShort, TimingError
+
 from .excitation import optimize_excitation, trajectory_condition_number
 from .free import FreeLimits, FreeSolution, optimize_free
 from .path_dynamics import PathDynamics, batched_path_dynamics, path_dynamics
@@ -16,4 +18,4 @@ from .sampling import (
     sample_times,
     solve_within_limits,
 )
-from .timing import TimingError, TimingSolution, minimize_peak, minimize_time, timing_nlp
+from .timing import TimingSolution, minimize_peak, minimize_time, timing_nlp

@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ttrs_jax.io import InputError, atomic_outputs, write_csv
-
-POSE_COLUMNS = ("X", "Y", "Z", "psi", "theta", "phi")
+from ttrs_jax.checks import POSE_COLUMNS, add_robot_option, check_range, robot_from_args
+from ttrs_jax.errors import InputError
+from ttrs_jax.io import atomic_outputs, write_csv
 
 
 def _numbers(text: str, name: str, kind=float) -> list:
@@ -56,7 +56,6 @@ _RANGES = {  # option attribute: (lowest, highest, lowest excluded); lowest None
 def _check_options(args) -> None:
     """Range checks of the numeric options the command has (``_RANGES``), before any work:
     :class:`InputError` naming the first bad one."""
-    from .timing import check_range
 
     for attr, (low, high, above) in _RANGES.items():
         value = getattr(args, attr, None)
@@ -67,7 +66,6 @@ def _check_options(args) -> None:
 
 def _positive(values, name):
     """``values`` (None or numbers), checked finite and > 0 with the option ``name``."""
-    from .timing import check_range
 
     return None if values is None else check_range(name, values, 0.0, above=True)
 
@@ -84,12 +82,6 @@ def _free_limits(args):
     return FreeLimits(_six(args.stroke_min, "--stroke-min"), _six(args.stroke_max, "--stroke-max"),
                       _six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
                       args.min_conditioning, args.max_tilt)
-
-
-def _robot(args):
-    import ttrs_jax as tj
-
-    return tj.load_robot(args.robot) if args.robot else tj.paper_robot()
 
 
 def _write_outputs(args, traj, plot) -> None:
@@ -141,7 +133,7 @@ def _timing(args) -> int:
     from .timing import DurationTooShort, TimingError, minimize_peak, minimize_time
 
     _check_options(args)
-    robot = _robot(args)
+    robot = robot_from_args(args)
     path, source = _load_path(args.path)
     actuators = _numbers(args.actuators, "--actuators", int)
     weights = _weights(args)
@@ -212,7 +204,7 @@ def _free(args) -> int:
     from .free import optimize_free
 
     _check_options(args)
-    robot = _robot(args)
+    robot = robot_from_args(args)
     actuators = _numbers(args.actuators, "--actuators", int)
     weights = _weights(args)
     limits = _free_limits(args)
@@ -245,7 +237,7 @@ def _excite(args) -> int:
     from .excitation import optimize_excitation
 
     _check_options(args)
-    robot = _robot(args)
+    robot = robot_from_args(args)
     pose = _pose(args.pose, "--pose")
     limits = _free_limits(args)
     sol, cond, cond_start = optimize_excitation(
@@ -292,7 +284,7 @@ def register(subparsers) -> None:
     t.add_argument("--nodes", type=int, default=200, help="intervals of the path (default 200)")
     t.add_argument("--hessian", choices=("exact", "limited-memory"), default="exact",
                    help="IPOPT Hessian (default exact)")
-    t.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    add_robot_option(t)
     t.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
     t.add_argument("--out", help="output CSV")
     t.add_argument("--plot", help="output figure (PNG): optimised forces against the paper's profile")
@@ -323,7 +315,7 @@ def register(subparsers) -> None:
                    help="singularity margin of the multiplier system (default 0.05)")
     f.add_argument("--control-points", type=int, default=12, help="B-spline control points (default 12)")
     f.add_argument("--samples", type=int, default=80, help="collocation times (default 80)")
-    f.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    add_robot_option(f)
     f.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
     f.add_argument("--out", help="output CSV")
     f.add_argument("--plot", help="output figure (PNG): optimised forces against the baseline")
@@ -352,7 +344,7 @@ def register(subparsers) -> None:
     x.add_argument("--control-points", type=int, default=14, help="B-spline control points (default 14)")
     x.add_argument("--samples", type=int, default=60, help="collocation times (default 60)")
     x.add_argument("--max-iter", type=int, default=80, help="IPOPT iterations per round (default 80)")
-    x.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    add_robot_option(x)
     x.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
     x.add_argument("--out", help="output CSV")
     x.set_defaults(func=_excite)

@@ -37,11 +37,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ttrs_jax.checks import check_range
 from ttrs_jax.dynamics import inverse_dynamics_detailed
+from ttrs_jax.errors import TimingError
 from ttrs_jax.io import InputError
 
 from .sampling import SampledTrajectory, sample_times
-from .timing import TimingError, _check_actuators, check_range
+from .timing import _check_actuators
 
 DEGREE = 5
 

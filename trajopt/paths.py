@@ -13,9 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ttrs_jax.io import InputError, read_csv_columns
-
-POSE_COLUMNS = ("X", "Y", "Z", "psi", "theta", "phi")
+from ttrs_jax.checks import POSE_COLUMNS
+from ttrs_jax.errors import InputError
+from ttrs_jax.io import read_csv_columns
 
 
 @dataclasses.dataclass(frozen=True)

@@ -12,13 +12,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ttrs_jax.checks import check_range
 from ttrs_jax.dynamics import inverse_dynamics_detailed
 from ttrs_jax.io import InputError
 from ttrs_jax.trajectories import HELIX_DURATION, paper_lambda
 from ttrs_jax.workspace import check_results
 
 from .paths import path_derivatives
-from .timing import TimingSolution, check_range
+from .timing import TimingSolution
 
 MAX_SAMPLES = 10**7
 """Largest number of output samples :func:`sample_times` makes (duration x rate)."""
@@ -169,7 +170,7 @@ def solve_within_limits(solve, robot, path, actuators, force_limits, rate: float
         if np.all(excess <= 0):
             return sol, traj, used
         used = used - 1.5 * np.maximum(excess, 0.0)
-    from .timing import TimingError
+    from ttrs_jax.errors import TimingError
 
     j = int(np.argmax(excess))
     raise TimingError(f"the sampled forces exceed the limit of Q{actuators[j]} by {excess[j]:.3g} N "

@@ -38,37 +38,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ttrs_jax.io import InputError
+from ttrs_jax.checks import check_range
+from ttrs_jax.errors import DurationTooShort, InputError, TimingError
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
 
 from .path_dynamics import batched_path_dynamics
-
-
-class TimingError(InputError):
-    """The time-scaling problem has no acceptable solution (infeasible, or IPOPT failed)."""
-
-
-class DurationTooShort(TimingError):
-    """:func:`minimize_peak`: the duration is too short for the force limits. ``reason``: the
-    message without its hint on the minimum duration."""
-
-    def __init__(self, reason: str, hint: str = ""):
-        super().__init__(reason + hint)
-        self.reason = reason
-
-
-def check_range(name: str, value, low: float, high: float = np.inf, *, above: bool = False):
-    """``value`` (a number or a sequence) unchanged if every entry is finite and in [low, high]
-    (``above``: low excluded), else :class:`InputError` naming ``name``."""
-    v = np.asarray(value, dtype=float)
-    if np.all(np.isfinite(v)) and np.all(v > low if above else v >= low) and np.all(v <= high):
-        return value
-    if np.isfinite(high):
-        bound = f"in {'(' if above else '['}{low:g}, {high:g}]"
-    else:
-        bound = f"{'>' if above else '>='} {low:g}"
-    shown = v.tolist() if v.ndim else value
-    raise InputError(f"{name} must be finite and {bound}, got {shown}")
 
 
 @dataclasses.dataclass(frozen=True)

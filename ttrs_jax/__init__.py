@@ -36,6 +36,15 @@ from .dynamics import (
     multiplier_conditioning,
     solve_multipliers,
 )
+from .errors import (
+    DurationTooShort,
+    ExcitationError,
+    InputError,
+    PoseMismatchError,
+    RobotFileError,
+    TimingError,
+    WorkspaceError,
+)
 from .fast_dynamics import FastResult, fast_inverse_dynamics, inverse_dynamics_soa
 from .kinematics import (
     JointState,
@@ -66,7 +75,6 @@ from .rigid_bodies import (
 )
 from .robot import (
     Robot,
-    RobotFileError,
     load_robot,
     make_robot,
     paper_robot,

@@ -47,6 +47,8 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
+from .errors import InputError
+
 DEFAULT_CHUNK_SIZE = 1 << 14
 """Samples per chunk without blocks (all devices together): big enough to amortise dispatch (see
 ``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory; rounded by
@@ -551,13 +553,13 @@ def map_chunked(
     import jax
 
     if not batched:
-        raise ValueError("map_chunked needs at least one batched array")
+        raise InputError("map_chunked needs at least one batched array")
     n = int(np.shape(batched[0])[0])
     for b in batched:
         if int(np.shape(b)[0]) != n:
-            raise ValueError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
+            raise InputError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
     if n < 1:
-        raise ValueError("empty batch")
+        raise InputError("empty batch")
     batched = [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched]
     mesh = local_mesh(devices)
     n_dev = mesh.devices.size
@@ -666,9 +668,9 @@ _FORCES = {name: _forces_only(f) for name, f in _METHODS.items()}
 def _check_inputs(poses, pose_dots, pose_ddots):
     for name, a in (("poses", poses), ("pose_dots", pose_dots), ("pose_ddots", pose_ddots)):
         if len(np.shape(a)) != 2 or np.shape(a)[1] != 6:
-            raise ValueError(f"{name} must have shape (N, 6), got {np.shape(a)}")
+            raise InputError(f"{name} must have shape (N, 6), got {np.shape(a)}")
     if not np.shape(poses)[0] == np.shape(pose_dots)[0] == np.shape(pose_ddots)[0]:
-        raise ValueError("poses, pose_dots and pose_ddots must have the same length")
+        raise InputError("poses, pose_dots and pose_ddots must have the same length")
 
 
 def _devices_for(method: str, devices):
@@ -676,7 +678,7 @@ def _devices_for(method: str, devices):
     too: the reference once hung there through batched LAPACK calls, which the model no longer
     makes, see :mod:`ttrs_jax.linalg3`.)"""
     if method not in _METHODS:
-        raise ValueError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
+        raise InputError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
     return devices
 
 

@@ -22,7 +22,9 @@ import zipfile
 
 import numpy as np
 
-from .io import InputError, check_times
+from .checks import add_robot_option, robot_from_args
+from .errors import InputError
+from .io import check_times
 
 _KEYS = ("t", "poses", "pose_dots", "pose_ddots")
 
@@ -163,7 +165,7 @@ def _batch(args) -> int:
 
     if args.chunk_size is not None and args.chunk_size < 1:
         raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
-    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+    robot = robot_from_args(args)
     _, poses, pose_dots, pose_ddots = load_trajectories(args.trajectories)
     update, close = _progress_bar(poses.shape[0])
     chunk_size = args.chunk_size
@@ -197,7 +199,7 @@ def register(subparsers) -> None:
     )
     p.add_argument("trajectories", metavar="TRAJ.npz", help="trajectories (.npz, keys above)")
     p.add_argument("--out", required=True, help="output CSV, one row per trajectory")
-    p.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    add_robot_option(p)
     p.add_argument("--chunk-size", type=int, default=None,
                    help="samples per chunk over all devices (default 16384; with derivatives in "
                    "the file, on the blocked CPU path, a power of two near N / 8 up to 131072)")

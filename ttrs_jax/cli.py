@@ -14,9 +14,9 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
-from .io import InputError, atomic_outputs, check_output_paths, check_times, read_csv_columns, write_csv
-
-POSE_COLUMNS = ("X", "Y", "Z", "psi", "theta", "phi")
+from .checks import POSE_COLUMNS, add_robot_option, robot_from_args
+from .errors import InputError
+from .io import atomic_outputs, check_output_paths, check_times, read_csv_columns, write_csv
 
 
 def _read_trajectory_csv(path):
@@ -53,7 +53,7 @@ def _simulate(args) -> int:
 
     from .workspace import check_results
 
-    robot = tj.load_robot(args.robot) if args.robot else tj.paper_robot()
+    robot = robot_from_args(args)
     if args.trajectory == "helix":
         if not np.isfinite(args.rate) or args.rate <= 0:
             raise InputError(f"--rate must be finite and > 0, got {args.rate}")
@@ -101,7 +101,7 @@ def _register_simulate(subparsers) -> None:
         "derivatives by a not-a-knot cubic spline).",
     )
     p.add_argument("--trajectory", default="helix", help="'helix' or a CSV file (default helix)")
-    p.add_argument("--robot", help="robot file (TOML); default: the paper's robot")
+    add_robot_option(p)
     p.add_argument("--rate", type=float, default=1000.0, help="helix sample rate [Hz] (default 1000)")
     p.add_argument("--out", help="output CSV: t,Q1..Q6,q1..q6,u1..u3")
     p.add_argument("--plot", help="output figure (PNG) of Q1..Q6 over time")
@@ -135,7 +135,7 @@ def run_command(args) -> int:
     try:
         check_output_paths(getattr(args, "out", None), getattr(args, "plot", None))
         return args.func(args)
-    except (InputError, ValueError, OSError) as e:  # OSError: e.g. a disk full while writing
+    except (InputError, OSError) as e:  # OSError: e.g. a disk full while writing; others are bugs
         msg = " ".join(str(e).split())
         print(f"ttrs: error: {msg}", file=sys.stderr)
         return 1

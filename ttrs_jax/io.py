@@ -17,9 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-class InputError(ValueError):
-    """A malformed input file or argument; the message is one line and names the problem."""
+from .errors import InputError
 
 
 def _plain_permissions(path: Path) -> None:

@@ -16,11 +16,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .errors import RobotFileError
 from .io import atomic_write_text
-
-
-class RobotFileError(ValueError):
-    """A robot file that cannot be loaded; the message names the file and the key."""
 
 
 @dataclasses.dataclass(frozen=True)

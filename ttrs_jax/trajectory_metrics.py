@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked
+from .errors import InputError
 
 
 class TrajectoryMetrics(NamedTuple):
@@ -142,11 +143,11 @@ def trajectory_metrics(
     the number of trajectories finished."""
     for name, a in (("poses", poses), ("pose_dots", pose_dots), ("pose_ddots", pose_ddots)):
         if len(np.shape(a)) != 3 or np.shape(a)[2] != 6:
-            raise ValueError(f"{name} must have shape (n_traj, n_samples, 6), got {np.shape(a)}")
+            raise InputError(f"{name} must have shape (n_traj, n_samples, 6), got {np.shape(a)}")
         if np.shape(a) != np.shape(poses):
-            raise ValueError(f"{name} has shape {np.shape(a)}, poses {np.shape(poses)}")
+            raise InputError(f"{name} has shape {np.shape(a)}, poses {np.shape(poses)}")
     if np.shape(poses)[1] < 1:
-        raise ValueError("trajectories need at least one sample each, got n_samples = 0")
+        raise InputError("trajectories need at least one sample each, got n_samples = 0")
     return map_chunked(
         _reduce, (poses, pose_dots, pose_ddots), (robot,),
         chunk_size=_trajectories_per_chunk(chunk_size, *np.shape(poses)[:2], devices), devices=devices,
@@ -196,9 +197,9 @@ def parametric_trajectory_metrics(
     times = np.asarray(times)
     params = np.asarray(params)
     if times.ndim != 1 or times.size < 1:
-        raise ValueError(f"times must have shape (n_samples,), got {times.shape}")
+        raise InputError(f"times must have shape (n_samples,), got {times.shape}")
     if params.ndim != 2:
-        raise ValueError(f"params must have shape (n_traj, P), got {params.shape}")
+        raise InputError(f"params must have shape (n_traj, P), got {params.shape}")
     dtype = _robot_dtype(robot)
     return map_chunked(
         _parametric_chunk(trajectory), (params.astype(dtype),), (robot, times.astype(dtype)),

@@ -5,11 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .dynamics import MIN_CONDITIONING, MIN_ROD_SINE, InverseDynamicsResult
-from .io import InputError
-
-
-class WorkspaceError(InputError):
-    """A pose outside the workspace or at a singular configuration (names sample and reason)."""
+from .errors import WorkspaceError
 
 
 def invalid_reason(rod_cosines, rod_sines, conditioning) -> str:
