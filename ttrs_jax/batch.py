@@ -623,7 +623,7 @@ class BatchResult(NamedTuple):
     """Per-sample results of :func:`batch_inverse_dynamics_detailed` (NumPy, leading axis N).
 
     actuator_forces: [N, 6] Q1..Q6 [N]. actuated_joints: [N, 6] q1..q6 [m].
-    actuated_velocities: [N, 6] [m/s]. rod_sines: [N, 3]. conditioning: [N]. valid: [N] bool.
+    actuated_velocities: [N, 6] (m/s). rod_sines: [N, 3]. conditioning: [N]. valid: [N] bool.
     """
 
     actuator_forces: np.ndarray
