@@ -1,4 +1,4 @@
-"""mkdocs hook: the README is the site's home page, with its repository-relative links pointed into the site."""
+"""mkdocs hook: the README is the home page, its repository-relative links pointed into the site."""
 
 import re
 from pathlib import Path
