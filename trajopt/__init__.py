@@ -5,17 +5,23 @@ trajectories between poses, and exciting trajectories for identification. Depend
 never the reverse.
 """
 
-from ttrs_jax.errors import DurationTooShort, TimingError
+from ttrs_jax.lazy import lazy_exports
 
-from .excitation import optimize_excitation, trajectory_condition_number
-from .free import FreeLimits, FreeSolution, optimize_free
-from .path_dynamics import PathDynamics, batched_path_dynamics, path_dynamics
-from .paths import HelixPath, SplinePath, path_derivatives, read_waypoints, spline_path
-from .sampling import (
-    SampledTrajectory,
-    sample_paper_profile,
-    sample_solution,
-    sample_times,
-    solve_within_limits,
-)
-from .timing import TimingSolution, minimize_peak, minimize_time, timing_nlp
+# Module -> the public names it defines, each imported on first use (ttrs_jax.lazy): `import trajopt`
+# stays light, so the `ttrs` command starts without JAX. Add a name to its module's tuple.
+_EXPORTS = {
+    "ttrs_jax.errors": ("DurationTooShort", "TimingError"),
+    ".excitation": ("optimize_excitation", "trajectory_condition_number"),
+    ".free": ("FreeLimits", "FreeSolution", "optimize_free"),
+    ".path_dynamics": ("PathDynamics", "batched_path_dynamics", "path_dynamics"),
+    ".paths": ("HelixPath", "SplinePath", "path_derivatives", "read_waypoints", "spline_path"),
+    ".sampling": (
+        "SampledTrajectory",
+        "sample_paper_profile",
+        "sample_solution",
+        "sample_times",
+        "solve_within_limits",
+    ),
+    ".timing": ("TimingSolution", "minimize_peak", "minimize_time", "timing_nlp"),
+}
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)
