@@ -19,36 +19,58 @@ from __future__ import annotations
 
 import sys
 import zipfile
+import zlib
 
 import numpy as np
 
 from .checks import add_robot_option, robot_from_args
 from .errors import InputError
 from .io import check_times
+from .limits import MAX_ACCELERATION, MAX_POSITION, MAX_SPEED
 
 _KEYS = ("t", "poses", "pose_dots", "pose_ddots")
+_LIMITS = {"poses": MAX_POSITION, "pose_dots": MAX_SPEED, "pose_ddots": MAX_ACCELERATION}
 
 
 class _SplineDerivative:
     """Lazy [n_traj, n_samples, 6] array of spline derivatives: slices are computed on demand,
     so :func:`ttrs_jax.batch.map_chunked` streams them chunk by chunk."""
 
-    def __init__(self, t, poses, order: int):
-        self.t, self.poses, self.order = t, poses, order
+    def __init__(self, path, t, poses, order: int):
+        self.path, self.t, self.poses, self.order = path, t, poses, order
         self.shape = poses.shape
         self.dtype = np.dtype(np.float64)
 
     def __getitem__(self, index):
-        from scipy.interpolate import CubicSpline
+        from .cli import spline_derivative
+        from .limits import MAX_ACCELERATION, MAX_SPEED
 
         if not isinstance(index, slice):
             raise TypeError("only slices")
         poses = np.asarray(self.poses[index], dtype=float)
+        first = index.indices(self.shape[0])[0]
         if self.t.ndim == 1:
-            return CubicSpline(self.t, poses, axis=1)(self.t, self.order)
-        times = self.t[index]
-        pairs = zip(times, poses, strict=True)
-        return np.stack([CubicSpline(tt, p, axis=0)(tt, self.order) for tt, p in pairs])
+            values = spline_derivative(self.path, self.t, poses, self.order)
+        else:
+            values = np.stack([spline_derivative(self.path, tt, p, self.order,
+                                                 f" (trajectory {first + k})")
+                               for k, (tt, p) in enumerate(zip(self.t[index], poses, strict=True))])
+        limit = MAX_SPEED if self.order == 1 else MAX_ACCELERATION
+        _check_magnitude(self.path, f"spline derivative {self.order} of poses", values, limit,
+                         first, "(time steps too small, or poses jumping?)")
+        return values
+
+
+def _check_magnitude(path, key, values, limit, first=0, hint="") -> None:
+    """InputError naming trajectory, sample and component of the first |value| > ``limit`` in
+    ``values`` [n_traj, n_samples, 6] (``first``: the index of its first trajectory)."""
+    with np.errstate(invalid="ignore"):
+        bad = np.argwhere(~(np.abs(values) <= limit))
+    if bad.size:
+        i, k, c = bad[0]
+        raise InputError(f"{path}: {key} at trajectory {first + i}, sample {k}, component {c} is "
+                         f"{values[i, k, c]:.6g}, beyond {limit:g} (SI units): no robot moves like "
+                         f"that {hint}".rstrip())
 
 
 def load_trajectories(path):
@@ -60,8 +82,13 @@ def load_trajectories(path):
         archive = np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
-        raise InputError(f"{path}: not a readable .npz file ({' '.join(str(e).split())})") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, expected an .npz file") from None
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error) as e:
+        why = " ".join(str(e).split())
+        if "pickle" in why:
+            why = "a pickle: refused, only numeric .npz archives are read"
+        raise InputError(f"{path}: not a readable .npz file ({why})") from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise InputError(f"{path}: not an .npz archive (a single .npy array?)")
     with archive:
@@ -70,10 +97,20 @@ def load_trajectories(path):
             raise InputError(f"{path}: unknown key(s) {', '.join(unknown)} (expected {', '.join(_KEYS)})")
         if "poses" not in archive.files:
             raise InputError(f"{path}: missing key 'poses'")
-        try:
-            data = {k: np.asarray(archive[k]) for k in archive.files}
-        except (ValueError, OSError, zipfile.BadZipFile) as e:
-            raise InputError(f"{path}: cannot read ({' '.join(str(e).split())})") from None
+        data = {}
+        for k in archive.files:
+            try:
+                data[k] = np.asarray(archive[k])
+            except MemoryError:
+                raise InputError(f"{path}: key {k} is larger than the memory available") from None
+            except ValueError as e:
+                why = " ".join(str(e).split())
+                if "pickle" in why or "Object arrays" in why:
+                    why = "an object array or pickle: refused, only numeric arrays are read"
+                raise InputError(f"{path}: cannot read key {k} ({why})") from None
+            except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+                raise InputError(f"{path}: key {k} is corrupt ({type(e).__name__}: "
+                                 f"{' '.join(str(e).split())})") from None
     for key, a in data.items():
         if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
             raise InputError(f"{path}: {key} must be a real numeric array, got dtype {a.dtype}")
@@ -94,6 +131,7 @@ def load_trajectories(path):
             if bad.size:
                 i, s, c = bad[0]
                 raise InputError(f"{path}: {key} not finite at trajectory {i}, sample {s}, component {c}")
+            _check_magnitude(path, key, data[key], _LIMITS[key])
     t = data.get("t")
     needs_t = "pose_dots" not in data or "pose_ddots" not in data
     if t is None and needs_t:
@@ -114,9 +152,9 @@ def load_trajectories(path):
     pose_dots = data.get("pose_dots", None)
     pose_ddots = data.get("pose_ddots", None)
     if pose_dots is None:
-        pose_dots = _SplineDerivative(t, poses, 1)
+        pose_dots = _SplineDerivative(path, t, poses, 1)
     if pose_ddots is None:
-        pose_ddots = _SplineDerivative(t, poses, 2)
+        pose_ddots = _SplineDerivative(path, t, poses, 2)
     return t, poses, pose_dots, pose_ddots
 
 
@@ -160,13 +198,19 @@ def _batch(args) -> int:
     tj.use_multi_output_fusion()
     tj.use_all_cpu_cores()
 
-    from .io import write_csv
+    from .checks import check_range
+    from .cli import singularity_warning
+    from .io import check_finite_output, write_csv
     from .trajectory_metrics import metrics_columns, trajectory_metrics
 
     if args.chunk_size is not None and args.chunk_size < 1:
         raise InputError(f"--chunk-size must be >= 1, got {args.chunk_size}")
+    check_range("--min-conditioning", args.min_conditioning, 0.0, 1.0)
     robot = robot_from_args(args)
-    _, poses, pose_dots, pose_ddots = load_trajectories(args.trajectories)
+    t, poses, pose_dots, pose_ddots = load_trajectories(args.trajectories)
+    n_total = poses.shape[0] * poses.shape[1]
+    if args.chunk_size is not None:  # a chunk larger than the data is the data
+        args.chunk_size = min(args.chunk_size, n_total)
     update, close = _progress_bar(poses.shape[0])
     chunk_size = args.chunk_size
     if chunk_size is None and any(isinstance(d, _SplineDerivative) for d in (pose_dots, pose_ddots)):
@@ -180,7 +224,14 @@ def _batch(args) -> int:
         metrics = trajectory_metrics(robot, poses, pose_dots, pose_ddots, progress=update, **kwargs)
     finally:
         close()
-    write_csv(args.out, metrics_columns(metrics))
+    columns = metrics_columns(metrics)
+    check_finite_output(args.trajectories, {k: v for k, v in columns.items() if k != "t"},
+                        "the inputs (derivatives, masses or geometry) overflow double precision")
+    # trajectories without a valid sample have conditioning 0 and are counted in the summary
+    singularity_warning(args.trajectories, np.where(metrics.valid_samples > 0, metrics.min_conditioning,
+                                                    np.inf),
+                        None, args.min_conditioning, args.strict, unit="trajectory")
+    write_csv(args.out, columns, finite=True)
     print(summarize(metrics))
     print(f"wrote {args.out}")
     return 0
@@ -188,6 +239,8 @@ def _batch(args) -> int:
 
 def register(subparsers) -> None:
     """Add ``ttrs batch`` to the ``ttrs`` command (entry point group ``ttrs.commands``)."""
+    from .cli import add_singularity_options
+
     p = subparsers.add_parser(
         "batch",
         help="per-trajectory metrics (peak/RMS forces, power, strokes, validity) of many trajectories",
@@ -202,5 +255,7 @@ def register(subparsers) -> None:
     add_robot_option(p)
     p.add_argument("--chunk-size", type=int, default=None,
                    help="samples per chunk over all devices (default 16384; with derivatives in "
-                   "the file, on the blocked CPU path, a power of two near N / 8 up to 131072)")
+                   "the file, on the blocked CPU path, a power of two near N / 8 up to 131072; "
+                   "at most N)")
+    add_singularity_options(p)
     p.set_defaults(func=_batch)

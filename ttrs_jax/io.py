@@ -28,31 +28,60 @@ def _plain_permissions(path: Path) -> None:
     os.chmod(path, 0o666 & ~umask)
 
 
-def _writable_error(folder: Path, name: str) -> str | None:
+TEMP_PREFIX = ".ttrs."
+"""Start of every temporary file and folder name (short: a legal long output name stays legal)."""
+MIN_TIME_STEP = 1e-9
+"""Smallest accepted time step [s] (below it, derivatives overflow double precision)."""
+
+
+def temp_suffix(path: Path) -> str:
+    """The suffix a temporary file for ``path`` keeps (matplotlib picks the format from it):
+    ``path``'s own when it is short, else none."""
+    return path.suffix if len(path.suffix) <= 16 else ""
+
+
+def _writable_error(folder: Path, name: str = "") -> str | None:
     """None if a temporary folder can be made (and removed) in ``folder``, else the reason.
     A real probe: ``os.access`` says yes to root on read-only and virtual file systems."""
     try:
-        os.rmdir(tempfile.mkdtemp(dir=folder, prefix=f".{name}."))
+        os.rmdir(tempfile.mkdtemp(dir=folder, prefix=TEMP_PREFIX))
     except OSError as e:
         return e.strerror or str(e)
     return None
 
 
-def check_output_paths(*paths: str | os.PathLike | None) -> None:
+def _same_file(a: Path, b: Path) -> bool:
+    """``a`` and ``b`` name one file: equal once resolved (symlinks, ``./x``), or hard links."""
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet)
+        return False
+
+
+def check_output_paths(*paths: str | os.PathLike | None,
+                       inputs: Sequence[str | os.PathLike | None] = ()) -> None:
     """Raise :class:`InputError` now, before any work, for an output file that could not be
-    written: its folder missing or not writable (probed, :func:`_writable_error`), or a folder
-    in its place (``None`` is skipped)."""
-    for path in paths:
-        if path is None:
-            continue
-        path = Path(path)
+    written: its folder missing or not writable (probed, :func:`_writable_error`), a folder in
+    its place, the same file as one of ``inputs`` or as another output (resolved: symlinks and
+    ``./x`` count). ``None`` is skipped."""
+    given = [Path(p) for p in paths if p is not None]
+    for k, path in enumerate(given):
         folder = path.parent if str(path.parent) else Path(".")
         if path.is_dir():
             raise InputError(f"{path}: is a folder, expected a file name")
+        for other in inputs:
+            if other is not None and _same_file(path, Path(other)):
+                raise InputError(f"{path}: output is the input file {other}; give another name")
+        for other in given[:k]:
+            if _same_file(path, other):
+                raise InputError(f"{path}: the same file as the output {other}; give two names")
         if not folder.is_dir():
             raise InputError(f"{path}: folder {folder} does not exist")
-        if _writable_error(folder, path.name) is not None:
-            raise InputError(f"{path}: folder {folder} is not writable")
+        reason = _writable_error(folder)
+        if reason is not None:
+            raise InputError(f"{path}: folder {folder} is not writable ({reason})")
 
 
 def check_output_folder(path: str | os.PathLike) -> Path:
@@ -68,7 +97,7 @@ def check_output_folder(path: str | os.PathLike) -> Path:
         base = base.parent
     if not base.is_dir():
         raise InputError(f"{path}: {base} is a file, not a folder")
-    reason = _writable_error(base, path.name)
+    reason = _writable_error(base)
     if reason is not None:
         raise InputError(f"{path}: cannot write in {base} ({reason})")
     return base
@@ -90,32 +119,47 @@ def check_header(path, names: Sequence[str], required: Sequence[str],
 def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it onto ``path``, else delete it.
 
-    The temporary name keeps the suffix of ``path`` (matplotlib picks the format from it).
-    A path that cannot be written raises :class:`InputError` naming ``path``.
+    The temporary name is short (:data:`TEMP_PREFIX`) and keeps the suffix of ``path``
+    (matplotlib picks the format from it). A path that cannot be written raises
+    :class:`InputError` naming ``path``; SIGINT and SIGTERM remove the temporary file too.
     """
-    path = Path(path)
-    check_output_paths(path)
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
-                                   prefix=f".{path.stem}.", suffix=path.suffix)
-    except OSError as e:
-        raise InputError(f"{path}: cannot write ({e.strerror})") from None
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        _plain_permissions(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    with atomic_outputs(path) as (tmp,):
+        yield tmp
 
 
 @contextlib.contextmanager
 def atomic_outputs(*paths: str | os.PathLike | None) -> Iterator[list[Path | None]]:
     """:func:`atomic_output` for several files at once: temporary paths (``None`` stays ``None``),
     all renamed onto their targets only after the block succeeds, so a command that fails on
-    its second output leaves none of them."""
-    with contextlib.ExitStack() as stack:
-        yield [None if p is None else stack.enter_context(atomic_output(p)) for p in paths]
+    its second output leaves none of them. Creating, renaming and removing the temporary files
+    is not interrupted by a signal (:func:`ttrs_jax.interrupts.deferred`)."""
+    from .interrupts import deferred
+
+    check_output_paths(*paths)
+    made: list[tuple[Path, Path]] = []
+    try:
+        with deferred():
+            for path in paths:
+                if path is None:
+                    continue
+                path = Path(path)
+                try:
+                    fd, tmp = tempfile.mkstemp(dir=path.parent if str(path.parent) else ".",
+                                               prefix=TEMP_PREFIX, suffix=temp_suffix(path))
+                except OSError as e:
+                    raise InputError(f"{path}: cannot write ({e.strerror})") from None
+                os.close(fd)
+                made.append((Path(tmp), path))
+        temps = iter(tmp for tmp, _ in made)
+        yield [None if p is None else next(temps) for p in paths]
+        with deferred():
+            for tmp, path in made:
+                _plain_permissions(tmp)
+                os.replace(tmp, path)
+    finally:
+        with deferred():
+            for tmp, _ in made:
+                tmp.unlink(missing_ok=True)
 
 
 def atomic_write_text(path: str | os.PathLike, text: str) -> None:
@@ -139,8 +183,10 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
             rows = [(reader.line_num, r) for r in reader if r and any(c.strip() for c in r)]
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError, csv.Error) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a UTF-8 text CSV file (binary or another encoding)") from None
+    except (OSError, csv.Error) as e:
+        raise InputError(f"{path}: cannot read ({' '.join(str(e).split())})") from None
     if not rows:
         raise InputError(f"{path}: empty file")
     header = [h.strip() for h in rows[0][1]]
@@ -172,22 +218,47 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
 
 
 def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | None = 2) -> None:
-    """Raise :class:`InputError` unless t has at least ``min_samples`` strictly increasing values.
-    The error names the file line of the offending sample (``first_line``: the line of t[0]) or,
-    with ``first_line=None`` (arrays, e.g. .npz), its 0-based sample index."""
+    """Raise :class:`InputError` unless t has at least ``min_samples`` strictly increasing values,
+    every step at least :data:`MIN_TIME_STEP` [s]. The error names the file line of the offending
+    sample (``first_line``: the line of t[0]) or, with ``first_line=None`` (arrays, e.g. .npz),
+    its 0-based sample index."""
     if t.size < min_samples:
         raise InputError(f"{path}: needs at least {min_samples} samples, got {t.size}")
-    steps = np.diff(t)
-    bad = np.flatnonzero(steps <= 0)
+    with np.errstate(all="ignore"):
+        steps = np.diff(t)
+    bad = np.flatnonzero(~(steps >= MIN_TIME_STEP))
     if bad.size:
         i = bad[0]
-        what = "duplicated" if steps[i] == 0 else "decreasing"
         where = f"sample {i + 1}" if first_line is None else f"line {i + 1 + first_line}"
+        if steps[i] > 0:
+            raise InputError(f"{path}: time step {steps[i]:.3g} s at {where} (t = {t[i + 1]!r} "
+                             f"after {t[i]!r}) is below {MIN_TIME_STEP:g} s; t must be in seconds")
+        what = "duplicated" if steps[i] == 0 else "decreasing"
         raise InputError(f"{path}: time is not increasing at {where} ({what}: t = {t[i + 1]} after {t[i]})")
 
 
-def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.10g") -> None:
-    """Write equal-length columns as a CSV with a header, atomically."""
+def check_finite_output(source, columns: dict[str, np.ndarray], cause: str = "") -> None:
+    """Raise :class:`InputError` naming the first sample (row), its time when there is a ``t``
+    column, and the column of a NaN or inf in ``columns`` (the table about to be written).
+    ``cause``: the likely reason, appended to the message."""
+    for name, values in columns.items():
+        values = np.asarray(values, dtype=float)
+        bad = np.flatnonzero(~np.isfinite(values))
+        if bad.size:
+            i = int(bad[0])
+            when = f" (t = {float(columns['t'][i]):.6g} s)" if "t" in columns else ""
+            why = f": {cause}" if cause else ""
+            raise InputError(f"{source}: result not finite at sample {i}{when}, column {name} = "
+                             f"{values[i]} ({bad.size} such value(s)){why}; nothing written")
+
+
+def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.10g",
+              *, finite: bool = False) -> None:
+    """Write equal-length columns as a CSV with a header, atomically. With ``finite`` (every
+    ``ttrs`` output), a NaN or inf anywhere is an :class:`InputError`
+    (:func:`check_finite_output`) and nothing is written."""
+    if finite:
+        check_finite_output(path, columns)
     names = list(columns)
     table = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
     lines = [",".join(names)]

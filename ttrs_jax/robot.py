@@ -18,6 +18,7 @@ import numpy as np
 
 from .errors import RobotFileError
 from .io import atomic_write_text
+from .limits import MAX_FRICTION, MAX_GRAVITY, MAX_LENGTH, MAX_MASS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +152,25 @@ _SCHEMA: dict[tuple[str | None, str], tuple[str, int | None, str]] = {
     ("friction", "coulomb"): ("coulomb_friction", 6, "mass"),
     ("friction", "viscous"): ("viscous_friction", 6, "mass"),
 }
+_SANE_LIMITS = {  # key -> (largest |value|, unit), see ttrs_jax.limits
+    "g": (MAX_GRAVITY, "m/s^2"),
+    **{f"geometry.{k}": (MAX_LENGTH, "m") for k in ("base_radius", "rod_length", "platform_radius")},
+    **{f"geometry.{k}": (1e6, "deg") for k in ("base_angles_deg", "platform_angles_deg")},
+    **{f"masses.{k}": (MAX_MASS, "kg")
+       for k in ("horizontal_sliders", "vertical_sliders", "rod", "platform", "payload")},
+    "friction.coulomb": (MAX_FRICTION, "N"),
+    "friction.viscous": (MAX_FRICTION, "N s/m"),
+}
+
+
+def _short(v: Any) -> str:
+    """``repr(v)``, cut to 60 characters (a huge integer or string stays one readable line)."""
+    if isinstance(v, int) and abs(v) >= 10**40:
+        return f"an integer of about {int(v.bit_length() * 0.30103) + 1} digits"
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
 _REQUIRED_TABLES = ("geometry", "masses")
 _OPTIONAL_TABLES = ("friction", "identification")
 
@@ -165,26 +185,41 @@ def _load_toml(path: Path) -> dict:
             return tomllib.load(f)
     except FileNotFoundError:
         raise RobotFileError(f"{path}: no such robot file") from None
+    except IsADirectoryError:
+        raise RobotFileError(f"{path}: is a folder, expected a robot file (TOML)") from None
+    except UnicodeDecodeError:
+        raise RobotFileError(f"{path}: not a text TOML file (not UTF-8: binary or another "
+                             "encoding)") from None
     except tomllib.TOMLDecodeError as e:
-        raise RobotFileError(f"{path}: not valid TOML ({e})") from None
+        raise RobotFileError(f"{path}: not valid TOML ({' '.join(str(e).split())})") from None
+    except (OSError, RecursionError, ValueError) as e:  # unreadable; too deep; > 4300 digits
+        raise RobotFileError(f"{path}: cannot read the robot file ({type(e).__name__}: "
+                             f"{' '.join(str(e).split())[:200]})") from None
 
 
 def _check_value(path: Path, name: str, value: Any, length: int | None, kind: str):
     """Validate one robot-file value; return it as a float or a tuple of floats."""
     values = value if length is not None else [value]
     if length is not None and (not isinstance(value, list) or len(value) != length):
-        raise RobotFileError(f"{path}: {name} must be a list of {length} numbers, got {value!r}")
+        raise RobotFileError(f"{path}: {name} must be a list of {length} numbers, got {_short(value)}")
     out = []
     for v in values:
         if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise RobotFileError(f"{path}: {name} must be numeric, got {v!r}")
-        v = float(v)
+            raise RobotFileError(f"{path}: {name} must be numeric, got {_short(v)}")
+        try:
+            v = float(v)
+        except OverflowError:  # an integer beyond the float range
+            raise RobotFileError(f"{path}: {name} is too large for a number ({_short(v)})") from None
         if not math.isfinite(v):
             raise RobotFileError(f"{path}: {name} must be finite, got {v!r}")
         if kind == "mass" and v < 0:
             raise RobotFileError(f"{path}: {name} must be >= 0, got {v!r}")
         if kind == "positive" and v <= 0:
             raise RobotFileError(f"{path}: {name} must be > 0, got {v!r}")
+        limit, unit = _SANE_LIMITS[name.split(".")[0] if name == "g" else name]
+        if abs(v) > limit:
+            raise RobotFileError(f"{path}: {name} = {v:g} is beyond {limit:g} {unit}, more than "
+                                 "any robot of this kind (units: m, kg, N, s)")
         out.append(v)
     return tuple(out) if length is not None else out[0]
 
