@@ -37,6 +37,13 @@ plugins:
             filters: ["!^_"]
 nav:
   - Home: index.md
+  - User guide:
+      - Conventions and the robot file: guide/conventions.md
+      - Simulation: guide/simulate.md
+      - Identification: guide/identification.md
+      - Batch evaluation: guide/batch.md
+      - Trajectory optimisation: guide/trajopt.md
+  - How it is verified: verification.md
   - The model: model.md
   - Section 4 reproduced: section4_results.md
   - Benchmarks: benchmarks.md

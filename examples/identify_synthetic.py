@@ -1,14 +1,16 @@
 """Simulate a log of a fast exciting motion, identify the masses and friction, compare with the truth.
 
-    python examples/identify_synthetic.py [--seconds 10] [--report identification_report]
+    python examples/identify_synthetic.py [--seconds 10] [--report identification_report] [--figure PNG]
 
 The log is made with the project's own lumped dynamics (1 kHz, encoders quantised to 1 um, force
 noise 0.2 N) for a robot with unequal slider masses and actuator friction; the identification
 starts from the paper's robot file (its masses and friction are ignored). Prints the table of true
-vs identified parameters and writes the report (plots and summary.md) and identified.toml.
+vs identified parameters and writes the report (plots and summary.md) and identified.toml;
+``--figure`` also copies the report's held-out force plot there (the README's figure).
 """
 
 import argparse
+import shutil
 import time
 from pathlib import Path
 
@@ -34,6 +36,7 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="log length [s]")
     parser.add_argument("--report", default="identification_report", help="report folder")
+    parser.add_argument("--figure", help="copy the report's forces.png here (e.g. docs/figures/identification_forces.png)")
     args = parser.parse_args()
 
     truth = true_test_robot()
@@ -55,6 +58,9 @@ def main():
     write_report(result, report, truth=truth)
     write_robot_file(result, report / "identified.toml")
     print(f"wrote {report}/ (summary.md, forces.png, residuals.png, parameters.png, identified.toml)")
+    if args.figure:
+        shutil.copyfile(report / "forces.png", args.figure)
+        print(f"wrote {args.figure}")
 
 
 if __name__ == "__main__":
