@@ -6,16 +6,26 @@ reachable as before (``from ttrs_jax import X``, ``ttrs_jax.X``, ``__all__``, ``
 
 import importlib
 import json
+import os
 import re
 import subprocess
 import sys
 import types
+from pathlib import Path
 
 import pytest
 
 import identification
 import trajopt
 import ttrs_jax
+from ttrs_jax.compile_cache import (
+    CACHE_DIR_ENV,
+    NO_CACHE_ENV,
+    cache_dir,
+    cache_disabled,
+    enable_compilation_cache,
+    padded_length,
+)
 from ttrs_jax.lazy import lazy_exports
 
 HEAVY = ("jax", "jaxlib", "scipy", "casadi", "matplotlib")
@@ -118,3 +128,114 @@ def test_table_errors_are_caught_at_import():
             lazy_exports("lazy_probe_pkg", {".a": ("x",), ".b": ("x",)})
     finally:
         del sys.modules["lazy_probe_pkg"]
+
+
+# --- the compilation cache of the `ttrs` command (ttrs_jax.compile_cache) ---------------------
+
+# Run `ttrs ARGV` in a fresh interpreter, counting JAX's persistent-cache events.
+_CACHE_PROBE = """
+import collections, contextlib, io, json, sys
+from jax import monitoring
+events = collections.Counter()
+monitoring.register_event_listener(lambda name, **kw: events.update([name]))
+from ttrs_jax.cli import main
+with contextlib.redirect_stdout(io.StringIO()):
+    status = main({argv!r})
+import jax
+print(json.dumps({{"status": status, "dir": jax.config.jax_compilation_cache_dir,
+                  "hits": events["/jax/compilation_cache/cache_hits"],
+                  "misses": events["/jax/compilation_cache/cache_misses"]}}))
+"""
+
+
+def _ttrs_with_cache_events(argv, tmp_path, **env):
+    environ = {k: v for k, v in os.environ.items() if k not in (NO_CACHE_ENV, CACHE_DIR_ENV)}
+    environ.update(XDG_CACHE_HOME=str(tmp_path / "xdg"), **env)
+    probe = _CACHE_PROBE.format(argv=argv)
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=300, env=environ
+    )
+    assert done.returncode == 0, done.stderr
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def _entries(folder):
+    return sorted(p.name for p in folder.iterdir()) if folder.exists() else []
+
+
+def test_second_run_loads_every_program_from_the_cache(tmp_path):
+    folder = tmp_path / "xdg" / "ttrs_jax"
+    first = _ttrs_with_cache_events(["simulate", "--rate", "50"], tmp_path)
+    assert first["status"] == 0 and first["dir"] == str(folder)
+    assert first["misses"] >= 1
+    written = _entries(folder)
+    assert len(written) >= first["misses"]
+    # 40 Hz: 189 samples instead of 236, padded to the same length: nothing compiles again.
+    second = _ttrs_with_cache_events(["simulate", "--rate", "40"], tmp_path)
+    assert second["status"] == 0
+    assert second["misses"] == 0 and second["hits"] == first["hits"] + first["misses"]
+    assert _entries(folder) == written
+
+
+@pytest.mark.parametrize("how", ["flag", "env", "on"])
+def test_cache_can_be_turned_off(tmp_path, how):
+    # A bad --rate fails after the cache is set up and before anything compiles.
+    argv = ["simulate", "--rate", "-1"]
+    argv = ["--no-cache", *argv] if how == "flag" else argv
+    env = {NO_CACHE_ENV: "1"} if how == "env" else {NO_CACHE_ENV: "0"} if how == "on" else {}
+    report = _ttrs_with_cache_events(argv, tmp_path, **env)
+    assert report["status"] == 1
+    if how == "on":
+        assert report["dir"] == str(tmp_path / "xdg" / "ttrs_jax") and Path(report["dir"]).is_dir()
+    else:
+        assert report["dir"] is None and not (tmp_path / "xdg").exists()
+
+
+def test_the_library_never_sets_the_cache():
+    probe = (
+        "import jax, ttrs_jax, identification, trajopt\n"
+        "for package in (ttrs_jax, identification, trajopt):\n"
+        "    exec(f'from {package.__name__} import *')\n"
+        "jax.jit(jax.numpy.sin)(1.0)\n"
+        "print(jax.config.jax_compilation_cache_dir)"
+    )
+    environ = {k: v for k, v in os.environ.items() if k != NO_CACHE_ENV}
+    done = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, timeout=120, env=environ
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "None"
+
+
+def test_cache_folder_follows_the_environment(tmp_path, monkeypatch):
+    monkeypatch.delenv(CACHE_DIR_ENV, raising=False)
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_dir() == tmp_path / "ttrs_jax"
+    monkeypatch.setenv("XDG_CACHE_HOME", "relative/path")  # invalid per the XDG spec: ignored
+    assert cache_dir() != Path("relative/path") / "ttrs_jax" and cache_dir().is_absolute()
+    monkeypatch.setenv(CACHE_DIR_ENV, str(tmp_path / "mine"))
+    assert cache_dir() == tmp_path / "mine"
+    for value, off in (("", False), ("0", False), ("1", True), ("yes", True)):
+        monkeypatch.setenv(NO_CACHE_ENV, value)
+        assert cache_disabled() is off
+        assert cache_disabled(no_cache_flag=True)
+
+
+def test_uncreatable_cache_folder_is_one_warning_and_no_cache(tmp_path, monkeypatch, capsys):
+    (tmp_path / "file").write_text("")
+    monkeypatch.delenv(NO_CACHE_ENV, raising=False)
+    monkeypatch.setenv(CACHE_DIR_ENV, str(tmp_path / "file" / "cache"))
+    assert enable_compilation_cache() is None
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("ttrs: warning: compilation cache off: cannot create")
+
+
+def test_padded_lengths():
+    lengths = [padded_length(n) for n in range(1, 20_000)]
+    assert lengths[:256] == [256] * 256
+    for n, m in zip(range(1, 20_000), lengths, strict=True):
+        assert n <= m <= max(256, 1.125 * n)
+        mantissa = m >> (m.bit_length() - 4)  # m = mantissa * 2^k exactly, 8 <= mantissa < 16
+        assert mantissa << (m.bit_length() - 4) == m
+    assert lengths == sorted(lengths)
+    assert len(set(lengths)) < 60  # a few dozen programs cover every N up to 20,000
