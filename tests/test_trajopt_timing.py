@@ -26,7 +26,7 @@ def robot():
 
 @pytest.fixture(scope="module")
 def peak_solution(robot):
-    return to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES)
+    return to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES, method="ipopt")
 
 
 def test_helix_path_is_the_papers_helix():
@@ -119,13 +119,14 @@ def test_kkt_conditions_at_the_optimum(peak_solution):
 def test_duration_multiplier_is_the_peak_sensitivity(robot, peak_solution):
     """Envelope theorem: dz*/dT = -lambda_T (finite difference of two more solves)."""
     h = 1e-3 * T
-    hi = to.minimize_peak(robot, HELIX, T + h, (1, 2, 3), nodes=NODES).peak
-    lo = to.minimize_peak(robot, HELIX, T - h, (1, 2, 3), nodes=NODES).peak
+    hi = to.minimize_peak(robot, HELIX, T + h, (1, 2, 3), nodes=NODES, method="ipopt").peak
+    lo = to.minimize_peak(robot, HELIX, T - h, (1, 2, 3), nodes=NODES, method="ipopt").peak
     assert (hi - lo) / (2 * h) == pytest.approx(-peak_solution.time_multiplier, rel=1e-3)
 
 
 def test_minimum_time_at_the_optimal_peak_is_the_duration(robot, peak_solution):
-    fastest = to.minimize_time(robot, HELIX, [peak_solution.peak] * 3, (1, 2, 3), nodes=NODES)
+    fastest = to.minimize_time(robot, HELIX, [peak_solution.peak] * 3, (1, 2, 3), nodes=NODES,
+                               method="ipopt")
     assert fastest.duration == pytest.approx(T, rel=1e-6)
     assert fastest.peak == pytest.approx(peak_solution.peak, rel=1e-6)
     np.testing.assert_allclose(fastest.b, peak_solution.b, atol=1e-5 * peak_solution.b.max())
@@ -158,7 +159,8 @@ def test_sampled_time_scaling_matches_its_nodes(peak_solution):
 
 
 def test_limited_memory_hessian_finds_the_same_optimum(robot, peak_solution):
-    lbfgs = to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES, hessian="limited-memory")
+    lbfgs = to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES, hessian="limited-memory",
+                             method="ipopt")
     assert lbfgs.peak == pytest.approx(peak_solution.peak, rel=1e-6)
 
 
@@ -183,7 +185,7 @@ def test_too_short_duration_raises_with_the_minimum_duration(robot):
 
 def test_not_converging_raises(robot):
     with pytest.raises(to.TimingError, match="Maximum_Iterations_Exceeded"):
-        to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES, max_iter=2)
+        to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES, max_iter=2, method="ipopt")
 
 
 def test_bad_arguments_raise(robot):
@@ -236,9 +238,12 @@ def test_sample_times_end_exactly_at_the_duration():
     assert t[-1] == 2.0 and t.size == 2001
 
 
-def test_float32_robot_gives_the_same_optimum(robot, peak_solution):
-    single = to.minimize_peak(robot.astype(jnp.float32), HELIX, T, (1, 2, 3), nodes=NODES)
-    assert single.peak == pytest.approx(peak_solution.peak, rel=1e-4)
+@pytest.mark.parametrize("method", ["ipopt", "reachability"])
+def test_float32_robot_gives_the_same_optimum(robot, method):
+    double = to.minimize_peak(robot, HELIX, T, (1, 2, 3), nodes=NODES, method=method)
+    single = to.minimize_peak(robot.astype(jnp.float32), HELIX, T, (1, 2, 3), nodes=NODES,
+                              method=method)
+    assert single.peak == pytest.approx(double.peak, rel=1e-4)
 
 
 def test_duration_is_met_when_more_time_does_not_lower_the_peak(robot):

@@ -114,8 +114,8 @@ def sample_solution(robot, path, solution: TimingSolution, rate: float = 1000.0,
     ``duration`` (default: the requested T of a min-peak solution, else its own duration)."""
     if duration is None:
         duration = solution.duration
-        if solution.problem == "peak":
-            duration = float(solution.ubg[solution.nlp.rows["duration"]][0])
+        if solution.target_duration is not None:
+            duration = solution.target_duration
     t = sample_times(duration, rate)
     s, sdot, sddot = time_scaling_at(solution, t, duration)
     return sample_path_motion(robot, path, t, s, sdot, sddot, "optimised trajectory")

@@ -58,7 +58,12 @@ class TimingSolution:
     convex: False when friction made the problem non-convex (local optimum). time_multiplier:
     multiplier of the duration constraint (min-peak: -dz/dT, the peak's sensitivity).
     nlp: the :class:`TimingNLP` solved; x, lam_g, lam_x, p, lbg, ubg, lbx, ubx: its primal-dual
-    solution and data (CasADi's sign convention), for KKT checks.
+    solution and data (CasADi's sign convention), for KKT checks (None for "reachability").
+    method: "reachability" or "ipopt". target_duration: the requested T of a min-peak problem
+    (None for min-time).
+    For "reachability", status is "Solve_Succeeded", iterations counts the friction iterations
+    (min-time) or the bisection rounds (min-peak), and time_multiplier is -dz/dT by a central
+    difference of the dual.
     """
 
     problem: str
@@ -75,15 +80,17 @@ class TimingSolution:
     solve_time: float
     convex: bool
     time_multiplier: float
-    nlp: TimingNLP
-    x: np.ndarray
-    lam_g: np.ndarray
-    lam_x: np.ndarray
-    p: np.ndarray
-    lbg: np.ndarray
-    ubg: np.ndarray
-    lbx: np.ndarray
-    ubx: np.ndarray
+    nlp: TimingNLP | None = None
+    x: np.ndarray | None = None
+    lam_g: np.ndarray | None = None
+    lam_x: np.ndarray | None = None
+    p: np.ndarray | None = None
+    lbg: np.ndarray | None = None
+    ubg: np.ndarray | None = None
+    lbx: np.ndarray | None = None
+    ubx: np.ndarray | None = None
+    method: str = "ipopt"
+    target_duration: float | None = None
 
 
 @dataclasses.dataclass
@@ -240,8 +247,10 @@ def _check_actuators(actuators, values, name):
     return actuators, check_range(name, values, 0.0, above=True)
 
 
-def _coefficients(robot, path, nodes: int):
-    """m, c, g, dq/ds [P, 6] (float64) at the 2N+1 points, after a workspace check."""
+def path_coefficients(robot, path, nodes: int):
+    """[m, c, g, dq/ds], each [2N + 1, 6] (float64), at the points s = 0, ds/2, ..., 1 of
+    ``nodes`` = N intervals (:mod:`trajopt.path_dynamics`). Raises :class:`WorkspaceError` naming
+    the first point out of the workspace or singular."""
     import jax.numpy as jnp
 
     s = np.linspace(0.0, 1.0, 2 * nodes + 1)
@@ -363,6 +372,8 @@ def _solution(problem, nlp, sol, stats, elapsed, iters, ts, bounds, p, actuators
         status=str(stats["return_status"]), iterations=iters, solve_time=elapsed,
         convex=not nlp.friction, time_multiplier=mult, nlp=nlp, x=x, lam_g=lam_g,
         lam_x=np.asarray(sol["lam_x"], dtype=float).ravel(), p=p, lbg=lbg, ubg=ubg, lbx=lbx, ubx=ubx,
+        method="ipopt",
+        target_duration=float(ubg[nlp.rows["duration"]][0]) if problem == "peak" else None,
     )
 
 
@@ -373,24 +384,9 @@ def _limit_vector(actuators, limits):
     return inv
 
 
-def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2, 3),
-                  weights=None, force_limits=None, nodes: int = 200, hessian: str = "exact",
-                  max_iter: int = 3000) -> TimingSolution:
-    """Rest-to-rest time scaling of ``path`` over ``duration`` [s] minimising max |Q_j| / w_j.
-
-    actuators: 1-based actuator numbers whose peak is minimised. weights: w_j (default 1).
-    force_limits: optional |Q_j| <= Q_max_j [N] on the same actuators; a duration too short for
-    them raises :class:`DurationTooShort` naming the minimum duration at the nodes. Raises
-    :class:`TimingError` when IPOPT does not converge, :class:`WorkspaceError` for a path leaving
-    the workspace.
-    """
-    duration = float(check_range("duration", duration, 0.0, above=True))
-    if int(nodes) < 2:
-        raise InputError(f"nodes must be >= 2, got {nodes}")
-    actuators, weights = _check_actuators(actuators, weights, "weights")
-    weights = np.ones(len(actuators)) if weights is None else weights
-    _, limits = _check_actuators(actuators, force_limits, "force limits")
-    coef = _coefficients(robot, path, int(nodes))
+def _minimize_peak_ipopt(robot, path, duration, actuators, weights, limits, nodes, hessian,
+                         max_iter) -> TimingSolution:
+    coef = path_coefficients(robot, path, int(nodes))
     friction = _has_friction(robot)
     nlp = timing_nlp(int(nodes), actuators, actuators if limits is not None else (), "peak",
                      friction, hessian, int(max_iter))
@@ -419,7 +415,8 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
                                               "Local_Infeasibility"):
             hint = ""
             try:
-                fastest = minimize_time(robot, path, limits, actuators, int(nodes), hessian, max_iter)
+                fastest = minimize_time(robot, path, limits, actuators, int(nodes), hessian, max_iter,
+                                        method="ipopt")
                 hint = f"; the force limits need at least {fastest.duration:.6g} s"
             except TimingError:
                 hint = "; the force limits admit no motion along this path"
@@ -448,20 +445,8 @@ def _time_scale_guess(coef, actuators, limits, nodes):
     return hi
 
 
-def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3),
-                  nodes: int = 200, hessian: str = "exact", max_iter: int = 3000) -> TimingSolution:
-    """Fastest rest-to-rest time scaling of ``path`` with |Q_j| <= Q_max_j [N] on ``actuators``.
-
-    The dual of :func:`minimize_peak`: with Q_max = w z* it returns the duration T of that
-    problem. Raises :class:`TimingError` when the limits admit no motion (IPOPT detects
-    infeasibility) or IPOPT fails.
-    """
-    if int(nodes) < 2:
-        raise InputError(f"nodes must be >= 2, got {nodes}")
-    actuators, limits = _check_actuators(actuators, force_limits, "force limits")
-    if limits is None:
-        raise InputError("minimum-time needs force limits")
-    coef = _coefficients(robot, path, int(nodes))
+def _minimize_time_ipopt(robot, path, limits, actuators, nodes, hessian, max_iter):
+    coef = path_coefficients(robot, path, int(nodes))
     friction = _has_friction(robot)
     nlp = timing_nlp(int(nodes), actuators, actuators, "time", friction, hessian, int(max_iter))
     ts = _time_scale_guess(coef, actuators, limits, int(nodes))
@@ -478,3 +463,278 @@ def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3
                           f"{int(stats['iter_count'])} iterations{why}")
     return _solution("time", nlp, sol, stats, elapsed, int(stats["iter_count"]), ts, bounds, p,
                      actuators, np.ones(len(actuators)), limits)
+
+
+METHODS = ("reachability", "ipopt")
+"""Solvers of :func:`minimize_time` and :func:`minimize_peak`: "reachability" (default, TOPP-RA's
+algorithm in JAX, :mod:`trajopt.reachability`) or "ipopt" (the convex NLP above)."""
+
+
+def _common_checks(nodes, method, velocity_limits, path_speeds):
+    if int(nodes) < 2:
+        raise InputError(f"nodes must be >= 2, got {nodes}")
+    if method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if velocity_limits is not None:
+        v = np.asarray(velocity_limits, dtype=float).reshape(-1)
+        v = np.repeat(v, 6) if v.size == 1 else v
+        if v.size != 6:
+            raise InputError(f"velocity limits: give 1 or 6 values, got {v.size}")
+        velocity_limits = check_range("velocity limits", v, 0.0, above=True)
+    speeds = np.asarray(check_range("path speeds", path_speeds, 0.0), dtype=float).reshape(-1)
+    if speeds.size != 2:
+        raise InputError(f"path speeds: give (sdot at s = 0, sdot at s = 1), got {speeds.size} values")
+    if method == "ipopt" and (velocity_limits is not None or np.any(speeds != 0)):
+        raise InputError("velocity limits and end speeds need method='reachability'")
+    return velocity_limits, speeds
+
+
+def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2, 3),
+                  weights=None, force_limits=None, nodes: int = 200, hessian: str = "exact",
+                  max_iter: int = 3000, method: str = "reachability",
+                  velocity_limits=None) -> TimingSolution:
+    """Rest-to-rest time scaling of ``path`` over ``duration`` [s] minimising max |Q_j| / w_j.
+
+    actuators: 1-based actuator numbers whose peak is minimised. weights: w_j (default 1).
+    force_limits: optional |Q_j| <= Q_max_j [N] on the same actuators; a duration too short for
+    them raises :class:`DurationTooShort` naming the minimum duration at the nodes.
+    method: "reachability" (default): the smallest z with minimum time at limits min(z w_j, Q_max_j)
+    <= T (minimum time falls monotonically with z), found by bracketing and interpolation with
+    several z per round in one vmapped call; the fastest motion at that z is then slowed
+    uniformly to last exactly T (b and a scaled by one factor, a convex combination with rest,
+    so the forces stay within the limits wherever rest is within them). "ipopt": the convex NLP
+    (``hessian``, ``max_iter`` apply to it only). velocity_limits: |qdot_j| <= v_j [m/s] on the
+    joints q1..q6 (1 or 6 values; reachability only). Raises :class:`TimingError` when the solver
+    fails, :class:`WorkspaceError` for a path leaving the workspace.
+    """
+    duration = float(check_range("duration", duration, 0.0, above=True))
+    velocity_limits, _ = _common_checks(nodes, method, velocity_limits, (0.0, 0.0))
+    actuators, weights = _check_actuators(actuators, weights, "weights")
+    weights = np.ones(len(actuators)) if weights is None else weights
+    _, limits = _check_actuators(actuators, force_limits, "force limits")
+    if method == "ipopt":
+        return _minimize_peak_ipopt(robot, path, duration, actuators, weights, limits, nodes,
+                                    hessian, max_iter)
+    return _minimize_peak_reachability(robot, path, duration, actuators, weights, limits,
+                                       int(nodes), velocity_limits)
+
+
+def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3),
+                  nodes: int = 200, hessian: str = "exact", max_iter: int = 3000,
+                  method: str = "reachability", velocity_limits=None,
+                  path_speeds=(0.0, 0.0)) -> TimingSolution:
+    """Fastest time scaling of ``path`` with |Q_j| <= Q_max_j [N] on ``actuators``.
+
+    The dual of :func:`minimize_peak`: with Q_max = w z* it returns the duration T of that
+    problem. method: "reachability" (default, :mod:`trajopt.reachability`) or "ipopt" (the convex
+    NLP; ``hessian``, ``max_iter`` apply to it only). velocity_limits: |qdot_j| <= v_j [m/s] on
+    the joints q1..q6 (1 or 6 values). path_speeds: (sdot at s = 0, sdot at s = 1) [1/s], rest to
+    rest by default. The last two need "reachability". Raises :class:`TimingError` when the limits
+    admit no motion (naming the node whose controllable set is empty) or the solver fails.
+    """
+    velocity_limits, speeds = _common_checks(nodes, method, velocity_limits, path_speeds)
+    actuators, limits = _check_actuators(actuators, force_limits, "force limits")
+    if limits is None:
+        raise InputError("minimum-time needs force limits")
+    if method == "ipopt":
+        return _minimize_time_ipopt(robot, path, limits, actuators, nodes, hessian, max_iter)
+    return _minimize_time_reachability(robot, path, limits, actuators, int(nodes),
+                                       velocity_limits, speeds)
+
+
+# --- reachability (trajopt.reachability) -------------------------------------------------------
+
+
+def _per_check(x):
+    """[2N + 1, ...] -> [N, 3, ...] (NumPy twin of :func:`trajopt.reachability.per_check`)."""
+    return np.stack([x[0:-1:2], x[1::2], x[2::2]], axis=1)
+
+
+def reachability_data(robot, coef, actuators):
+    """(m, c, g [2N + 1, n] of the n ``actuators``, :class:`trajopt.reachability.Friction` or None)
+    from :func:`path_coefficients` ``coef``, friction modelled as :func:`timing_nlp` does."""
+    from .reachability import Friction
+
+    m, c, g, rates = coef
+    idx = np.asarray(actuators) - 1
+    friction = None
+    if _has_friction(robot):
+        nodes = (rates.shape[0] - 1) // 2
+        spread = _coulomb_spread(robot, rates).reshape(nodes, 3, 6)[:, :, idx]
+        friction = Friction(_per_check(rates[:, idx]),
+                            np.asarray(robot.coulomb_friction, dtype=float)[idx],
+                            np.asarray(robot.viscous_friction, dtype=float)[idx],
+                            np.asarray(float(robot.friction_smoothing_velocity)), spread)
+    return m[:, idx], c[:, idx], g[:, idx], friction
+
+
+def _solve_one(m, c, g, lower, upper, speed_cap, friction, b_start, b_end):
+    from .reachability import time_optimal_scaling, time_optimal_scaling_with_friction
+
+    if friction is None:
+        return time_optimal_scaling(m, c, g, lower, upper, speed_cap, b_start, b_end)
+    return time_optimal_scaling_with_friction(m, c, g, lower, upper, friction, speed_cap,
+                                              b_start, b_end)
+
+
+@functools.cache
+def _solvers():
+    """(one solve, a vmapped solve over candidate limits [K, n]), jitted once per process."""
+    import jax
+
+    many = jax.vmap(_solve_one, in_axes=(None, None, None, 0, 0, None, None, None, None))
+    return jax.jit(_solve_one), jax.jit(many)
+
+
+def _as_jax(*values):
+    import jax
+    import jax.numpy as jnp
+
+    dtype = jnp.float64 if jax.config.jax_enable_x64 else jnp.float32
+    return jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype=dtype), values)
+
+
+def _speed_cap(coef, velocity_limits):
+    from .reachability import B_CAP, velocity_cap
+
+    if velocity_limits is None:
+        return np.full(coef[0].shape[0], B_CAP)
+    return np.asarray(velocity_cap(*_as_jax(coef[3], velocity_limits)), dtype=float)
+
+
+def check_forces(data, b, a):
+    """(Q, spread) [N, 3, n] at the checks of a profile b [N + 1], a [N], friction included as the
+    constraints have it (Coulomb as +-spread where dq_j/ds changes sign)."""
+    from .reachability import check_speeds, friction_forces
+
+    m, c, g, friction = data
+    n = a.size
+    theta = np.arange(3.0)
+    bb = b[:-1, None] + theta * a[:, None] / n
+    q = _per_check(m) * a[:, None, None] + _per_check(c) * bb[..., None] + _per_check(g)
+    if friction is None:
+        return q, np.zeros_like(q)
+    speeds = check_speeds(*_as_jax(b, a), 1.0 / n)
+    q = q + np.asarray(friction_forces(_as_jax(friction)[0], speeds), dtype=float)
+    return q, np.asarray(friction.spread)
+
+
+def _stage_message(stage, nodes):
+    return f"the controllable set is empty at node {stage} (s = {stage / nodes:.4g})"
+
+
+def _minimize_time_reachability(robot, path, limits, actuators, nodes, velocity_limits, speeds):
+    coef = path_coefficients(robot, path, nodes)
+    data = reachability_data(robot, coef, actuators)
+    cap = _speed_cap(coef, velocity_limits)
+    one, _ = _solvers()
+    args = _as_jax(*data[:3], -limits, limits, cap, data[3], speeds[0] ** 2, speeds[1] ** 2)
+    start = time.perf_counter()
+    out = one(*args)
+    out.b.block_until_ready()
+    elapsed = time.perf_counter() - start
+    if not bool(out.feasible):
+        raise TimingError("minimum-time time scaling failed: the force limits admit no motion along "
+                          f"this path ({_stage_message(int(out.failed_stage), nodes)})")
+    if not bool(out.converged):
+        raise TimingError(f"minimum-time time scaling failed: the friction iteration did not "
+                          f"converge in {int(out.iterations)} iterations")
+    b, a = np.asarray(out.b, dtype=float), np.asarray(out.a, dtype=float)
+    q, spread = check_forces(data, b, a)
+    return TimingSolution(
+        problem="time", s=np.linspace(0, 1, nodes + 1), b=b, a=a, duration=float(out.duration),
+        peak=float(np.max(np.abs(q) + spread)), actuators=tuple(actuators),
+        weights=np.ones(len(actuators)), force_limits=limits, status="Solve_Succeeded",
+        iterations=int(out.iterations), solve_time=elapsed, convex=data[3] is None,
+        time_multiplier=float("nan"), method="reachability")
+
+
+PEAK_CANDIDATES = 8
+"""Candidate peaks z per bisection round of :func:`minimize_peak` (one vmapped solve)."""
+
+
+def _minimize_peak_reachability(robot, path, duration, actuators, weights, limits, nodes,
+                                velocity_limits, rtol=1e-11, max_rounds=60):
+    coef = path_coefficients(robot, path, nodes)
+    data = reachability_data(robot, coef, actuators)
+    cap = _speed_cap(coef, velocity_limits)
+    _, many = _solvers()
+    fixed = _as_jax(*data[:3], cap, data[3])
+    zero = _as_jax(0.0)[0]
+    q_max = np.full(len(actuators), np.inf) if limits is None else limits
+    start = time.perf_counter()
+
+    def solve(z):
+        upper = np.minimum(np.asarray(z, dtype=float)[:, None] * weights, q_max)
+        out = many(*fixed[:3], *_as_jax(-upper, upper), fixed[3], fixed[4], zero, zero)
+        return np.asarray(out.duration, dtype=float), out
+
+    if limits is not None:
+        t_limits, out = solve(np.array([np.inf]))
+        if not np.isfinite(t_limits[0]) or t_limits[0] > duration:
+            hint = (f"; the force limits need at least {t_limits[0]:.6g} s" if np.isfinite(t_limits[0])
+                    else "; the force limits admit no motion along this path")
+            raise DurationTooShort(f"duration {duration:g} s is too short for the force limits", hint)
+    b0, a0, _ = _sine_profile(nodes)
+    sine = _scaled_forces(coef, b0, a0, duration)[:, np.asarray(actuators) - 1]
+    z_hi = float(np.max(np.abs(sine) / weights)) * 1.01 + 1e-12
+    t_hi, out = solve(np.array([z_hi]))
+    for _ in range(60):  # friction or a force limit: the sine profile's peak may not suffice
+        if t_hi[0] <= duration:
+            break
+        z_hi *= 2.0
+        t_hi, out = solve(np.array([z_hi]))
+    else:
+        raise TimingError("minimum-peak time scaling failed: no peak admits this duration")
+    t_hi, best = float(t_hi[0]), _entry(out, 0)
+    z_lo, t_lo = 0.0, np.inf
+    estimate_before, rounds = None, 0
+    while z_hi - z_lo > rtol * z_hi and rounds < max_rounds:
+        rounds += 1
+        if np.isfinite(t_lo):  # 1 / T^2 is close to linear in z (exactly so without gravity)
+            f_lo, f_hi = 1 / t_lo**2 - 1 / duration**2, 1 / t_hi**2 - 1 / duration**2
+            estimate = z_lo + (z_hi - z_lo) * (-f_lo) / (f_hi - f_lo)
+        else:
+            estimate = z_hi * (t_hi / duration) ** 2
+        width = z_hi - z_lo
+        half = 0.1 * estimate if estimate_before is None else min(
+            0.5 * width, max(4 * abs(estimate - estimate_before), 1e-3 * width))
+        estimate_before = estimate
+        z = np.concatenate([estimate + half * np.linspace(-1, 1, PEAK_CANDIDATES - 1),
+                            [0.5 * (z_lo + z_hi)]])
+        z = np.unique(np.clip(z, z_lo + 1e-3 * rtol * width, z_hi - 1e-3 * rtol * width))
+        t, out = solve(z)
+        ok = t <= duration
+        if ok.any():
+            i = int(np.flatnonzero(ok)[0])
+            if z[i] < z_hi:
+                z_hi, t_hi, best = float(z[i]), float(t[i]), _entry(out, i)
+        below = ~ok & (z < z_hi)
+        if below.any():
+            i = int(np.flatnonzero(below)[-1])
+            if z[i] > z_lo:
+                z_lo, t_lo = float(z[i]), float(t[i])
+    multiplier = 0.0
+    if t_hi > duration * (1 - 1e-7):  # the duration is active: -dz/dT by a central difference
+        h = 1e-4
+        t_pm, _ = solve(np.array([z_hi * (1 - h), z_hi * (1 + h)]))
+        if np.all(np.isfinite(t_pm)) and t_pm[0] != t_pm[1]:
+            multiplier = float(2 * h * z_hi / (t_pm[0] - t_pm[1]))
+    elapsed = time.perf_counter() - start
+    scale = (t_hi / duration) ** 2  # slow the fastest motion at z down to exactly T
+    b, a = np.asarray(best.b, dtype=float) * scale, np.asarray(best.a, dtype=float) * scale
+    q, spread = check_forces(data, b, a)
+    peak = float(np.max((np.abs(q) + spread) / weights))
+    return TimingSolution(
+        problem="peak", s=np.linspace(0, 1, nodes + 1), b=b, a=a, duration=_duration(b, nodes),
+        peak=peak, actuators=tuple(actuators), weights=weights, force_limits=limits,
+        status="Solve_Succeeded", iterations=rounds, solve_time=elapsed,
+        convex=data[3] is None, time_multiplier=multiplier, method="reachability",
+        target_duration=duration)
+
+
+def _entry(tree, i):
+    """Entry ``i`` of every leaf of a batched pytree."""
+    import jax
+
+    return jax.tree_util.tree_map(lambda v: v[i], tree)

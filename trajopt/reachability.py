@@ -1,0 +1,333 @@
+"""Time-optimal time scaling by reachability analysis (TOPP-RA's algorithm) in pure JAX.
+
+Same discretisation as :mod:`trajopt.timing`: nodes s_k = k / N, b_k = sdot^2 at the nodes, a
+constant a_k = sddot on interval k, b_{k+1} = b_k + 2 a_k ds. The forces
+Q = m a + c b + g (:mod:`trajopt.path_dynamics`) are checked at the two ends and the midpoint of
+every interval with that interval's a_k: at check theta = 0, 1, 2 (point 2k + theta of the 2N + 1
+points) b = b_k + theta a_k ds, so every check is a row  p a_k + q b_k <= h  in the stage's own two
+variables. Joint velocity limits |dq_j/ds| sdot <= v_j give rows b_k + theta ds a_k <= v_j^2 /
+(dq_j/ds)^2 at the same points.
+
+Backward pass (Pham & Pham 2018, controllable sets): K_N = {b_N}; K_k = the b_k for which some a_k
+meets stage k's rows with b_k + 2 ds a_k in K_{k+1}. Each K_k is an interval, the projection on b of
+a 2-variable polygon, computed exactly by Fourier-Motzkin elimination of a: every row that bounds
+a from above combined with every row that bounds it from below gives one bound on b. The pairs of
+a stage's own rows do not depend on K_{k+1} and are computed for all stages at once; inside
+``lax.scan`` only the two rows of K_{k+1} are paired with the stage's rows (O(rows) per stage).
+Forward pass: from b_0, the largest a_k that meets stage k's rows and keeps b_{k+1} in K_{k+1}
+(a 1-D LP, closed form). This greedy profile is the time-optimal one (Pham & Pham 2018, Thm. 2),
+i.e. the optimum of :func:`trajopt.timing.minimize_time`'s convex problem on the same constraints.
+
+Nothing here raises or makes NaN inside jit: an empty controllable set is reported by
+``feasible = False`` and ``failed_stage`` (the largest k with K_k empty; 0 when only the start
+speed is outside K_0), divisions use the double-where pattern, and b is capped at :data:`B_CAP`.
+Shapes are fixed, so everything vmaps over paths and limits and differentiates through the scans.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+B_CAP = 1e12
+"""Upper bound on b = sdot^2 [1/s^2] where nothing else bounds it (a stage without force rows)."""
+_RELAX = 1e-12  # relative relaxation of every bound on b: round-off must not empty a set
+_DEGENERATE = 1e-13  # |alpha| below this fraction of its terms: the pair does not bound b
+
+
+class StageRows(NamedTuple):
+    """The rows p a + q b <= h of every interval k (N intervals), split by the sign of p.
+
+    upper_p, upper_q, upper_h: [N, U] rows with p >= 0 (they bound a from above).
+    lower_p, lower_q, lower_h: [N, L] rows with p <= 0 (they bound a from below).
+    b_low, b_high: [N] bounds on b_k alone (b >= 0, a velocity limit at s_k).
+    """
+
+    upper_p: jax.Array
+    upper_q: jax.Array
+    upper_h: jax.Array
+    lower_p: jax.Array
+    lower_q: jax.Array
+    lower_h: jax.Array
+    b_low: jax.Array
+    b_high: jax.Array
+
+
+class Reachability(NamedTuple):
+    """Result of :func:`time_optimal_scaling` (all fields vmap with a leading batch axis).
+
+    b: [N + 1] sdot^2 at the nodes [1/s^2]. a: [N] sddot on each interval [1/s^2].
+    duration: [] sum 2 ds / (sqrt b_k + sqrt b_k+1) [s] (inf when infeasible).
+    feasible: [] bool. failed_stage: [] int, the largest node k whose controllable set is empty,
+    -1 when feasible. controllable: [N + 1, 2] the intervals K_k (lower, upper) of b.
+    iterations: [] int, friction iterations (0 without friction). converged: [] bool, the
+    friction iteration met its tolerance (True without friction).
+    """
+
+    b: jax.Array
+    a: jax.Array
+    duration: jax.Array
+    feasible: jax.Array
+    failed_stage: jax.Array
+    controllable: jax.Array
+    iterations: jax.Array
+    converged: jax.Array
+
+
+class Friction(NamedTuple):
+    """Actuator friction at the checks, as :func:`trajopt.timing.minimize_time` models it.
+
+    rates: [N, 3, n] dq_j/ds at the checks [m]. coulomb, viscous: [n] [N], [N s/m]. smoothing: []
+    v_s [m/s] of coulomb tanh(qdot / v_s). spread: [N, 3, n] |coulomb_j| on intervals where
+    dq_j/ds changes sign (there the Coulomb force enters as +-|coulomb_j| instead of its tanh), else 0.
+    """
+
+    rates: jax.Array
+    coulomb: jax.Array
+    viscous: jax.Array
+    smoothing: jax.Array
+    spread: jax.Array
+
+
+def _safe_divide(num, den, ok):
+    """num / den where ok, 0 elsewhere (no NaN in values or gradients)."""
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def _pair_bounds(pu, qu, hu, pl, ql, hl):
+    """(low, high) bounds on b from eliminating a between the rows pu a + qu b <= hu (pu >= 0)
+    and pl a + ql b <= hl (pl <= 0), with multipliers -pl and pu: alpha b <= beta. Broadcasts."""
+    alpha = pu * ql - pl * qu
+    size = jnp.abs(pu * ql) + jnp.abs(pl * qu)
+    beta = pu * hl - pl * hu
+    beta = beta + _RELAX * (jnp.abs(pu * hl) + jnp.abs(pl * hu))
+    pos = alpha > _DEGENERATE * size
+    neg = alpha < -_DEGENERATE * size
+    ratio = _safe_divide(beta, alpha, pos | neg)
+    high = jnp.where(pos, ratio, jnp.where(~neg & (beta < 0), -B_CAP, B_CAP))
+    low = jnp.where(neg, ratio, -B_CAP)
+    return low, high
+
+
+def per_check(x):
+    """[2N + 1, ...] values at the points -> [N, 3, ...] at interval k's checks 2k, 2k + 1, 2k + 2."""
+    return jnp.stack([x[0:-1:2], x[1::2], x[2::2]], axis=1)
+
+
+def stage_rows(m, c, g, lower, upper, speed_cap, ds, extra_c=0.0) -> StageRows:
+    """:class:`StageRows` of the force checks lower <= m a + c b + g <= upper and b <= speed_cap.
+
+    m, c, g: [2N + 1, n] coefficients at the points s = 0, ds/2, ds, ... of the n limited
+    actuators [N s^2, N s^2, N]. lower, upper: force bounds [N] (finite) at the 3 checks of every
+    interval, broadcastable to [N, 3, n] (e.g. [n] per actuator). speed_cap: [2N + 1] bound on
+    b = sdot^2 at the points (B_CAP where none). ds: 1 / N. extra_c: added to c at the checks
+    (broadcastable to [N, 3, n]; a linearised speed-dependent force).
+    """
+
+    theta = jnp.asarray([0.0, 1.0, 2.0], dtype=m.dtype)[None, :, None]
+    mk, ck, gk = per_check(m), per_check(c) + extra_c, per_check(g)
+    p = mk + theta * ds * ck  # at check theta: b = b_k + theta ds a_k
+    q = ck
+    hi, lo = upper - gk, lower - gk  # lo <= p a + q b <= hi
+    sign = jnp.where(p >= 0, 1.0, -1.0)
+    n = p.shape[0]
+
+    def flat(x):
+        return x.reshape(n, -1)
+
+    up_p, up_q = flat(jnp.abs(p)), flat(sign * q)
+    up_h = flat(jnp.where(sign > 0, hi, -lo))
+    low_p, low_q = -up_p, -up_q
+    low_h = flat(jnp.where(sign > 0, -lo, hi))
+    cap = per_check(speed_cap)  # [N, 3]: b_k + theta ds a_k <= cap (theta = 1, 2 are rows)
+    one = jnp.ones((n, 2), dtype=m.dtype)
+    up_p = jnp.concatenate([up_p, jnp.asarray([1.0, 2.0], dtype=m.dtype) * ds * one], axis=1)
+    up_q = jnp.concatenate([up_q, one], axis=1)
+    up_h = jnp.concatenate([up_h, cap[:, 1:]], axis=1)
+    return StageRows(up_p, up_q, up_h, low_p, low_q, low_h, jnp.zeros(n, dtype=m.dtype),
+                     jnp.minimum(cap[:, 0], B_CAP))
+
+
+def _static_sets(rows: StageRows):
+    """[N] (low, high) of b_k from stage k's own rows: all upper x lower pairs, and b alone."""
+    low, high = _pair_bounds(rows.upper_p[:, :, None], rows.upper_q[:, :, None],
+                             rows.upper_h[:, :, None], rows.lower_p[:, None, :],
+                             rows.lower_q[:, None, :], rows.lower_h[:, None, :])
+    low = jnp.maximum(low.max(axis=(1, 2)), rows.b_low)
+    high = jnp.minimum(high.min(axis=(1, 2)), rows.b_high)
+    return low, high
+
+
+def controllable_sets(rows: StageRows, b_end, ds):
+    """Backward pass: (K [N + 1, 2] of (low, high), failed_stage []) with K_N = {b_end}.
+
+    failed_stage: the largest k with K_k empty (-1 when none); sets below it are not meaningful.
+    """
+    static_low, static_high = _static_sets(rows)
+    two_ds = 2 * ds
+
+    def step(carry, stage):
+        (nxt_low, nxt_high), failed, k = carry
+        up_p, up_q, up_h, low_p, low_q, low_h, s_low, s_high = stage
+        # b + 2 ds a <= nxt_high (an upper row) against the stage's lower rows, and the stage's
+        # upper rows against -(b + 2 ds a) <= -nxt_low (a lower row).
+        lo1, hi1 = _pair_bounds(two_ds, 1.0, nxt_high, low_p, low_q, low_h)
+        lo2, hi2 = _pair_bounds(up_p, up_q, up_h, -two_ds, -1.0, -nxt_low)
+        low = jnp.maximum(jnp.maximum(lo1.max(), lo2.max()), s_low)
+        high = jnp.minimum(jnp.minimum(hi1.min(), hi2.min()), s_high)
+        empty = low > high + _RELAX * (1.0 + jnp.abs(high))
+        high = jnp.maximum(high, low * 0.0)
+        low = jnp.clip(low, 0.0, high)
+        failed = jnp.where(empty & (failed < 0), k, failed)
+        return ((low, high), failed, k - 1), jnp.stack([low, high])
+
+    n = rows.upper_p.shape[0]
+    b_end = jnp.asarray(b_end, dtype=rows.upper_p.dtype)
+    stages = (*rows[:6], static_low, static_high)
+    init = ((b_end, b_end), jnp.asarray(-1), jnp.asarray(n - 1))
+    (_, failed, _), sets = jax.lax.scan(step, init, stages, reverse=True)
+    sets = jnp.concatenate([sets, jnp.stack([b_end, b_end])[None]], axis=0)
+    return sets, failed
+
+
+def forward_pass(rows: StageRows, sets, b_start, ds):
+    """Greedy forward pass: (b [N + 1], a [N]) from b_0 = b_start (clipped into K_0), each a_k the
+    largest that meets stage k's rows with b_k+1 in K_k+1."""
+    two_ds = 2 * ds
+
+    def step(b, stage):
+        up_p, up_q, up_h, nxt_low, nxt_high = stage
+        ok = up_p > 0
+        a_rows = jnp.where(ok, _safe_divide(up_h - up_q * b, up_p, ok), jnp.inf).min()
+        a_high = jnp.minimum(a_rows, (nxt_high - b) / two_ds)
+        b_next = jnp.clip(b + two_ds * a_high, nxt_low, nxt_high)
+        return b_next, b_next
+
+    b0 = jnp.clip(jnp.asarray(b_start, dtype=sets.dtype), sets[0, 0], sets[0, 1])
+    _, b_rest = jax.lax.scan(step, b0, (rows.upper_p, rows.upper_q, rows.upper_h,
+                                        sets[1:, 0], sets[1:, 1]))
+    b = jnp.concatenate([b0[None], b_rest])
+    return b, (b[1:] - b[:-1]) / two_ds
+
+
+def duration_of(b, ds):
+    """sum 2 ds / (sqrt b_k + sqrt b_k+1) [s] (inf where an interval has b = 0 at both ends)."""
+    pos = b > 0
+    e = jnp.where(pos, jnp.sqrt(jnp.where(pos, b, 1.0)), 0.0)
+    den = e[:-1] + e[1:]
+    ok = den > 0
+    return jnp.where(ok.all(), jnp.sum(_safe_divide(2 * ds, den, ok)), jnp.inf)
+
+
+def time_optimal_scaling(m, c, g, lower, upper, speed_cap=None, b_start=0.0, b_end=0.0,
+                         extra_c=0.0):
+    """Time-optimal b, a of the force checks lower <= m a + c b + g <= upper (:class:`Reachability`).
+
+    m, c, g, lower, upper: [2N + 1, n] at the points s = 0, ds/2, ..., 1 (see :func:`stage_rows`).
+    speed_cap: optional [2N + 1] bound on b (velocity limits). b_start, b_end: sdot^2 at s = 0 and
+    s = 1 [1/s^2] (0: rest to rest). extra_c: see :func:`stage_rows`.
+    """
+    n_points = m.shape[0]
+    ds = 1.0 / ((n_points - 1) // 2)
+    if speed_cap is None:
+        speed_cap = jnp.full((n_points,), B_CAP, dtype=m.dtype)
+    rows = stage_rows(m, c, g, lower, upper, speed_cap, ds, extra_c)
+    sets, failed = controllable_sets(rows, b_end, ds)
+    b_start = jnp.asarray(b_start, dtype=m.dtype)
+    outside = (b_start < sets[0, 0] - _RELAX * (1 + sets[0, 0])) | (
+        b_start > sets[0, 1] + _RELAX * (1 + sets[0, 1]))
+    failed = jnp.where((failed < 0) & outside, 0, failed)
+    b, a = forward_pass(rows, sets, b_start, ds)
+    feasible = failed < 0
+    duration = jnp.where(feasible, duration_of(b, ds), jnp.inf)
+    return Reachability(b, a, duration, feasible & jnp.isfinite(duration), failed, sets,
+                        jnp.asarray(0), jnp.asarray(True))
+
+
+def check_speeds(b, a, ds):
+    """[N, 3] sdot at the checks of a profile: sqrt of b_k, b_k + ds a_k, b_k+1 (safe at 0)."""
+    theta = jnp.asarray([0.0, 1.0, 2.0], dtype=b.dtype)
+    bb = jnp.maximum(b[:-1, None] + theta * ds * a[:, None], 0.0)
+    pos = bb > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, bb, 1.0)), 0.0)
+
+
+def friction_forces(friction: Friction, speeds):
+    """[N, 3, n] friction force at the checks for the speeds sdot [N, 3], without the Coulomb
+    term where it is replaced by the +-spread bound."""
+    qd = friction.rates * speeds[..., None]
+    sure = friction.spread <= 0
+    return (jnp.where(sure, friction.coulomb * jnp.tanh(qd / friction.smoothing), 0.0)
+            + friction.viscous * qd)
+
+
+def friction_tangent(friction: Friction, speeds):
+    """(force, d force / d b) [N, 3, n] of :func:`friction_forces` at the speeds [N, 3] (b = sdot^2;
+    the slope is 0 at rest, where it is unbounded)."""
+    moving = speeds > 0
+    safe = jnp.where(moving, speeds, 1.0)
+
+    def force(v):
+        return friction_forces(friction, v)
+
+    f, df_dv = jax.jvp(force, (safe,), (jnp.ones_like(safe),))
+    f = jnp.where(moving[..., None], f, friction_forces(friction, speeds))
+    slope = jnp.where(moving[..., None], df_dv / (2 * safe[..., None]), 0.0)
+    return f, slope
+
+
+def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction, speed_cap=None,
+                                       b_start=0.0, b_end=0.0, max_iterations: int = 100,
+                                       tolerance: float = 1e-12) -> Reachability:
+    """:func:`time_optimal_scaling` with friction, by fixed-point iteration on the speed profile.
+
+    Friction is not affine in (a, b), so it is evaluated at the speeds of the previous profile
+    (starting from the frictionless one) and moved into the bounds, and the profile solved again,
+    until b changes by at most ``tolerance`` times its maximum. The fixed point meets the force
+    limits with the friction of its own speeds. Gradients flow through the last solve only (the
+    friction held at the converged speeds).
+    """
+    ds = 1.0 / ((m.shape[0] - 1) // 2)
+    lower = lower + friction.spread
+    upper = upper - friction.spread
+    if speed_cap is None:
+        speed_cap = jnp.full((m.shape[0],), B_CAP, dtype=m.dtype)
+
+    def solve(data, b, a):
+        m, c, g, lower, upper, friction, speed_cap, b_start, b_end = data
+        speeds = check_speeds(b, a, ds)
+        f, slope = friction_tangent(friction, speeds)
+        offset = f - slope * (speeds**2)[..., None]  # f(b) ~ f(b_i) + slope (b - b_i)
+        return time_optimal_scaling(m, c, g, lower - offset, upper - offset, speed_cap, b_start,
+                                    b_end, slope)
+
+    data = (m, c, g, lower, upper, friction, speed_cap, b_start, b_end)
+    fixed = jax.lax.stop_gradient(data)  # the loop is not differentiated (while_loop)
+    start = time_optimal_scaling(*fixed[:5], *fixed[6:])
+
+    def cond(state):
+        _, _, it, change, ok = state
+        return (it < max_iterations) & (change > tolerance) & ok
+
+    def body(state):
+        b, a, it, _, _ = state
+        out = solve(fixed, b, a)
+        change = jnp.max(jnp.abs(out.b - b)) / jnp.maximum(jnp.max(out.b), 1e-300)
+        return out.b, out.a, it + 1, change, out.feasible
+
+    init = (start.b, start.a, jnp.asarray(0), jnp.asarray(jnp.inf, dtype=m.dtype), start.feasible)
+    b, a, it, change, _ = jax.lax.while_loop(cond, body, init)
+    out = solve(data, b, a)
+    return out._replace(iterations=it + 1, converged=change <= tolerance)
+
+
+def velocity_cap(rates, max_velocity):
+    """[P] bound on b = sdot^2 from |dq_j/ds| sdot <= v_j: min_j v_j^2 / (dq_j/ds)^2 (B_CAP where
+    no joint moves). rates: [P, 6] dq_j/ds [m]; max_velocity: [6] [m/s] (inf: no limit)."""
+    r2 = rates**2
+    v2 = jnp.broadcast_to(jnp.minimum(jnp.asarray(max_velocity, dtype=rates.dtype) ** 2, B_CAP), r2.shape)
+    ok = r2 * B_CAP > v2
+    cap = jnp.where(ok, _safe_divide(v2, r2, ok), B_CAP)
+    return jnp.minimum(cap.min(axis=-1), B_CAP)
