@@ -197,6 +197,13 @@ def _batch(args) -> int:
     # device's blocked loop runs on one core). GPUs are unaffected.
     tj.use_multi_output_fusion()
     tj.use_all_cpu_cores()
+    if any(getattr(args, a, None) is not None for a in ("out_dir", "scheduler", "local_workers")):
+        # shards mode (ttrs_jax.distributed_cli)
+        from .distributed_cli import run_batch
+
+        return run_batch(args)
+    if args.out is None:
+        raise InputError("--out (one .npz file) or --out-dir (a folder or glob of .npz shards) is required")
 
     from .checks import check_range
     from .cli import singularity_warning
@@ -251,11 +258,14 @@ def register(subparsers) -> None:
         "one JAX device per core).",
     )
     p.add_argument("trajectories", metavar="TRAJ.npz", help="trajectories (.npz, keys above)")
-    p.add_argument("--out", required=True, help="output CSV, one row per trajectory")
+    p.add_argument("--out", help="output CSV, one row per trajectory")
     add_robot_option(p)
     p.add_argument("--chunk-size", type=int, default=None,
                    help="samples per chunk over all devices (default 16384; with derivatives in "
                    "the file, on the blocked CPU path, a power of two near N / 8 up to 131072; "
                    "at most N)")
     add_singularity_options(p)
+    from .distributed_cli import add_batch_options
+
+    add_batch_options(p)  # --out-dir, --scheduler, --local-workers
     p.set_defaults(func=_batch)
