@@ -50,6 +50,7 @@ _EXPORTS = {
         "TimingError",
         "WorkspaceError",
     ),
+    ".export": ("ValidityCode", "export_c", "validity_code"),
     ".fast_dynamics": ("FastResult", "fast_inverse_dynamics", "inverse_dynamics_soa"),
     ".kinematics": (
         "JointState",
