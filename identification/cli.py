@@ -14,6 +14,7 @@ def _identify(args) -> int:
     from pathlib import Path
 
     import ttrs_jax as tj
+    from ttrs_jax.checks import check_range
     from ttrs_jax.io import InputError, atomic_output, check_output_folder
     from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
@@ -29,6 +30,15 @@ def _identify(args) -> int:
         write_robot_file,
     )
 
+    for option, value, low, high, above in (
+            ("--cutoff", args.cutoff, 0.0, math.inf, True), ("--holdout", args.holdout, 0.0, 0.99, False),
+            ("--decimate", args.decimate, 1, math.inf, False),
+            ("--chunk-size", args.chunk_size, 1, math.inf, False),
+            ("--mass-prior", args.mass_prior, 0.0, math.inf, True),
+            ("--mass-prior-floor", args.mass_prior_floor, 0.0, math.inf, True),
+            ("--payload-radius", args.payload_radius, 0.0, math.inf, True)):
+        if value is not None:
+            check_range(option, value, low, high, above=above)
     if args.mass_prior is None and args.mass_prior_floor is not None:
         raise InputError("--mass-prior-floor needs --mass-prior")
     if args.payload_radius is not None and not args.payload_inertia:
@@ -46,6 +56,11 @@ def _identify(args) -> int:
     log = read_log(args.log)
     progress = not args.no_progress and len(log) > 100_000
     chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
+    chunk_size = min(chunk_size, len(log))  # a chunk larger than the data is the data
+    if args.chunk_size is not None:
+        from ttrs_jax.limits import check_size
+
+        check_size(f"--chunk-size {args.chunk_size}", chunk_size, CHUNK_BYTES_PER_SAMPLE)
     result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
                       decimate=args.decimate, chunk_size=chunk_size, progress=progress,
                       mass_prior=args.mass_prior, mass_prior_floor=floor,
@@ -88,6 +103,10 @@ def _identify(args) -> int:
         if path:
             print(f"wrote {path}")
     return 0
+
+
+CHUNK_BYTES_PER_SAMPLE = 4 * 8 * 6 * 21
+"""Memory of one sample of a regressor chunk (6 x 21 float64 and its intermediates) [bytes]."""
 
 
 def register(subparsers) -> None:

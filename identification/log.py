@@ -14,6 +14,8 @@ from __future__ import annotations
 import csv
 import dataclasses
 import os
+import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +23,7 @@ import numpy as np
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
 from ttrs_jax.errors import InputError
 from ttrs_jax.io import check_header, check_times, read_csv_columns
+from ttrs_jax.limits import MAX_FORCE, MAX_POSITION
 
 REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
 
@@ -28,6 +31,13 @@ MIN_SAMPLES = 200
 """Fewest samples accepted (the filter's end transients alone take dozens of samples)."""
 MAX_RATE_JITTER = 0.01
 """Largest relative deviation of a sampling step from the median step (filters need uniform rate)."""
+MIN_SAMPLE_RATE = 10.0
+"""Lowest accepted sample rate [Hz]: below it a log cannot hold the dynamics of a robot of this
+size (a time column in milliseconds gives 1 Hz at a 1 kHz logger)."""
+MAX_JOINT_STEP_SPEED = 100.0
+"""Largest accepted |q_j(k+1) - q_j(k)| / dt of the raw joints [m/s]: a jump beyond it is a bad
+sample (no slider moves at 100 m/s), named by its line before the filter spreads it."""
+
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +60,22 @@ class MotionLog:
         return int(self.times.size)
 
 
+def check_joint_jumps(log: MotionLog) -> None:
+    """Raise :class:`InputError` naming the line and column of the first raw joint sample that
+    jumps from its predecessor faster than :data:`MAX_JOINT_STEP_SPEED`."""
+    step = float(np.median(np.diff(log.times)))
+    speed = np.abs(np.diff(log.joints, axis=0)) / step
+    jumps = np.flatnonzero(np.any(speed > MAX_JOINT_STEP_SPEED, axis=1))
+    if jumps.size:
+        k = int(jumps[0])  # the jump from sample k (line k + 2) to sample k + 1
+        j = int(np.argmax(speed[k]))
+        raise InputError(
+            f"{log.source}: line {k + 3}, sample {k + 1} (t = {log.times[k + 1]:.6g} s), column "
+            f"{JOINT_COLUMNS[j]}: jumps from {log.joints[k, j]:.6g} to {log.joints[k + 1, j]:.6g} m "
+            f"in one sample ({speed[k, j]:.3g} m/s, more than {MAX_JOINT_STEP_SPEED:g} m/s): a bad "
+            "sample")
+
+
 _USED_COLUMNS = REQUIRED_COLUMNS + POSE_COLUMNS
 
 
@@ -63,8 +89,12 @@ def _read_csv_fast(path: Path) -> dict[str, np.ndarray]:
             body = f.read()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{path}: cannot read ({e})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{path}: not a UTF-8 text CSV file (binary or another encoding)") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, expected a log file") from None
+    except OSError as e:
+        raise InputError(f"{path}: cannot read ({' '.join(str(e).split())})") from None
     if not header_line.strip():
         raise InputError(f"{path}: empty file")
     header = [h.strip() for h in next(csv.reader([header_line]))]
@@ -112,18 +142,35 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         raise InputError(f"{path}: no such file") from None
     except EOFError:
         raise InputError(f"{path}: empty file") from None
-    except (OSError, ValueError) as e:
-        raise InputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
+    except IsADirectoryError:
+        raise InputError(f"{path}: is a folder, expected a log file") from None
+    except (OSError, ValueError, zipfile.BadZipFile, zlib.error) as e:
+        why = " ".join(str(e).split())
+        if "pickle" in why:
+            why = "a pickle: refused, only numeric .npz archives are read"
+        raise InputError(f"{path}: cannot read as .npz ({why})") from None
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise InputError(f"{path}: not an .npz archive but a single .npy array; save the columns "
                          "with numpy.savez(path, t=..., q1=..., ..., Q6=...)")
-    try:
-        with data:
-            return {k: _npz_column(path, k, data[k]) for k in data.files if k in _USED_COLUMNS}
-    except InputError:
-        raise
-    except (OSError, ValueError, EOFError) as e:
-        raise InputError(f"{path}: cannot read as .npz ({' '.join(str(e).split())})") from None
+    columns = {}
+    with data:
+        for k in data.files:
+            if k not in _USED_COLUMNS:
+                continue
+            try:
+                values = data[k]
+            except MemoryError:
+                raise InputError(f"{path}: array {k} is larger than the memory available") from None
+            except ValueError as e:
+                why = " ".join(str(e).split())
+                if "pickle" in why or "Object arrays" in why:
+                    why = "an object array or pickle: refused, only numeric arrays are read"
+                raise InputError(f"{path}: cannot read array {k} ({why})") from None
+            except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+                raise InputError(f"{path}: array {k} is corrupt ({type(e).__name__}: "
+                                 f"{' '.join(str(e).split())})") from None
+            columns[k] = _npz_column(path, k, values)
+    return columns
 
 
 def _read_parquet(path: Path) -> dict[str, np.ndarray]:
@@ -159,8 +206,10 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
 
     Errors (one line each): missing column, only some of the pose columns, unequal lengths,
     NaN/inf (naming column and line), a constant force column (a dead or unconnected channel),
-    too few samples, time not strictly increasing (duplicated or decreasing), non-uniform rate.
-    Lines are counted as in a CSV file (line 2 is the first sample).
+    too few samples, time not strictly increasing (duplicated or decreasing), steps below
+    1e-9 s, non-uniform rate, a rate below :data:`MIN_SAMPLE_RATE` (t in ms?), joints or forces
+    beyond :data:`ttrs_jax.limits.MAX_POSITION` / ``MAX_FORCE``. Lines are counted as in a CSV
+    file (line 2 is the first sample).
     """
     missing = [c for c in REQUIRED_COLUMNS if c not in columns]
     if missing:
@@ -182,6 +231,13 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
         bad = np.flatnonzero(~np.isfinite(arrays[c]))
         if bad.size:
             raise InputError(f"{source}: line {bad[0] + 2}, column {c}: value is {arrays[c][bad[0]]}")
+    for cols, limit, what in ((JOINT_COLUMNS, MAX_POSITION, "m: not a joint position of this robot"),
+                              (FORCE_COLUMNS, MAX_FORCE, "N: not an actuator force")):
+        for c in cols:
+            big = np.flatnonzero(np.abs(arrays[c]) > limit)
+            if big.size:
+                raise InputError(f"{source}: line {big[0] + 2}, column {c}: {arrays[c][big[0]]:.6g} "
+                                 f"is beyond {limit:g} {what}")
     t = arrays["t"]
     if n < MIN_SAMPLES:
         raise InputError(f"{source}: log too short: {n} samples, at least {MIN_SAMPLES} needed")
@@ -192,6 +248,11 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
     check_times(source, t, min_samples=MIN_SAMPLES)
     steps = np.diff(t)
     median = np.median(steps)
+    if 1.0 / median < MIN_SAMPLE_RATE:
+        raise InputError(
+            f"{source}: sample rate {1.0 / median:.4g} Hz (median step {median:.6g} s) is below "
+            f"{MIN_SAMPLE_RATE:g} Hz, too slow for the dynamics of a robot; is the time column t in "
+            "milliseconds? It must be in seconds")
     jitter = np.abs(steps - median) / median
     worst = int(np.argmax(jitter))
     if jitter[worst] > MAX_RATE_JITTER:

@@ -32,7 +32,7 @@ from ttrs_jax.parameters import PARAMETER_TABLES, parameter_vector, with_paramet
 
 from .estimate import Estimate, estimate
 from .filtering import differentiate, trim_samples
-from .log import MotionLog
+from .log import MotionLog, check_joint_jumps
 from .regressor import DEFAULT_CHUNK_SIZE, accumulate
 
 MIN_FIT_SAMPLES = 100
@@ -122,6 +122,69 @@ def mass_prior_std(robot: tj.Robot, relative: float,
     return np.where(is_mass, np.maximum(relative * np.abs(theta), floor), np.inf)
 
 
+def check_joint_geometry(log: MotionLog, robot: tj.Robot) -> None:
+    """Raise :class:`InputError` naming the line and column of the first raw sample whose joints
+    no assembly of ``robot`` has (checked before filtering spreads a bad value): the rod joints
+    C_i = R e_i + q_i n_i + q_{i+3} k of two chains lie at most 2 l + r sqrt(3) apart
+    horizontally and their heights differ by at most l + r sqrt(3) (rods of length l point up to
+    platform points r sqrt(3) apart)."""
+    q = log.joints
+    R, l, r = (float(robot.base_radius), float(robot.rod_length), float(robot.platform_radius))
+    d = np.asarray(robot.base_angles, dtype=float)
+    e = np.column_stack([np.cos(d), np.sin(d)])
+    n = np.column_stack([-np.sin(d), np.cos(d)])
+    points = R * e[None] + q[:, :3, None] * n[None]  # [N, 3, 2] horizontal positions of C_i
+    side = r * np.sqrt(3.0)
+    slack = 1e-9 + 1e-6 * (R + l + r)
+    pairs = ((0, 1), (0, 2), (1, 2))
+    bad_h = np.stack([np.linalg.norm(points[:, a] - points[:, b], axis=1) > 2 * l + side + slack
+                      for a, b in pairs], axis=1)
+    bad_v = np.stack([np.abs(q[:, 3 + a] - q[:, 3 + b]) > l + side + slack for a, b in pairs], axis=1)
+    bad = bad_h | bad_v
+    rows = np.flatnonzero(np.any(bad, axis=1))
+    if rows.size == 0:
+        return
+    k = int(rows[0])
+    # blame the joint in the most broken pairs (a single wrong joint breaks both of its pairs)
+    votes = np.zeros(6)
+    for p, (a, b) in enumerate(pairs):
+        if bad_h[k, p]:
+            votes[[a, b]] += 1
+        if bad_v[k, p]:
+            votes[[3 + a, 3 + b]] += 1
+    median = np.median(q, axis=0)
+    votes += 1e-3 * np.abs(q[k] - median) / (np.abs(median) + l)  # ties: the farthest from usual
+    j = int(np.argmax(votes))
+    raise InputError(
+        f"{log.source}: line {k + 2}, sample {k} (t = {log.times[k]:.6g} s), column q{j + 1} = "
+        f"{q[k, j]:.6g} m: out of reach: no assembly of the robot has these joints (q1..q6 = "
+        f"{np.round(q[k], 6).tolist()}; rods of {l:g} m cannot reach a platform of radius "
+        f"{r:g} m); {rows.size} such line(s) in all")
+
+
+SHORT_LOG_FILTER_LENGTHS = 10
+"""A log shorter than this many filter lengths (trimmed samples at one end) gets a warning."""
+
+
+def check_cutoff(log: MotionLog, cutoff: float | None, holdout: float) -> None:
+    """Raise :class:`InputError` for a cut-off [Hz] that is not finite and > 0, above the
+    Nyquist frequency, or too low for the log's length: its filter transients (3 f_s / f_c
+    samples trimmed at each end) would leave fewer than ``MIN_FIT_SAMPLES`` to fit."""
+    if cutoff is None:
+        return
+    rate, n = log.sample_rate, len(log)
+    if not (np.isfinite(cutoff) and 0 < cutoff < 0.5 * rate):
+        raise InputError(f"{log.source}: cut-off {cutoff} Hz must lie in (0, {0.5 * rate:g}) Hz "
+                         "(the Nyquist frequency of the log)")
+    need = MIN_FIT_SAMPLES / max(1.0 - holdout, 1e-9)
+    if 2 * trim_samples(rate, cutoff) + need > n:
+        lowest = 6.0 * rate / max(n - need, 1.0)
+        raise InputError(
+            f"{log.source}: cut-off {cutoff:g} Hz is below what a log of {n / rate:.4g} s can "
+            f"resolve: its filter transients ({trim_samples(rate, cutoff):,} samples at each end) "
+            f"leave fewer than {MIN_FIT_SAMPLES} samples to fit; use at least {lowest:.3g} Hz")
+
+
 @dataclasses.dataclass(frozen=True)
 class Identification:
     """Everything ``ttrs identify`` reports.
@@ -192,11 +255,22 @@ def identify(
         from .payload_inertia import check_payload_radius
 
         check_payload_radius(payload_radius)
+    check_joint_geometry(log, robot)
+    check_joint_jumps(log)
+    rate = log.sample_rate
+    check_cutoff(log, cutoff, holdout)
     pose_check = check_pose(log, robot) if check_pose_columns else None
     t = log.times
     q_f, qd, qdd, cutoff = differentiate(t, log.joints, cutoff)
-    rate = log.sample_rate
     trim = trim_samples(rate, cutoff)
+    if len(t) < SHORT_LOG_FILTER_LENGTHS * trim:
+        import warnings
+
+        warnings.warn(f"{log.source}: short log: {len(t)} samples are {len(t) / trim:.3g} filter "
+                      f"lengths ({trim} samples at {cutoff:.4g} Hz, trimmed at each end), fewer than "
+                      f"{SHORT_LOG_FILTER_LENGTHS}: estimates rest on little data; log longer",
+                      UserWarning, stacklevel=2)
+    chunk_size = min(chunk_size, max(1, len(t)))  # a chunk larger than the data is the data
     keep = slice(trim, len(t) - trim, decimate)
     t, q_f, qd, qdd, forces = t[keep], q_f[keep], qd[keep], qdd[keep], log.forces[keep]
     n = t.size

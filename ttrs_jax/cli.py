@@ -261,7 +261,8 @@ def _report_warnings(caught) -> None:
         text = " ".join(str(w.message).split())
         if text not in seen and not issubclass(w.category, DeprecationWarning):
             seen.add(text)
-            print(f"ttrs: warning: {text} ({w.category.__name__})", file=sys.stderr)
+            kind = "" if w.category is UserWarning else f" ({w.category.__name__})"
+            print(f"ttrs: warning: {text}{kind}", file=sys.stderr)
 
 
 def run_command(args) -> int:
