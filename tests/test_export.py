@@ -434,3 +434,32 @@ def test_cli_export_c(tmp_path, capsys):
         err = capsys.readouterr().err
         assert err.startswith("ttrs: error:") and message in err and err.count("\n") == 1, err
     assert not (tmp_path / "x").exists()
+
+
+def _primitive_zoo(x, y):
+    """Scalars through the primitives the translator handles besides the model's own."""
+    i = jnp.asarray(x * 3.0, jnp.int32)  # truncation toward zero
+    branch = jax.lax.cond(x > y, lambda a: jnp.sin(a) * 2.0, lambda a: jnp.cos(a) - 1.0, x)
+    looped = jax.lax.fori_loop(0, 3, lambda k, a: a * 0.5 + y, x)
+    return (jnp.round(x * 2.0), jax.lax.round(x * 2.0, jax.lax.RoundingMethod.AWAY_FROM_ZERO),
+            jnp.floor(x), jnp.ceil(x), jnp.sign(x), jnp.clip(x, -0.3, 0.4), i.astype(x.dtype),
+            jax.lax.select_n(jnp.clip(i, 0, 2), x, y, x * y), x ** -3, jnp.where((x > 0) & ~(y > 0), x, y),
+            branch, looped, jnp.arctan2(x, y), jnp.exp(-x * x))
+
+
+def test_translated_primitives_equal_jax():
+    casadi = pytest.importorskip("casadi")
+    x = np.concatenate([np.array([0.25, 0.75, 1.25, -0.25, -0.75, 0.5, -1.5, 0.2499999999999999]),
+                        np.random.default_rng(0).uniform(-2, 2, 200)])
+    y = np.random.default_rng(1).uniform(-2, 2, x.size)
+    x[x == 0] = 0.1
+    expected = [np.asarray(e) for e in jax.vmap(_primitive_zoo)(x, y)]
+    closed = jax.make_jaxpr(_primitive_zoo)(0.0, 0.0)
+    outs = export.evaluate_jaxpr(closed, [x, y], export.NumpyBackend())
+    for k, (out, exp) in enumerate(zip(outs, expected, strict=True)):
+        np.testing.assert_allclose(np.broadcast_to(out, exp.shape), exp, rtol=1e-15, atol=0, err_msg=str(k))
+    fn = export.casadi_function(closed, "zoo", (1, 1), (1,) * len(expected))
+    for j in range(x.size):
+        values = [float(v) for v in fn(x[j], y[j])]
+        np.testing.assert_allclose(values, [e[j] for e in expected], rtol=1e-15, atol=0, err_msg=str(j))
+    assert casadi is not None

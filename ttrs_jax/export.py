@@ -227,7 +227,7 @@ def _round(ops, x, method):
     d = ops.sub(x, f)
     up = ops.add(f, 1.0)
     if int(method) == 1:  # TO_NEAREST_EVEN
-        even = ops.eq(ops.rem(f, 2.0), 0.0)
+        even = ops.eq(ops.mul(ops.floor(ops.mul(f, 0.5)), 2.0), f)  # exact; fmod is a slow call
         tie = ops.if_else(even, f, up)
     else:  # AWAY_FROM_ZERO
         tie = ops.if_else(ops.ge(x, 0.0), up, f)
