@@ -69,10 +69,10 @@ def _check_equal(table, reference, rtol=1e-12):
                                    rtol=rtol, atol=1e-12, err_msg=name)
 
 
-def _check_manifest(out_dir, shards, n_rows):
-    """Every entry ok; checksums recomputed here from the files; the outputs' rows."""
+def _check_manifest(out_dir, shards, n_rows, complete=True):
+    """The entries of ``shards`` ok; checksums recomputed here from the files; the outputs' rows."""
     manifest = json.loads((out_dir / "manifest.json").read_text())
-    assert manifest["complete"] is True
+    assert manifest["complete"] is complete
     for path in shards:
         e = manifest["tasks"][path.stem]
         assert e["status"] == "ok" and e["rows"] == n_rows
@@ -375,7 +375,7 @@ def test_cluster_equals_in_process_and_survives_a_killed_worker(tmp_path, cluste
     key, victim = (counter / "killed").read_text().split()
     killed = next(p.stem for p in shards + [Path(b) for b in bad] if f"ttrs-{p.stem}-" in key)
     assert sorted(s.failed) == bad and len(s.computed) == 8
-    manifest = _check_manifest(out, shards, N_TRAJ)
+    manifest = _check_manifest(out, shards, N_TRAJ, complete=False)  # the bad shards failed
     assert killed in manifest["tasks"] and manifest["tasks"][killed]["worker"] != victim
     robot = tj.load_robot(ROBOT_FILE)
     rows = set()

@@ -388,10 +388,12 @@ def _execute(client, tasks: list[Task], out_dir: str | os.PathLike, header: dict
                     entry = {"shard": task.shard, "input": task.input, **task.identity, "status": "failed",
                              "error": f"{type(e).__name__}: {_one_line(e)}", "error_type": type(e).__name__,
                              "finished": _utc_now()}
+                # Released at once: a result held on a worker that dies later would be recomputed.
+                future.release()
                 record({"name": task.name, **entry})
     except BaseException:  # Ctrl-C: cancel the rest, record what finished, leave no temporaries
         if futures:
-            client.cancel(futures)
+            client.cancel([f for f in futures if f.status == "pending"])
         _write_manifest(out_dir, header, entries, complete=False)
         _remove_temporaries(out_dir, todo)
         raise
