@@ -8,7 +8,8 @@ controller would see).
 The paper's robot with friction (Coulomb 1 N, viscous 2 N s/m per actuator) is exported to
 benchmarks/build/export/ (float64 and float32), compiled with the README's ``cc -O2 -std=c99`` and
 with ``-O3 -march=native``, and each function is timed by a C driver: ``N`` samples in memory, the
-loop over them repeated until ``--min-time`` s, best of 5 (clock_gettime, one thread). Pose form:
+loop over them repeated until ``--min-time`` s, best of ``--runs`` (clock_gettime, one thread;
+the best of many short runs is the least disturbed by other jobs on a shared machine). Pose form:
 random workspace samples (bench_common.random_samples). Joint forms and forward kinematics: the
 paper's helix at 1 kHz (4713 samples, consecutive, so the warm start is the previous cycle's).
 """
@@ -39,14 +40,14 @@ typedef REAL real;
 static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
 
 int main(int argc, char **argv) {
-  if (argc < 5) { fprintf(stderr, "usage: %s form n min_time in.bin\n", argv[0]); return 2; }
-  int form = atoi(argv[1]); long n = atol(argv[2]); double min_time = atof(argv[3]);
+  if (argc < 6) { fprintf(stderr, "usage: %s form n min_time runs in.bin\n", argv[0]); return 2; }
+  int form = atoi(argv[1]); long n = atol(argv[2]); double min_time = atof(argv[3]); int runs = atoi(argv[4]);
   real *in = malloc(sizeof(real) * 18 * n), *out = malloc(sizeof(real) * 6 * n), u[3], pose[6];
-  FILE *f = fopen(argv[4], "rb");
+  FILE *f = fopen(argv[5], "rb");
   if (!f || fread(in, sizeof(real), 18 * n, f) != (size_t)(18 * n)) { fprintf(stderr, "bad input\n"); return 1; }
   fclose(f);
   double best = 1e30; long bad = 0;
-  for (int r = 0; r < 5; ++r) {
+  for (int r = 0; r < runs; ++r) {
     long calls = 0; double t0 = now(), dt;
     do {
       if (form == 3) ttrs_forward_kinematics(in, NULL, pose, u);  /* warm state at sample 0 */
@@ -80,10 +81,10 @@ def build(folder: Path, float32: bool, flags: list[str]) -> Path:
     return exe
 
 
-def time_form(exe: Path, form: str, inputs: np.ndarray, min_time: float) -> tuple[float, int]:
+def time_form(exe: Path, form: str, inputs: np.ndarray, min_time: float, runs: int) -> tuple[float, int]:
     src = exe.parent / f"in_{form}.bin"
     inputs.tofile(src)
-    out = subprocess.run([str(exe), str(FORMS[form]), str(inputs.shape[0]), str(min_time), str(src)],
+    out = subprocess.run([str(exe), str(FORMS[form]), str(inputs.shape[0]), str(min_time), str(runs), str(src)],
                          check=True, capture_output=True, text=True).stdout.split()
     src.unlink()
     return float(out[out.index("ns_per_call") + 1]), int(out[out.index("invalid") + 1])
@@ -92,7 +93,8 @@ def time_form(exe: Path, form: str, inputs: np.ndarray, min_time: float) -> tupl
 def main():
     parser = argparse.ArgumentParser()
     parser.add_argument("--samples", type=int, default=10_000)
-    parser.add_argument("--min-time", type=float, default=0.3)
+    parser.add_argument("--min-time", type=float, default=0.05)
+    parser.add_argument("--runs", type=int, default=20)
     parser.add_argument("--batch-n", type=int, default=100_000)
     parser.add_argument("--json")
     args = parser.parse_args()
@@ -132,7 +134,7 @@ def main():
                 if float32 and form != "pose":
                     continue
                 inputs = pose_inputs if form == "pose" else joint_inputs
-                ns, invalid = time_form(exe, form, np.ascontiguousarray(inputs, dtype), args.min_time)
+                ns, invalid = time_form(exe, form, np.ascontiguousarray(inputs, dtype), args.min_time, args.runs)
                 row = {"real": dtype.__name__, "flags": " ".join(flags), "form": form, "ns_per_call": ns,
                        "invalid": invalid, "export_s": round(t_export, 2), "cc_s": round(t_cc, 2)}
                 report["rows"].append(row)
@@ -142,10 +144,10 @@ def main():
     n = args.batch_n
     bp, bd, bdd = random_samples(n, seed=1)
     batch = tj.batch_inverse_dynamics
-    rate = n / best_time(lambda: np.asarray(batch(robot, bp, bd, bdd)), repeats=3, min_time=args.min_time)
+    rate = n / best_time(lambda: np.asarray(batch(robot, bp, bd, bdd)), repeats=5, min_time=0.3)
     single = jax.jit(tj.inverse_dynamics)
-    one = best_time(lambda: single(robot, poses[0], dots[0], ddots[0]).block_until_ready(), repeats=3,
-                    min_time=args.min_time)
+    one = best_time(lambda: single(robot, poses[0], dots[0], ddots[0]).block_until_ready(), repeats=5,
+                    min_time=0.3)
     report["batch_inverse_dynamics_evals_per_s"] = rate
     report["jit_single_sample_us"] = 1e6 * one
     print(f"batch_inverse_dynamics N={n}: {rate / 1e6:.2f} M evals/s on {os.cpu_count()} cores; "
