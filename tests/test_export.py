@@ -210,6 +210,7 @@ def test_validity_codes_agree_on_invalid_samples(robot, lib64, invalid_samples):
     assert np.all(np.isfinite(forces[codes != 5]))
 
 
+@pytest.mark.slow  # its own export and compilation (about 20 s)
 @needs_cc
 def test_pose_form_float32(robot, lib32, samples, invalid_samples):
     poses, dots, ddots, ref = samples
@@ -409,6 +410,7 @@ def test_failed_export_leaves_no_partial_folder(robot, tmp_path, monkeypatch):
     assert (old / "ttrs_model.c").read_text() == "previous"
 
 
+@pytest.mark.slow  # its own export and compilation (about 20 s)
 @needs_cc
 def test_cli_export_c(tmp_path, capsys):
     from ttrs_jax.cli import main
