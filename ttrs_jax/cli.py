@@ -61,7 +61,7 @@ def spline_derivative(path, t, poses, order: int, where: str = ""):
     return values
 
 
-def _read_trajectory_csv(path):
+def read_trajectory_csv(path):
     """(t, poses, pose_dots, pose_ddots) from a CSV; derivatives by cubic spline when absent.
     Poses, speeds and accelerations beyond :mod:`ttrs_jax.limits` are errors naming the line."""
     from .checks import POSE_DDOT_COLUMNS, POSE_DOT_COLUMNS
@@ -167,7 +167,7 @@ def _simulate(args) -> int:
         source = "helix"
         result = padded_dynamics(robot, t)
     else:
-        t, poses, pose_dots, pose_ddots = _read_trajectory_csv(args.trajectory)
+        t, poses, pose_dots, pose_ddots = read_trajectory_csv(args.trajectory)
         source = args.trajectory
         result = padded_dynamics(robot, t, (poses, pose_dots, pose_ddots))
     check_results(result, t, source)
