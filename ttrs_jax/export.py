@@ -125,7 +125,12 @@ class NumpyBackend:
 
 
 class CasadiBackend:
-    """Per-sample values as CasADi SX scalars (then generated as C by :func:`export_c`)."""
+    """Per-sample values as CasADi SX scalars (then generated as C by :func:`export_c`).
+
+    Equal to JAX for finite values. NaN is not propagated as in JAX (``max``/``min`` are C's
+    ``fmax``/``fmin``, and CasADi folds ``x == x`` to 1 and ``0 * x`` to 0): the exported functions
+    test their inputs for NaN and infinity first (:attr:`ValidityCode.NONFINITE_INPUT`).
+    """
 
     def __init__(self):
         import casadi as ca
@@ -299,9 +304,8 @@ def _translate_eqn(eqn, vals, flags, ops):
             raise _unsupported(eqn, f" (dtype {_dtype(v)})")
     x = [ops.lift(a) for a in vals]
     if name in _BINARY:
-        if name == "rem" or any(_kind(_dtype(v)) in "iu" for v in eqn.invars):
-            if name in ("div", "rem") and any(_kind(_dtype(v)) in "iu" for v in eqn.invars):
-                raise _unsupported(eqn, " (integer division)")
+        if name in ("div", "rem") and any(_kind(_dtype(v)) in "iu" for v in eqn.invars):
+            raise _unsupported(eqn, " (integer division)")
         return [getattr(ops, _BINARY[name])(*x)]
     if name in _UNARY:
         return [getattr(ops, _UNARY[name])(x[0])]
@@ -618,8 +622,8 @@ C_API = _c_api(ExportOptions("ttrs", "double", DEFAULT_FK_ITERATIONS, DEFAULT_WA
 
 def _robot_summary(robot: Robot) -> list[str]:
     def fmt(x):
-        a = np.atleast_1d(np.asarray(x, dtype=float))
-        return ", ".join(repr(float(v)) for v in a)
+        a = np.atleast_1d(np.asarray(x))  # shortest repr in the exported precision
+        return ", ".join(np.format_float_positional(v, unique=True, trim="-") for v in a)
 
     return [
         f"g = {fmt(robot.gravity)} m/s^2; R = {fmt(robot.base_radius)} m, l = {fmt(robot.rod_length)} m, "
