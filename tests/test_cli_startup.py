@@ -26,7 +26,7 @@ from ttrs_jax.compile_cache import (
     enable_compilation_cache,
     padded_length,
 )
-from ttrs_jax.lazy import lazy_exports
+from ttrs_jax.lazy import exported_from, lazy_exports
 
 HEAVY = ("jax", "jaxlib", "scipy", "casadi", "matplotlib")
 PACKAGES = (ttrs_jax, identification, trajopt)
@@ -90,7 +90,7 @@ def test_every_exported_name_resolves_to_its_definition(package):
     assert package.__all__ == sorted(set(package.__all__))
     for name in package.__all__:
         value = getattr(package, name)
-        origin = importlib.import_module(package._lazy_origins[name])
+        origin = importlib.import_module(exported_from(package, name))
         assert value is getattr(origin, name), name
         assert name in dir(package)
     namespace = {}

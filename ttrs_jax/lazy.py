@@ -37,6 +37,12 @@ class _LazyPackage(types.ModuleType):
         super().__setattr__(name, value)
 
 
+def exported_from(package: types.ModuleType, name: str) -> str:
+    """The module that defines the re-exported ``name`` of a :func:`lazy_exports` package
+    (KeyError when the package does not re-export it)."""
+    return package.__dict__["_lazy_origins"][name]
+
+
 def lazy_exports(
     package: str, exports: Mapping[str, Sequence[str]]
 ) -> tuple[Callable[[str], object], Callable[[], list[str]], list[str]]:
