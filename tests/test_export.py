@@ -465,3 +465,48 @@ def test_translated_primitives_equal_jax():
         values = [float(v) for v in fn(x[j], y[j])]
         np.testing.assert_allclose(values, [e[j] for e in expected], rtol=1e-15, atol=0, err_msg=str(j))
     assert casadi is not None
+
+
+THREADS = r"""#define _POSIX_C_SOURCE 200112L
+#include <math.h>
+#include <pthread.h>
+#include <stdio.h>
+#include "ttrs_model.h"
+#define N 2000
+typedef struct { double q0, Q[N][6]; double u[3]; int bad; } job;
+static void *track(void *arg) {  /* a slow sine on q1..q6 around a valid configuration, warm state per job */
+  job *j = arg; int i, k;
+  double pose[6] = {0, 0, 0.45, 0, 0, 0}, v[6] = {0}, a[6] = {0}, q[6], Q[6];
+  for (i = 0; i < N; ++i) {
+    for (k = 0; k < 6; ++k) q[k] = (k < 3 ? 0.0 : 0.3) + j->q0 * sin(0.001 * i + k);
+    if (i == 0 && ttrs_forward_kinematics(q, NULL, pose, j->u) != 0) j->bad++;
+    if (ttrs_inverse_dynamics_joints_warm(q, v, a, j->u, Q) != 0) j->bad++;
+    for (k = 0; k < 6; ++k) j->Q[i][k] = Q[k];
+  }
+  return NULL;
+}
+static job jobs[4];
+int main(void) {
+  pthread_t t[4]; int r, i, k;
+  for (r = 0; r < 4; ++r) { jobs[r].q0 = 0.002 * (r % 2 + 1); jobs[r].bad = 0; }
+  for (r = 0; r < 2; ++r) track(&jobs[r]);                        /* sequential: reference */
+  for (r = 2; r < 4; ++r) pthread_create(&t[r], NULL, track, &jobs[r]);   /* concurrent */
+  for (r = 2; r < 4; ++r) pthread_join(t[r], NULL);
+  for (r = 0; r < 4; ++r) if (jobs[r].bad) { printf("invalid samples in job %d\n", r); return 1; }
+  for (r = 0; r < 2; ++r) for (i = 0; i < N; ++i) for (k = 0; k < 6; ++k)
+    if (jobs[r].Q[i][k] != jobs[r + 2].Q[i][k]) { printf("job %d differs at %d\n", r, i); return 1; }
+  printf("ok\n");
+  return 0;
+}
+"""
+
+
+@needs_cc
+def test_concurrent_calls_equal_sequential_ones(lib64):
+    """Reentrant: two threads, each with its own warm state, get the sequential results bit for bit."""
+    (lib64.folder / "threads.c").write_text(THREADS)
+    exe = lib64.folder / "threads"
+    subprocess.run([CC, *CFLAGS, "-pthread", "-o", str(exe), str(lib64.folder / "threads.c"),
+                    str(lib64.folder / "ttrs_model.c"), "-lm"], check=True, capture_output=True)
+    done = subprocess.run([str(exe)], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout == "ok\n", done.stdout
