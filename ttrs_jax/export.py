@@ -277,7 +277,7 @@ def _translate_eqn(eqn, vals, flags, ops):
             return _evaluate(branches[k].jaxpr, branches[k].consts, vals[1:], flags[1:], ops)
         results = [_evaluate(b.jaxpr, b.consts, vals[1:], flags[1:], ops) for b in branches]
         index = ops.lift(vals[0])
-        return [_select(ops, index, [lift_any(ops, r[j]) for r in results]) for j in range(len(results[0]))]
+        return [_select(ops, index, [_lift_any(ops, r[j]) for r in results]) for j in range(len(results[0]))]
     if name == "scan":
         return _scan(eqn, vals, flags, ops)
     if name == "while":
@@ -338,7 +338,7 @@ def _translate_eqn(eqn, vals, flags, ops):
     raise _unsupported(eqn)
 
 
-def lift_any(ops, x):
+def _lift_any(ops, x):
     """``ops.lift`` of a value that may be a packed complex pair."""
     return _Complex(ops.lift(x.re), ops.lift(x.im)) if isinstance(x, _Complex) else ops.lift(x)
 
