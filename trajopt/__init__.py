@@ -22,6 +22,7 @@ _EXPORTS = {
         "sample_times",
         "solve_within_limits",
     ),
-    ".timing": ("TimingSolution", "minimize_peak", "minimize_time", "timing_nlp"),
+    ".reachability": ("BatchTiming", "Reachability", "batch_minimize_time", "time_optimal_scaling"),
+    ".timing": ("TimingSolution", "minimize_peak", "minimize_time", "path_coefficients", "timing_nlp"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

@@ -30,6 +30,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 B_CAP = 1e12
 """Upper bound on b = sdot^2 [1/s^2] where nothing else bounds it (a stage without force rows)."""
@@ -327,7 +328,160 @@ def velocity_cap(rates, max_velocity):
     """[P] bound on b = sdot^2 from |dq_j/ds| sdot <= v_j: min_j v_j^2 / (dq_j/ds)^2 (B_CAP where
     no joint moves). rates: [P, 6] dq_j/ds [m]; max_velocity: [6] [m/s] (inf: no limit)."""
     r2 = rates**2
-    v2 = jnp.broadcast_to(jnp.minimum(jnp.asarray(max_velocity, dtype=rates.dtype) ** 2, B_CAP), r2.shape)
-    ok = r2 * B_CAP > v2
+    v = jnp.broadcast_to(jnp.asarray(max_velocity, dtype=rates.dtype), r2.shape)
+    limited = v < B_CAP
+    v2 = jnp.where(limited, v, 1.0) ** 2
+    ok = limited & (r2 * B_CAP > v2)
     cap = jnp.where(ok, _safe_divide(v2, r2, ok), B_CAP)
     return jnp.minimum(cap.min(axis=-1), B_CAP)
+
+
+def coulomb_spread(rates, coulomb):
+    """[N, 3, n] |coulomb_j| on the intervals where dq_j/ds changes sign or vanishes, else 0 (the
+    rule of :func:`trajopt.timing.timing_nlp`). rates: [2N + 1, n] dq_j/ds at the points."""
+    per = per_check(rates)
+    scale = jnp.abs(rates).max(axis=0) + 1e-300
+    switches = (per.min(axis=1) <= 1e-9 * scale) & (per.max(axis=1) >= -1e-9 * scale)
+    return jnp.broadcast_to(jnp.where(switches, jnp.abs(coulomb), 0.0)[:, None, :], per.shape)
+
+
+class BatchTiming(NamedTuple):
+    """Result of :func:`batch_minimize_time` for n paths (NumPy arrays, leading axis n).
+
+    duration: [n] minimum time [s] (inf where infeasible). feasible: [n] bool. failed_stage: [n]
+    the node whose controllable set is empty (-1: none). valid: [n] bool, every point of the path
+    in the workspace and away from singularities; first_invalid: [n] index of the first invalid
+    point of the 2N + 1 (-1: none). converged: [n] the friction iteration converged (True without
+    friction). iterations: [n] friction iterations. b: [n, N + 1], a: [n, N] the profiles
+    [1/s^2]. peak: [n] max |Q_j| at the checks over the limited actuators, friction included [N].
+    """
+
+    duration: np.ndarray
+    feasible: np.ndarray
+    failed_stage: np.ndarray
+    valid: np.ndarray
+    first_invalid: np.ndarray
+    converged: np.ndarray
+    iterations: np.ndarray
+    b: np.ndarray
+    a: np.ndarray
+    peak: np.ndarray
+
+    def reasons(self) -> list[str]:
+        """One line per path: "ok", or why it has no time scaling."""
+        nodes = self.a.shape[1]
+        out = []
+        for i in range(self.duration.shape[0]):
+            if not self.valid[i]:
+                point = int(self.first_invalid[i])
+                out.append(f"the path leaves the workspace or meets a singularity at s = "
+                           f"{point / (2 * nodes):.4g}")
+            elif not self.converged[i]:
+                out.append(f"the friction iteration did not converge in {int(self.iterations[i])} "
+                           "iterations")
+            elif not self.feasible[i]:
+                k = int(self.failed_stage[i])
+                out.append(f"the force limits admit no motion: the controllable set is empty at "
+                           f"node {k} (s = {k / nodes:.4g})")
+            else:
+                out.append("ok")
+        return out
+
+
+_BATCH: dict = {}
+
+
+def _batch_chunk(treedef, nodes: int, actuators: tuple[int, ...], friction: bool):
+    """The map_chunked function for one path type and problem size (cached: one compilation)."""
+    key = (treedef, nodes, actuators, friction)
+    if key not in _BATCH:
+        from .path_dynamics import path_dynamics
+
+        idx = jnp.asarray(actuators) - 1
+
+        def one(robot, leaves, limits, max_velocity):
+            path = jax.tree_util.tree_unflatten(treedef, leaves)
+            s = jnp.linspace(0.0, 1.0, 2 * nodes + 1, dtype=limits.dtype)
+            dyn = jax.vmap(path_dynamics, (None, None, 0))(robot, path, s)
+            valid = dyn.valid & jnp.all(jnp.isfinite(dyn.m) & jnp.isfinite(dyn.c)
+                                        & jnp.isfinite(dyn.g), axis=1)
+            clean = jax.tree_util.tree_map(lambda v: jnp.where(valid[:, None], v, 0.0),
+                                           (dyn.m, dyn.c, dyn.g, dyn.joint_rates))
+            m, c, g, rates = clean
+            m, c, g = m[:, idx], c[:, idx], g[:, idx]
+            cap = velocity_cap(rates, max_velocity)
+            if friction:
+                coulomb = robot.coulomb_friction[idx]
+                fr = Friction(per_check(rates[:, idx]), coulomb, robot.viscous_friction[idx],
+                              robot.friction_smoothing_velocity,
+                              coulomb_spread(rates[:, idx], coulomb))
+                out = time_optimal_scaling_with_friction(m, c, g, -limits, limits, fr, cap)
+            else:
+                out = time_optimal_scaling(m, c, g, -limits, limits, cap)
+            theta = jnp.asarray([0.0, 1.0, 2.0], dtype=m.dtype)
+            bb = out.b[:-1, None] + theta * out.a[:, None] / nodes
+            q = per_check(m) * out.a[:, None, None] + per_check(c) * bb[..., None] + per_check(g)
+            if friction:
+                q = jnp.abs(q + friction_forces(fr, check_speeds(out.b, out.a, 1.0 / nodes))) + fr.spread
+            all_valid = valid.all()
+            first = jnp.where(all_valid, -1, jnp.argmin(valid))
+            return BatchTiming(jnp.where(all_valid, out.duration, jnp.inf), out.feasible & all_valid,
+                               out.failed_stage, all_valid, first, out.converged, out.iterations,
+                               out.b, out.a, jnp.abs(q).max())
+
+        def chunk(robot, *batched):
+            *leaves, limits, max_velocity = batched
+            return jax.vmap(one, (None, 0, 0, 0))(robot, leaves, limits, max_velocity)
+
+        _BATCH[key] = chunk
+    return _BATCH[key]
+
+
+def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: int = 200,
+                        velocity_limits=None, *, chunk_size: int | None = None,
+                        devices=None) -> BatchTiming:
+    """Minimum-time, rest-to-rest time scaling of a batch of paths in one call (:class:`BatchTiming`).
+
+    paths: one path pytree whose leaves have a leading axis n (e.g. n :class:`trajopt.SplinePath`
+    with the same number of waypoints, stacked). force_limits: |Q_j| <= Q_max_j [N] on the
+    1-based ``actuators``, [n_act] for all paths or [n, n_act] per path. velocity_limits: optional
+    |qdot_j| <= v_j [m/s] on q1..q6, [6] or [n, 6]. The paths are streamed through every local
+    device in chunks of ``chunk_size`` paths (:func:`ttrs_jax.batch.map_chunked`); each is the
+    same computation as :func:`trajopt.minimize_time` with ``method="reachability"`` (the
+    coefficients m, c, g computed on the device). Nothing raises for an infeasible or invalid
+    path: see ``feasible``, ``valid`` and :meth:`BatchTiming.reasons`.
+    """
+    from ttrs_jax.batch import map_chunked, robot_dtype
+    from ttrs_jax.errors import InputError
+
+    actuators = tuple(int(j) for j in actuators)
+    if not actuators or any(j < 1 or j > 6 for j in actuators) or len(set(actuators)) != len(actuators):
+        raise InputError(f"actuators must be distinct numbers 1..6, got {list(actuators)}")
+    if int(nodes) < 2:
+        raise InputError(f"nodes must be >= 2, got {nodes}")
+    leaves, treedef = jax.tree_util.tree_flatten(paths)
+    if not leaves or any(np.ndim(v) < 1 for v in leaves):
+        raise InputError("paths: every leaf needs a leading batch axis")
+    n = int(np.shape(leaves[0])[0])
+    if n < 1 or any(int(np.shape(v)[0]) != n for v in leaves):
+        raise InputError("paths: the leaves disagree on the number of paths")
+    limits = np.asarray(force_limits, dtype=float)
+    limits = np.broadcast_to(limits, (n, len(actuators))) if limits.ndim <= 1 else limits
+    if limits.shape != (n, len(actuators)):
+        raise InputError(f"force limits: expected [{len(actuators)}] or [{n}, {len(actuators)}], got "
+                         f"shape {np.shape(force_limits)}")
+    if not np.all(np.isfinite(limits) & (limits > 0)):
+        raise InputError("force limits must be finite and > 0")
+    vel = np.full(6, np.inf) if velocity_limits is None else np.asarray(velocity_limits, dtype=float)
+    vel = np.broadcast_to(vel, (n, 6)) if vel.ndim <= 1 else vel
+    if vel.shape != (n, 6) or not np.all(vel > 0) or np.any(np.isnan(vel)):
+        raise InputError(f"velocity limits: expected [6] or [{n}, 6] values > 0, got shape "
+                         f"{np.shape(velocity_limits)}")
+    friction = bool(np.any(np.asarray(robot.coulomb_friction) != 0)
+                    or np.any(np.asarray(robot.viscous_friction) != 0))
+    fn = _batch_chunk(treedef, int(nodes), actuators, friction)
+    if chunk_size is None:
+        chunk_size = max(16, (1 << 16) // int(nodes))
+    dtype = robot_dtype(robot)
+    batched = [np.asarray(v) for v in leaves] + [limits, np.minimum(vel, 1e300)]
+    return map_chunked(fn, batched, (robot,), chunk_size=chunk_size, devices=devices, dtype=dtype)

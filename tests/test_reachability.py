@@ -1,0 +1,264 @@
+"""Reachability-analysis time scaling (trajopt.reachability): feasibility by direct inverse
+dynamics, optimality against the convex IPOPT solution and TOPP-RA, batch == loop of singles,
+the dual minimum peak, friction, velocity limits, gradients against finite differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import trajopt as to
+import ttrs_jax as tj
+from trajopt import reachability as reach
+from trajopt.path_dynamics import frictionless, path_dynamics
+from trajopt.sampling import sample_solution
+from ttrs_jax.errors import InputError
+
+HELIX = to.HelixPath()
+LIMITS = [8.0, 8.0, 8.0]
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return tj.paper_robot()
+
+
+def _waypoints(seed, n=5):
+    """Random waypoints of a motion with rotations inside the paper robot's workspace."""
+    rng = np.random.default_rng(seed)
+    return np.column_stack([rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n),
+                            0.5 + rng.uniform(-0.05, 0.05, n), rng.uniform(-0.1, 0.1, n),
+                            rng.uniform(-0.1, 0.1, n), rng.uniform(-0.1, 0.1, n)])
+
+
+def _paths():
+    return [("helix", HELIX)] + [(f"spline {i}", to.spline_path(_waypoints(i))) for i in range(2)]
+
+
+@jax.jit
+def _direct_check_forces(robot, path, b, a):
+    """Inverse dynamics (not the m, c, g model) of the profile at every interval's 3 checks:
+    s = s_k + theta ds / 2, sdot^2 = b_k + theta ds a_k, sddot = a_k. [N, 3, 6]."""
+    rigid = frictionless(robot)
+    n = a.shape[0]
+    theta = jnp.arange(3.0)
+    s = (jnp.arange(n)[:, None] + theta / 2) / n
+    bb = b[:-1, None] + theta * a[:, None] / n
+
+    def one(s1, b1, a1):
+        pose, d1, d2 = to.path_derivatives(path, s1)
+        return tj.inverse_dynamics(rigid, pose, d1 * jnp.sqrt(jnp.maximum(b1, 0.0)), d1 * a1 + d2 * b1)
+
+    return jax.vmap(jax.vmap(one))(s, bb, jnp.broadcast_to(a[:, None], bb.shape))
+
+
+@pytest.mark.parametrize("name, path", _paths()[:2])
+def test_minimum_time_meets_the_limits_with_one_active(robot, name, path):
+    """Brute force: the forces of the output profile, recomputed by inverse dynamics at every
+    check, are within the limits, and the largest is at the limit (else it could go faster)."""
+    sol = to.minimize_time(robot, path, LIMITS, (1, 2, 3), nodes=60)
+    q = np.asarray(_direct_check_forces(robot, path, jnp.asarray(sol.b), jnp.asarray(sol.a)))
+    ratio = np.abs(q[..., :3]) / np.asarray(LIMITS)
+    assert ratio.max() <= 1 + 1e-9
+    assert ratio.max() > 1 - 1e-9
+    assert sol.b[0] == 0 and sol.b[-1] == 0 and np.all(sol.b[1:-1] > 0)
+    np.testing.assert_allclose(np.diff(sol.b), 2 * sol.a / 60, atol=1e-12)
+    assert sol.method == "reachability" and sol.peak == pytest.approx(8.0, rel=1e-9)
+
+
+SLOW_SPLINES = [pytest.param(*p, marks=pytest.mark.slow) for p in _paths()[1:]]
+
+
+@pytest.mark.parametrize("name, path", _paths()[:1] + SLOW_SPLINES)
+def test_minimum_time_matches_ipopt(robot, name, path):
+    """Same discretisation, same constraints: the greedy profile is TOPP-RA's, optimal where the
+    stage polygons are lattices; near zero-inertia points (|c| > |m| / 2 ds) it is not, by
+    O(ds^3) relative (measured 2e-7 .. 7e-6 at N = 200; benchmarks/results.md)."""
+    fast = to.minimize_time(robot, path, LIMITS, (1, 2, 3), nodes=200)
+    ref = to.minimize_time(robot, path, LIMITS, (1, 2, 3), nodes=200, method="ipopt")
+    assert fast.duration >= ref.duration * (1 - 1e-9)  # IPOPT's is the global optimum
+    assert fast.duration == pytest.approx(ref.duration, rel=2e-5)
+
+
+@pytest.mark.parametrize("name, path", _paths()[:1] + SLOW_SPLINES[1:])
+def test_minimum_peak_matches_ipopt(robot, name, path):
+    """The dual (bisection on z of minimum time) against the convex minimum-peak NLP."""
+    duration = 1.2 * to.minimize_time(robot, path, LIMITS, (1, 2, 3), nodes=200).duration
+    fast = to.minimize_peak(robot, path, duration, (1, 2, 3), nodes=200)
+    ref = to.minimize_peak(robot, path, duration, (1, 2, 3), nodes=200, method="ipopt")
+    assert fast.peak == pytest.approx(ref.peak, rel=1e-4)
+    assert fast.duration == pytest.approx(duration, rel=1e-9)
+    assert fast.time_multiplier == pytest.approx(ref.time_multiplier, rel=1e-2)
+    # the 1 kHz motion lasts exactly T and stays within O(ds^2) of the peak
+    out = sample_solution(robot, path, fast)
+    assert out.t[-1] == duration
+    assert out.peak((1, 2, 3)) < fast.peak * (1 + 1e-3)
+
+
+def _rows_constraint(m, c, g, lower, upper):
+    """A toppra LinearConstraint with exactly the reachability rows p u + q x <= h of every
+    stage (collocation: stage i's constraint on (u_i, x_i)), so toppra solves the same problem."""
+    from toppra.constraint import LinearConstraint
+
+    n = (m.shape[0] - 1) // 2
+    rows = reach.stage_rows(*(jnp.asarray(v) for v in (m, c, g)), lower, upper,
+                            jnp.full(m.shape[0], reach.B_CAP), 1.0 / n)
+    p = np.concatenate([rows.upper_p, rows.lower_p], axis=1)
+    q = np.concatenate([rows.upper_q, rows.lower_q], axis=1)
+    h = np.concatenate([rows.upper_h, rows.lower_h], axis=1)
+    zero = np.zeros((1, p.shape[1]))
+    p, q, h = (np.concatenate([v, zero]) for v in (p, q, h))
+    h[-1] = 1.0
+
+    class Rows(LinearConstraint):
+        def __init__(self):
+            super().__init__()
+            self.identical = True
+
+        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
+            return p, q, -h, np.eye(p.shape[1]), np.zeros(p.shape[1]), None, None
+
+    return Rows()
+
+
+def test_same_rows_give_toppras_profile(robot):
+    """TOPP-RA 0.6 (seidel) fed the same stage rows returns the same profile."""
+    toppra = pytest.importorskip("toppra")
+    n = 100
+    m, c, g, _ = to.path_coefficients(robot, HELIX, n)
+    m, c, g = m[:, :3], c[:, :3], g[:, :3]
+    lim = np.asarray(LIMITS)
+    ours = jax.jit(reach.time_optimal_scaling)(*(jnp.asarray(v) for v in (m, c, g)), -lim, lim)
+    grid = np.linspace(0, 1, n + 1)
+    dummy = toppra.SplineInterpolator(grid, np.zeros((n + 1, 1)))
+    algo = toppra.algorithm.TOPPRA([_rows_constraint(m, c, g, -lim, lim)], dummy, gridpoints=grid,
+                                   solver_wrapper="seidel")
+    _, sd, _ = algo.compute_parameterization(0, 0)  # (sddot [N], sdot [N + 1], extra)
+    np.testing.assert_allclose(np.asarray(ours.b), sd**2, rtol=1e-6, atol=1e-9)
+
+
+def test_batch_equals_a_loop_of_single_paths(robot):
+    waypoints = [_waypoints(i) for i in range(3)]
+    paths = [to.spline_path(w) for w in waypoints]
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+    limits = np.array([[8.0, 8.0, 8.0], [6.0, 7.0, 8.0], [0.5, 0.5, 0.5]])
+    out = to.batch_minimize_time(robot, stacked, limits, nodes=40)
+    for i, path in enumerate(paths[:2]):
+        single = to.minimize_time(robot, path, limits[i], nodes=40)
+        assert out.duration[i] == pytest.approx(single.duration, rel=1e-12)
+        np.testing.assert_allclose(out.b[i], single.b, rtol=1e-12, atol=1e-14)
+        assert out.peak[i] == pytest.approx(single.peak, rel=1e-12)
+    assert out.feasible.tolist() == [True, True, False] and out.valid.all()
+    assert out.duration[2] == np.inf and out.failed_stage[2] >= 0
+    assert out.reasons()[:2] == ["ok", "ok"] and "controllable set is empty" in out.reasons()[2]
+    with pytest.raises(to.TimingError, match=f"empty at node {out.failed_stage[2]} "):
+        to.minimize_time(robot, paths[2], limits[2], nodes=40)
+
+
+def test_batch_reports_a_path_out_of_the_workspace(robot):
+    good, bad = _waypoints(0), _waypoints(0)
+    bad[2, 0] = 0.6
+    paths = [to.spline_path(w) for w in (good, bad)]
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+    out = to.batch_minimize_time(robot, stacked, LIMITS, nodes=40)
+    assert out.valid.tolist() == [True, False] and out.feasible.tolist() == [True, False]
+    assert "workspace" in out.reasons()[1] and np.isfinite(out.b).all()
+
+
+def test_minimum_time_falls_with_the_limits_and_stays_in_the_controllable_sets(robot):
+    m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 50))
+    scales = jnp.asarray([0.8, 1.0, 1.5, 3.0])
+    lim = jnp.asarray(LIMITS)
+    out = jax.vmap(lambda k: reach.time_optimal_scaling(m, c, g, -k * lim, k * lim))(scales)
+    assert bool(out.feasible.all())
+    assert np.all(np.diff(np.asarray(out.duration)) < 0)
+    sets = np.asarray(out.controllable)
+    assert np.all(np.asarray(out.b) <= sets[..., 1] + 1e-12)
+    assert np.all(np.asarray(out.b) >= sets[..., 0] - 1e-12)
+
+
+def test_velocity_limits_and_end_speeds(robot):
+    coef = to.path_coefficients(robot, HELIX, 60)
+    free = to.minimize_time(robot, HELIX, LIMITS, nodes=60)
+    rates = coef[3][::2]  # dq_j/ds at the nodes
+    fastest = np.max(np.abs(rates) * np.sqrt(free.b)[:, None])
+    v_max = 0.6 * fastest
+    slow = to.minimize_time(robot, HELIX, LIMITS, nodes=60, velocity_limits=v_max)
+    qdot = np.abs(rates) * np.sqrt(slow.b)[:, None]
+    assert qdot.max() <= v_max * (1 + 1e-9) and qdot.max() > v_max * (1 - 1e-6)
+    assert slow.duration > free.duration
+    moving = to.minimize_time(robot, HELIX, LIMITS, nodes=60, path_speeds=(0.2, 0.1))
+    assert moving.b[0] == pytest.approx(0.04, rel=1e-12)
+    assert moving.b[-1] == pytest.approx(0.01, rel=1e-12)
+    assert moving.duration < free.duration
+    with pytest.raises(InputError, match="reachability"):
+        to.minimize_time(robot, HELIX, LIMITS, nodes=60, velocity_limits=1.0, method="ipopt")
+
+
+def test_friction_matches_the_ipopt_local_solution(robot):
+    """Friction by iteration on the speed profile; IPOPT's local optimum of the non-convex NLP is
+    up to 0.15 % faster at N = 200 (the greedy pass is not optimal where friction's switching
+    makes stages non-lattice); both meet the limits with the friction of their own speeds."""
+    rough = robot.replace(coulomb_friction=[0.5] * 6, viscous_friction=[1.0] * 6)
+    fast = to.minimize_time(rough, HELIX, LIMITS, nodes=200)
+    ref = to.minimize_time(rough, HELIX, LIMITS, nodes=200, method="ipopt")
+    assert not fast.convex and fast.iterations > 1
+    assert fast.duration == pytest.approx(ref.duration, rel=2e-3)
+    assert fast.peak == pytest.approx(8.0, rel=1e-9)
+    out = sample_solution(rough, HELIX, fast)
+    assert out.peak((1, 2, 3)) < 8.0 * (1 + 2e-3)
+
+
+def _coefficients(robot, path, nodes=40):
+    s = jnp.linspace(0.0, 1.0, 2 * nodes + 1)
+    dyn = jax.vmap(path_dynamics, (None, None, 0))(robot, path, s)
+    return dyn.m[:, :3], dyn.c[:, :3], dyn.g[:, :3]
+
+
+_coefficients_jit = jax.jit(_coefficients)
+_coefficients_jvp = jax.jit(lambda robot, path, d_robot, d_path: jax.jvp(
+    _coefficients, (robot, path), (d_robot, d_path))[1])
+
+
+def _duration(mcg):
+    lim = jnp.asarray(LIMITS)
+    return reach.time_optimal_scaling(*mcg, -lim, lim).duration
+
+
+def test_gradients_match_finite_differences(robot):
+    """d(minimum time) / d(robot mass, path radius): reverse mode through both scans to the
+    coefficients m, c, g, chained with their forward-mode derivatives, against central finite
+    differences of the whole computation."""
+    mcg = _coefficients_jit(robot, HELIX)
+    grad_mcg = jax.jit(jax.grad(_duration))(mcg)
+    duration = jax.jit(_duration)
+    zero_robot = jax.tree_util.tree_map(jnp.zeros_like, robot)
+    zero_path = jax.tree_util.tree_map(jnp.zeros_like, HELIX)
+    cases = (("payload_mass", zero_robot.replace(payload_mass=1.0), zero_path),
+             ("radius", zero_robot, to.HelixPath(radius=1.0, height=0.0, rise=0.0, turns=0.0)))
+    for name, d_robot, d_path in cases:
+        tangent = _coefficients_jvp(robot, HELIX, d_robot, d_path)
+        derivative = sum(float(jnp.vdot(gr, t)) for gr, t in zip(grad_mcg, tangent, strict=True))
+        h = 1e-5
+
+        def at(x, name=name):
+            if name == "radius":
+                return float(duration(_coefficients_jit(robot, to.HelixPath(radius=x))))
+            return float(duration(_coefficients_jit(robot.replace(payload_mass=x), HELIX)))
+
+        value = float(getattr(robot if name == "payload_mass" else HELIX, name))
+        fd = (at(value + h * value) - at(value - h * value)) / (2 * h * value)
+        assert np.isfinite(derivative) and derivative == pytest.approx(fd, rel=1e-5)
+        assert abs(derivative) > 1e-3  # a real sensitivity, not a zero gradient
+
+
+def test_no_nan_in_gradients_when_infeasible_or_unlimited(robot):
+    m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 20))
+
+    def total(k):
+        out = reach.time_optimal_scaling(m, c, g, -k, k)
+        return out.b.sum() + jnp.where(out.feasible, out.duration, 0.0)
+
+    grad = jax.jit(jax.grad(total))
+    for k in (jnp.full(3, 0.01), jnp.full(3, 8.0), jnp.full(3, 1e9)):
+        assert np.all(np.isfinite(np.asarray(grad(k))))
