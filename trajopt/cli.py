@@ -28,10 +28,12 @@ def _numbers(text: str, name: str, kind=float) -> list:
 
 def _pose(text, name):
     """Six numbers X,Y,Z,psi,theta,phi from a comma-separated option value."""
+    from ttrs_jax.limits import MAX_POSITION
+
     v = _numbers(text, name)
     if len(v) != 6:
         raise InputError(f"{name}: a pose needs 6 numbers X,Y,Z,psi,theta,phi, got {len(v)}")
-    return v
+    return check_range(name, v, -MAX_POSITION, MAX_POSITION)
 
 
 def _six(text, name):
@@ -53,15 +55,37 @@ _RANGES = {  # option attribute: (lowest, highest, lowest excluded); lowest None
 }
 
 
+MAX_OUTPUT_SAMPLES = 2_000_000
+"""Most rows of an ``optimize`` output (duration x rate + 1; 33 min at 1 kHz)."""
+NODE_BYTES = 64 << 10
+"""Memory of one interval of the timing NLP (path dynamics, CasADi graph, IPOPT) [bytes], a bound."""
+SPLINE_BYTES = 1 << 10
+"""Memory per control point and collocation time of the spline NLPs (basis, constraint
+Jacobian of about 20 rows per time and 6 columns per control point, float64) [bytes], a bound."""
+
+
 def _check_options(args) -> None:
     """Range checks of the numeric options the command has (``_RANGES``), before any work:
-    :class:`InputError` naming the first bad one."""
+    :class:`InputError` naming the first bad one. Then the sizes they ask for (output rows,
+    intervals, control points x collocation times) against :data:`MAX_OUTPUT_SAMPLES` and the
+    memory of the machine (:func:`ttrs_jax.limits.check_size`)."""
+    from ttrs_jax.limits import check_size
 
     for attr, (low, high, above) in _RANGES.items():
         value = getattr(args, attr, None)
         if value is not None:
             low = args.control_points if low is None else low  # samples: one per control point
             check_range("--" + attr.replace("_", "-"), value, low, high, above=above)
+    if getattr(args, "duration", None) is not None:
+        rows = float(args.duration) * float(args.rate) + 1
+        check_size(f"--duration {args.duration:g} at --rate {args.rate:g}", rows, 26 * 17,
+                   max_count=MAX_OUTPUT_SAMPLES, unit="output rows")
+    if getattr(args, "nodes", None) is not None:
+        check_size(f"--nodes {args.nodes}", args.nodes, NODE_BYTES, unit="intervals")
+    if getattr(args, "control_points", None) is not None:
+        check_size(f"--control-points {args.control_points} with --samples {args.samples}",
+                   float(args.control_points) * float(args.samples), SPLINE_BYTES,
+                   unit="control points x collocation times")
 
 
 def _positive(values, name):
@@ -77,18 +101,56 @@ def _weights(args):
 
 def _free_limits(args):
     """:class:`trajopt.free.FreeLimits` from the limit options shared by ``free`` and ``excite``."""
+    from ttrs_jax.limits import MAX_POSITION
+
     from .free import FreeLimits
 
-    return FreeLimits(_six(args.stroke_min, "--stroke-min"), _six(args.stroke_max, "--stroke-max"),
-                      _six(args.max_velocity, "--max-velocity"), args.min_rod_sine,
-                      args.min_conditioning, args.max_tilt)
+    low, high = _six(args.stroke_min, "--stroke-min"), _six(args.stroke_max, "--stroke-max")
+    for name, v in (("--stroke-min", low), ("--stroke-max", high)):
+        if v is not None:
+            check_range(name, v, -MAX_POSITION, MAX_POSITION)
+    if low is not None and high is not None and np.any(np.asarray(low) >= np.asarray(high)):
+        j = int(np.argmax(np.asarray(low) >= np.asarray(high)))
+        raise InputError(f"--stroke-min {low[j]:g} >= --stroke-max {high[j]:g} for q{j + 1}")
+    return FreeLimits(low, high, _positive(_six(args.max_velocity, "--max-velocity"), "--max-velocity"),
+                      args.min_rod_sine, args.min_conditioning, args.max_tilt)
+
+
+def _check_via(robot, via, k: int, limits) -> None:
+    """Raise :class:`InputError` naming ``--via`` number ``k`` (1-based) when the pose is out of
+    reach at rest: outside the workspace margin, too close to a singularity, beyond the stroke
+    or tilt limits (as the start and end poses are checked)."""
+    import jax
+    import jax.numpy as jnp
+
+    import ttrs_jax as tj
+
+    dtype = jnp.asarray(robot.gravity).dtype
+    pose = jnp.asarray(via, dtype=dtype)
+    res = jax.jit(tj.inverse_dynamics_detailed)(robot, pose, jnp.zeros_like(pose), jnp.zeros_like(pose))
+    sines = np.asarray(res.joint_state.rod_sines, dtype=float)
+    q = np.asarray(res.joint_state.joints, dtype=float)[:6]
+    name = f"--via {','.join(f'{v:g}' for v in via)} (via pose {k})"
+    if not bool(res.valid) or np.any(sines < limits.min_rod_sine):
+        raise InputError(f"{name}: out of reach or outside the workspace margin (sin u = "
+                         f"{np.round(sines, 4).tolist()}, --min-rod-sine {limits.min_rod_sine:g})")
+    if float(res.conditioning) < limits.min_conditioning:
+        raise InputError(f"{name}: too close to a singularity (conditioning "
+                         f"{float(res.conditioning):.4g} < {limits.min_conditioning:g})")
+    for bound, bad in ((limits.stroke_min, lambda b: q < b), (limits.stroke_max, lambda b: q > b)):
+        if bound is not None and np.any(bad(np.asarray(bound))):
+            raise InputError(f"{name}: violates the stroke limits (q = {np.round(q, 4).tolist()})")
+    if limits.max_tilt is not None:
+        tilt = float(np.arccos(np.clip(np.cos(via[4]) * np.cos(via[5]), -1.0, 1.0)))
+        if tilt > limits.max_tilt:
+            raise InputError(f"{name}: tilts {tilt:.4g} rad, more than --max-tilt {limits.max_tilt:g}")
 
 
 def _write_outputs(args, traj, plot) -> None:
     """``--out`` (the trajectory CSV) and ``--plot`` (``plot(path)``): both files or neither."""
     with atomic_outputs(args.out, args.plot) as (out, figure):
         if out:
-            write_csv(out, trajectory_columns(traj))
+            write_csv(out, trajectory_columns(traj), finite=True)
         if figure:
             plot(figure)
     for path in (args.out, args.plot):
@@ -99,7 +161,18 @@ def _write_outputs(args, traj, plot) -> None:
 def _load_path(spec: str):
     from .paths import HelixPath, read_waypoints
 
-    return (HelixPath(), "helix") if spec == "helix" else (read_waypoints(spec), spec)
+    if spec == "helix":
+        return HelixPath(), "helix"
+    from ttrs_jax.io import read_csv_columns
+    from ttrs_jax.limits import MAX_POSITION, first_beyond
+
+    cols = read_csv_columns(spec, POSE_COLUMNS)
+    bad = first_beyond(np.column_stack([cols[c] for c in POSE_COLUMNS]), MAX_POSITION)
+    if bad is not None:
+        c = POSE_COLUMNS[bad[1]]
+        raise InputError(f"{spec}: line {bad[0] + 2}, column {c}: {cols[c][bad[0]]:.6g} is beyond "
+                         f"{MAX_POSITION:g} m or rad: not a pose of a robot")
+    return read_waypoints(spec), spec
 
 
 def trajectory_columns(traj) -> dict:
@@ -128,11 +201,139 @@ def _minimum_duration_hint(fastest, robot, path, actuators, limits, args) -> str
     return f"; the force limits need at least {np.ceil(t_min * scale) / scale:.6g} s"
 
 
+def _short_duration_hint(robot, path, actuators, args) -> str:
+    """The end of a failed minimum-peak message without force limits: when the duration is so
+    short that the forces pass :data:`ttrs_jax.limits.MAX_FORCE`, the shortest duration that
+    keeps the paper's profile below it (inertial forces grow as 1 / T^2)."""
+    from ttrs_jax.limits import MAX_FORCE
+
+    from .sampling import sample_paper_profile
+
+    peak = sample_paper_profile(robot, path, 1.0, 1000.0).peak(actuators, None)
+    shortest = float(np.sqrt(peak / MAX_FORCE))
+    if args.duration >= shortest:
+        return ""
+    return (f"; at T = {args.duration:g} s the forces would reach about "
+            f"{peak / args.duration**2:.3g} N (they grow as 1 / T^2): durations of at least "
+            f"{shortest:.3g} s keep them below {MAX_FORCE:g} N")
+
+
+def _read_paths(name: str) -> np.ndarray:
+    """``waypoints`` [n_paths, n_waypoints, 6] of an .npz file, checked."""
+    try:
+        with np.load(name) as data:
+            if "waypoints" not in data:
+                raise InputError(f"{name}: no array 'waypoints' [n_paths, n_waypoints, 6] "
+                                 f"(has {', '.join(data.files) or 'none'})")
+            waypoints = np.asarray(data["waypoints"], dtype=float)
+    except (OSError, ValueError) as e:
+        raise InputError(f"{name}: cannot read an .npz file ({e})") from None
+    if waypoints.ndim != 3 or waypoints.shape[2] != 6 or waypoints.shape[1] < 2 or not waypoints.size:
+        raise InputError(f"{name}: waypoints must be [n_paths, n_waypoints >= 2, 6], got shape "
+                         f"{waypoints.shape}")
+    if not np.all(np.isfinite(waypoints)):
+        i = int(np.argwhere(~np.isfinite(waypoints))[0][0])
+        raise InputError(f"{name}: path {i} has a non-finite waypoint")
+    return waypoints
+
+
+def _timing_paths(args) -> int:
+    """``--paths FILE.npz``: every path time-scaled (minimum time in one batched call, or
+    minimum peak path by path), one row per path in ``--out``; with ``--out-dir`` the 1 kHz
+    trajectory of every feasible path as ``path_00000.csv`` there."""
+    import csv
+    import io as text_io
+    from pathlib import Path
+
+    import jax
+    import jax.numpy as jnp
+
+    from ttrs_jax.errors import TimingError, WorkspaceError
+    from ttrs_jax.io import atomic_write_text, check_output_folder, check_output_paths
+
+    from .paths import spline_path
+    from .reachability import batch_minimize_time
+    from .sampling import sample_solution
+    from .timing import TimingSolution, minimize_peak
+
+    if args.out is None:
+        raise InputError("--paths needs --out (the CSV with one row per path)")
+    if args.plot is not None or args.path != "helix":
+        raise InputError("--plot and --path apply to a single path, not to --paths")
+    check_output_paths(args.out, inputs=[args.paths])
+    if args.out_dir is not None:
+        check_output_folder(args.out_dir)
+    robot = robot_from_args(args)
+    waypoints = _read_paths(args.paths)
+    actuators = _numbers(args.actuators, "--actuators", int)
+    weights = _weights(args)
+    limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
+                       "--max-force")
+    if weights is not None and args.duration is None:
+        raise InputError("--weights applies to the minimum-peak mode (--duration) only")
+    paths = [spline_path(w) for w in waypoints]
+    n = len(paths)
+    solutions: list = [None] * n
+    if args.duration is None:
+        if limits is None:
+            raise InputError("give --duration (minimum peak) or --max-force (minimum time)")
+        if args.method != "reachability":
+            raise InputError("--paths minimum time is batched by --method reachability only")
+        stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+        res = batch_minimize_time(robot, stacked, limits, actuators, args.nodes)
+        reasons = res.reasons()
+        values, feasible = res.duration, res.feasible
+        for i in np.flatnonzero(feasible):
+            solutions[i] = TimingSolution(
+                problem="time", s=np.linspace(0, 1, args.nodes + 1), b=res.b[i], a=res.a[i],
+                duration=float(res.duration[i]), peak=float(res.peak[i]), actuators=tuple(actuators),
+                weights=np.ones(len(actuators)), force_limits=np.asarray(limits),
+                status="Solve_Succeeded", iterations=int(res.iterations[i]), solve_time=float("nan"),
+                convex=True, time_multiplier=float("nan"), method="reachability")
+        print(f"minimum-time time scaling of {n} paths: |Q_j| <= {limits} N on "
+              f"{','.join(f'Q{j}' for j in actuators)}, {args.nodes} intervals")
+    else:
+        values, feasible, reasons = np.full(n, np.nan), np.zeros(n, dtype=bool), [""] * n
+        for i, path in enumerate(paths):
+            try:
+                solutions[i] = minimize_peak(robot, path, args.duration, actuators, weights, limits,
+                                             args.nodes, args.hessian, method=args.method)
+                values[i], feasible[i], reasons[i] = solutions[i].peak, True, "ok"
+            except (TimingError, WorkspaceError) as e:
+                reasons[i] = str(e)
+        print(f"minimum-peak time scaling of {n} paths: T = {args.duration:.6g} s, "
+              f"{args.nodes} intervals")
+    column = "duration" if args.duration is None else "peak"
+    table = text_io.StringIO()
+    writer = csv.writer(table, lineterminator="\n")
+    writer.writerow(["path", column, "feasible", "reason"])
+    for i in range(n):
+        value = f"{values[i]:.10g}" if feasible[i] else ""
+        writer.writerow([i, value, int(feasible[i]), reasons[i]])
+    trajectories = {}
+    if args.out_dir is not None:
+        for i in np.flatnonzero(feasible):
+            traj = sample_solution(robot, paths[i], solutions[i], args.rate)
+            trajectories[f"path_{i:05d}.csv"] = trajectory_columns(traj)
+        folder = Path(args.out_dir)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, columns in trajectories.items():
+            write_csv(folder / name, columns, finite=True)
+    atomic_write_text(args.out, table.getvalue())
+    print(f"{int(feasible.sum())} of {n} paths feasible; wrote {args.out}"
+          + (f" and {len(trajectories)} trajectories in {args.out_dir}" if args.out_dir else ""))
+    return 0
+
+
 def _timing(args) -> int:
     from .sampling import sample_paper_profile, sample_solution, solve_within_limits
     from .timing import DurationTooShort, TimingError, minimize_peak, minimize_time
 
     _check_options(args)
+    if args.paths is not None:
+        return _timing_paths(args)
+    if args.out_dir is not None:
+        raise InputError("--out-dir applies to --paths only")
     robot = robot_from_args(args)
     path, source = _load_path(args.path)
     actuators = _numbers(args.actuators, "--actuators", int)
@@ -145,7 +346,8 @@ def _timing(args) -> int:
     used = limits
 
     def fastest(lim):
-        return minimize_time(robot, path, lim, actuators, args.nodes, args.hessian)
+        return minimize_time(robot, path, lim, actuators, args.nodes, args.hessian,
+                             method=args.method)
 
     if args.duration is not None:
         print(f"minimum-peak time scaling of {source}: T = {args.duration:.6g} s, "
@@ -153,10 +355,13 @@ def _timing(args) -> int:
 
         def solve(lim):
             return minimize_peak(robot, path, args.duration, actuators, weights, lim, args.nodes,
-                                 args.hessian)
+                                 args.hessian, method=args.method)
 
         if limits is None:
-            sol = solve(None)
+            try:
+                sol = solve(None)
+            except TimingError as e:
+                raise TimingError(f"{e}{_short_duration_hint(robot, path, actuators, args)}") from None
             traj = sample_solution(robot, path, sol, args.rate)
         else:
             try:
@@ -175,7 +380,9 @@ def _timing(args) -> int:
               "the forces between the nodes respect them)")
     duration = float(traj.t[-1])
     base = sample_paper_profile(robot, path, duration, args.rate)
-    print(f"IPOPT: {sol.status}, {sol.iterations} iterations, {sol.solve_time:.3g} s"
+    print(f"{'IPOPT' if sol.method == 'ipopt' else 'reachability'}: {sol.status}, "
+          f"{sol.iterations} {'iterations' if sol.method == 'ipopt' else 'rounds'}, "
+          f"{sol.solve_time:.3g} s"
           + ("" if sol.convex else " (friction: non-convex, local optimum)"))
     unit = "N" if weights is None else "N/w"
     sampled = traj.peak(actuators, weights)
@@ -208,8 +415,11 @@ def _free(args) -> int:
     actuators = _numbers(args.actuators, "--actuators", int)
     weights = _weights(args)
     limits = _free_limits(args)
+    vias = [_pose(v, "--via") for v in args.via or ()]
+    for k, via in enumerate(vias, 1):
+        _check_via(robot, via, k, limits)
     sol = optimize_free(robot, _pose(args.start, "--start"), _pose(args.end, "--end"),
-                        args.duration, [_pose(v, "--via") for v in args.via or ()], actuators,
+                        args.duration, vias, actuators,
                         weights, limits, args.control_points, args.samples, args.rate)
     names = ",".join(f"Q{j}" for j in actuators)
     print(f"free trajectory over T = {args.duration:.6g} s, {args.control_points} control points, "
@@ -254,7 +464,7 @@ def _excite(args) -> int:
     for name, slack in sol.margins.items():
         print(f"  {name:<13s}{slack:+.4g}")
     if args.out:
-        write_csv(args.out, trajectory_columns(sol.trajectory))
+        write_csv(args.out, trajectory_columns(sol.trajectory), finite=True)
         print(f"wrote {args.out}")
     return 0
 
@@ -269,7 +479,8 @@ def register(subparsers) -> None:
         help="time scaling of a fixed path: minimum peak force or minimum time",
         description="Rest-to-rest time scaling s(t) of a fixed path that minimises the peak "
         "|Q_j|/w_j over the chosen actuators for a duration (--duration), or the duration for "
-        "force limits (--max-force alone). Convex (TOPP-RA variables), solved by IPOPT. Output "
+        "force limits (--max-force alone). Convex (TOPP-RA variables), solved by reachability "
+        "analysis (default) or IPOPT; --paths FILE.npz time-scales many paths at once. Output "
         "CSV every 1/rate s from 0 to T (T itself the last sample): "
         "t,X..phi,dX..dphi,ddX..ddphi,Q1..Q6.",
     )
@@ -282,6 +493,13 @@ def register(subparsers) -> None:
     t.add_argument("--max-force", help="force limits Q_max_j [N] for the actuators; alone: "
                    "minimise the duration; with --duration: also enforce them")
     t.add_argument("--nodes", type=int, default=200, help="intervals of the path (default 200)")
+    t.add_argument("--method", choices=("reachability", "ipopt"), default="reachability",
+                   help="solver: reachability analysis (TOPP-RA's algorithm in JAX, default) or "
+                   "IPOPT on the convex NLP")
+    t.add_argument("--paths", help="an .npz with waypoints [n_paths, n_waypoints, 6]: time-scale "
+                   "every path (splines as --path); --out gets one row per path")
+    t.add_argument("--out-dir", help="with --paths: folder for the 1 kHz trajectory of every "
+                   "feasible path (path_00000.csv, ...)")
     t.add_argument("--hessian", choices=("exact", "limited-memory"), default="exact",
                    help="IPOPT Hessian (default exact)")
     add_robot_option(t)

@@ -32,6 +32,8 @@ TEMP_PREFIX = ".ttrs."
 """Start of every temporary file and folder name (short: a legal long output name stays legal)."""
 MIN_TIME_STEP = 1e-9
 """Smallest accepted time step [s] (below it, derivatives overflow double precision)."""
+MAX_TIME = 1e9
+"""Largest accepted |t| [s] (32 years: a time column in other units)."""
 
 
 def temp_suffix(path: Path) -> str:
@@ -219,11 +221,16 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
 
 def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | None = 2) -> None:
     """Raise :class:`InputError` unless t has at least ``min_samples`` strictly increasing values,
-    every step at least :data:`MIN_TIME_STEP` [s]. The error names the file line of the offending
-    sample (``first_line``: the line of t[0]) or, with ``first_line=None`` (arrays, e.g. .npz),
-    its 0-based sample index."""
+    every step at least :data:`MIN_TIME_STEP` [s], every |t| at most :data:`MAX_TIME`. The error
+    names the file line of the offending sample (``first_line``: the line of t[0]) or, with
+    ``first_line=None`` (arrays, e.g. .npz), its 0-based sample index."""
     if t.size < min_samples:
         raise InputError(f"{path}: needs at least {min_samples} samples, got {t.size}")
+    big = np.flatnonzero(~(np.abs(t) <= MAX_TIME))
+    if big.size:
+        where = f"sample {big[0]}" if first_line is None else f"line {big[0] + first_line}"
+        raise InputError(f"{path}: time t = {t[big[0]]!r} s at {where} is beyond {MAX_TIME:g} s; "
+                         "t must be in seconds")
     with np.errstate(all="ignore"):
         steps = np.diff(t)
     bad = np.flatnonzero(~(steps >= MIN_TIME_STEP))
