@@ -268,6 +268,22 @@ def test_sweep_grid_equals_trajectory_metrics_per_variant(tmp_path):
     assert len(dist.sweep(None, tmp_path / "grid.toml", tmp_path / "in", out).computed) == 4
 
 
+def test_sweep_command(tmp_path, capsys):
+    _write_shards(tmp_path / "in", 1, first_seed=50)
+    tj.save_robot(asymmetric_robot(), tmp_path / "robot.toml")
+    (tmp_path / "grid.toml").write_text(GRID)
+    args = ["sweep", "--robots", str(tmp_path / "grid.toml"), "--trajectories", str(tmp_path / "in"),
+            "--out-dir", str(tmp_path / "out"), "--block", "2"]
+    assert main(args) == 0
+    assert "2 tasks: 2 computed" in capsys.readouterr().out
+    assert sorted(p.name for p in (tmp_path / "out").glob("*.parquet")) == ["s00.v0-2.parquet", "s00.v2-4.parquet"]
+    assert main(args) == 0 and "0 computed, 2 up to date" in capsys.readouterr().out
+    (tmp_path / "grid.toml").write_text("[masses]\npayload = [-1]\n")
+    assert main(args) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("ttrs: error:") and "masses.payload" in err[0]
+
+
 def test_sweep_variants_share_one_compilation(tmp_path):
     """trajectory_metrics takes the robot as an argument: a second variant compiles nothing."""
     import jax
