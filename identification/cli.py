@@ -56,10 +56,10 @@ def _identify(args) -> int:
     log = read_log(args.log)
     progress = not args.no_progress and len(log) > 100_000
     chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
-    chunk_size = min(chunk_size, len(log))  # a chunk larger than the data is the data
-    if args.chunk_size is not None:
+    if args.chunk_size is not None:  # a chunk larger than the data is the data
         from ttrs_jax.limits import check_size
 
+        chunk_size = min(chunk_size, len(log))
         check_size(f"--chunk-size {args.chunk_size}", chunk_size, CHUNK_BYTES_PER_SAMPLE)
     result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
                       decimate=args.decimate, chunk_size=chunk_size, progress=progress,

@@ -270,7 +270,8 @@ def identify(
                       f"lengths ({trim} samples at {cutoff:.4g} Hz, trimmed at each end), fewer than "
                       f"{SHORT_LOG_FILTER_LENGTHS}: estimates rest on little data; log longer",
                       UserWarning, stacklevel=2)
-    chunk_size = min(chunk_size, max(1, len(t)))  # a chunk larger than the data is the data
+    if chunk_size > DEFAULT_CHUNK_SIZE:  # a chunk larger than the data is the data (smaller
+        chunk_size = max(DEFAULT_CHUNK_SIZE, min(chunk_size, len(t)))  # ones keep one compile)
     keep = slice(trim, len(t) - trim, decimate)
     t, q_f, qd, qdd, forces = t[keep], q_f[keep], qd[keep], qdd[keep], log.forces[keep]
     n = t.size

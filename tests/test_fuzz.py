@@ -507,6 +507,7 @@ def _check_interrupted(results, status, outputs):
         assert rc == status, (delay, rc, err)
         assert err == "ttrs: interrupted\n", (delay, err)
         assert snapshot(folder) == before, delay  # no partial or new file
+    assert any(r[2] == status for r in results)  # at least one signal landed inside a run
 
 
 @pytest.mark.parametrize("signum,status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
@@ -515,7 +516,6 @@ def test_signal_during_simulate(signum, status, tmp_path):
     results = _signal_runs(tmp_path, lambda d: ["simulate", "--rate", "20000", "--out", str(d / "f.csv"),
                                                 "--plot", str(d / "f.png")], delays, signum)
     _check_interrupted(results, status, ["f.csv", "f.png"])
-    assert any(r[2] == status for r in results)  # at least one landed inside the run
 
 
 @pytest.mark.slow

@@ -299,6 +299,12 @@ def run_command(args) -> int:
             msg = " ".join(str(e).split())
             print(f"ttrs: error: {msg}", file=sys.stderr)
             return 1
+        except Exception:
+            signum = received()
+            if signum is None:  # a bug: keep its traceback
+                raise
+            print("ttrs: interrupted", file=sys.stderr)  # a library turned the signal into an error
+            return 128 + signum
     signum = received()
     if signum is not None:
         print("ttrs: interrupted", file=sys.stderr)

@@ -13,8 +13,10 @@ def invalid_reason(rod_cosines, rod_sines, conditioning) -> str:
     rod_cosines, rod_sines = np.asarray(rod_cosines), np.asarray(rod_sines)
     for i in range(3):
         if rod_cosines[i] ** 2 >= 1.0:
-            return (f"out of reach of rod {i + 1} (|cos u{i + 1}| = {abs(rod_cosines[i]):.4g} >= 1: "
-                    "the guiding point is farther than the rod length from its guide)")
+            c = abs(float(rod_cosines[i]))
+            value = f"|cos u{i + 1}| = {c:.4g} >= 1: " if c < 1e3 else ""
+            return (f"out of reach of rod {i + 1} ({value}the guiding point is farther than the rod "
+                    "length from its guide)")
     for i in range(3):
         if rod_sines[i] < MIN_ROD_SINE:
             return f"singular: rod {i + 1} is horizontal (sin u{i + 1} = {rod_sines[i]:.3g})"
