@@ -1,4 +1,4 @@
-"""Best feasible iterate of the non-convex excitation search (trajopt.free.IterateRecorder): the
+"""Best feasible iterate of the non-convex excitation search (trajopt.spline_nlp.IterateRecorder): the
 bookkeeping itself, the IPOPT intermediate callback that feeds it, and a budget that used to fail
 (IPOPT wandering off or ending infeasible) now returning a feasible trajectory far better than the
 start, as the default budget does."""
@@ -13,14 +13,14 @@ import ttrs_jax as tj
 import ttrs_jax.cli as cli
 from trajopt.cli import POSE_COLUMNS, register
 from trajopt.excitation import optimize_excitation, trajectory_condition_number
-from trajopt.free import (
+from trajopt.spline_nlp import (
     FEASIBILITY_TOL,
+    Candidate,
     FreeLimits,
     IterateRecorder,
-    _Candidate,
-    _iteration_callback,
-    _selection_note,
-    _violation,
+    constraint_violation,
+    iteration_callback,
+    selection_note,
 )
 from ttrs_jax.io import read_csv_columns
 
@@ -38,10 +38,10 @@ _batched_dynamics = jax.jit(jax.vmap(tj.inverse_dynamics_detailed, (None, 0, 0, 
 
 def test_violation_of_bounds():
     lbg, ubg = np.array([0.0, -1.0, 2.0]), np.array([1.0, np.inf, 2.0])
-    assert _violation([0.5, 7.0, 2.0], lbg, ubg) == 0.0
-    assert _violation([1.25, -1.5, 2.0], lbg, ubg) == pytest.approx(0.5)
-    assert _violation([0.5, 0.0, 2.1], lbg, ubg) == pytest.approx(0.1)
-    assert _violation([np.nan, 0.0, 2.0], lbg, ubg) == np.inf
+    assert constraint_violation([0.5, 7.0, 2.0], lbg, ubg) == 0.0
+    assert constraint_violation([1.25, -1.5, 2.0], lbg, ubg) == pytest.approx(0.5)
+    assert constraint_violation([0.5, 0.0, 2.1], lbg, ubg) == pytest.approx(0.1)
+    assert constraint_violation([np.nan, 0.0, 2.0], lbg, ubg) == np.inf
 
 
 def test_recorder_keeps_the_feasible_iterates_lowest_objective_first():
@@ -80,7 +80,7 @@ def test_iteration_callback_reports_every_ipopt_iterate():
     f = (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2
     g = x[0] ** 2 + x[1] ** 2
     rec = IterateRecorder()
-    opts = {"iteration_callback": _iteration_callback(2, 1, rec), "ipopt.print_level": 0,
+    opts = {"iteration_callback": iteration_callback(2, 1, rec), "ipopt.print_level": 0,
             "print_time": False, "ipopt.sb": "yes", "ipopt.max_iter": 25}
     solver = ca.nlpsol("disc", "ipopt", {"x": x, "f": f, "g": g}, opts)
     rec.reset([-np.inf], [1.0])
@@ -98,16 +98,16 @@ def test_iteration_callback_reports_every_ipopt_iterate():
 
 
 def _candidate(round_, iteration):
-    return _Candidate(np.zeros(1), np.zeros((1, 6)), (), {}, {}, True, 1.0, round_, iteration)
+    return Candidate(np.zeros(1), np.zeros((1, 6)), (), {}, {}, True, 1.0, round_, iteration)
 
 
 def test_selection_note_names_the_returned_point():
     statuses = ["Maximum_Iterations_Exceeded", "Infeasible_Problem_Detected"]
-    assert _selection_note(_candidate(2, None), statuses) == ""
-    assert _selection_note(_candidate(2, 17), statuses) == (
+    assert selection_note(_candidate(2, None), statuses) == ""
+    assert selection_note(_candidate(2, 17), statuses) == (
         "IPOPT stopped with Infeasible_Problem_Detected (round 2); returning the best feasible "
         "iterate (round 2, iteration 17)")
-    assert "final point of round 1" in _selection_note(_candidate(1, None), statuses)
+    assert "final point of round 1" in selection_note(_candidate(1, None), statuses)
 
 
 def _resample(robot, control_points, n=3001):

@@ -1,6 +1,6 @@
 """Exciting trajectories for identification: minimum condition number of the regressor.
 
-A rest-to-rest loop from a pose back to it (the quintic B-spline of :mod:`trajopt.free`) whose
+A rest-to-rest loop from a pose back to it (the quintic B-spline of :mod:`trajopt.spline_nlp`) whose
 stacked regressor W = [Y(t_1); ...; Y(t_M)] D [6M, 21] (:func:`ttrs_jax.parameter_regressor`; D scales each
 parameter by its nominal size, |theta_i| or 1 where it is 0) has the smallest condition number,
 subject to the limits of :class:`trajopt.free.FreeLimits` and optional force limits. The
@@ -23,8 +23,17 @@ import numpy as np
 
 from ttrs_jax.parameters import parameter_regressor, parameter_vector
 
-from .free import FreeLimits, FreeSolution, _jax_callback, _motion, _optimize_spline
 from .sampling import sample_times
+from .spline_nlp import (
+    Collocation,
+    FreeLimits,
+    FreeSolution,
+    SmoothObjective,
+    SplineProblem,
+    greville_points,
+    solve_spline_nlp,
+    spline_motion,
+)
 
 
 def parameter_scale(robot) -> jax.Array:
@@ -63,30 +72,11 @@ def smooth_log_condition(w, sharpness: float = SHARPNESS) -> jax.Array:
     return 0.5 * (soft_max - soft_min)
 
 
-def _spline_log_condition(robot, free, fixed_start, fixed_end, basis, duration):
-    points = jnp.concatenate([fixed_start, free.reshape(-1, 6), fixed_end])
-    return smooth_log_condition(stacked_regressor(robot, *_motion(robot, points, basis, duration)))
-
-
-_value = jax.jit(_spline_log_condition)
-_gradient = jax.jit(jax.grad(_spline_log_condition, argnums=1))
-
-
-def condition_callback(robot, fixed_start, fixed_end, basis, duration, n_free):
-    """casadi.Callback: free control points [n_free] -> log condition number [1], with its
-    gradient from JAX as the (dense, 1 x n_free) Jacobian."""
-    import casadi as ca
-
-    dtype = fixed_start.dtype
-
-    def value(x):
-        return jnp.reshape(_value(robot, x.astype(dtype), fixed_start, fixed_end, basis, duration), (1,))
-
-    def gradient(x):
-        g = _gradient(robot, x.astype(dtype), fixed_start, fixed_end, basis, duration)
-        return jnp.reshape(g, (1, n_free))
-
-    return _jax_callback(value, gradient, n_free, 1, ca.Sparsity.dense(1, n_free), "ttrs_log_condition")
+def spline_log_condition(colloc: Collocation, free) -> jax.Array:
+    """:func:`smooth_log_condition` of the scaled regressor at the collocation times of the
+    spline with free control points ``free`` (the objective of :func:`optimize_excitation`)."""
+    motion = spline_motion(colloc.control_points(free), colloc.basis, colloc.duration)
+    return smooth_log_condition(stacked_regressor(colloc.robot, *motion))
 
 
 _dense_condition = jax.jit(lambda robot, p, pd, pdd: log_condition(stacked_regressor(robot, p, pd, pdd)))
@@ -103,9 +93,7 @@ def trajectory_condition_number(robot, traj, step: int = 1) -> float:
 def excitation_guess(pose, control_points: int, amplitude=(0.03, 0.03, 0.02, 0.08, 0.08, 0.08)):
     """Deterministic start: the interior control points swing each coordinate of ``pose`` with
     its own frequency (sin((j + 1) pi g) at the Greville points g), amplitudes in m and rad."""
-    from .free import _greville
-
-    g = _greville(control_points)
+    g = greville_points(control_points)
     amp = np.asarray(amplitude, dtype=float)
     return np.asarray(pose, dtype=float) + amp * np.sin(np.pi * np.outer(g, np.arange(1, 7)) * 2)
 
@@ -121,7 +109,7 @@ def optimize_excitation(robot, pose, duration: float, limits: FreeLimits | None 
     Returns (solution, condition number of the optimum, of the starting trajectory), both on the
     dense output. The optimum is the best-conditioned densely feasible point the search passed
     (a round's final point or its best feasible iterate; ``solution.note`` says when it is not
-    IPOPT's last point). Raises :class:`trajopt.timing.TimingError` when no point the search
+    IPOPT's last point). Raises :class:`ttrs_jax.errors.TimingError` when no point the search
     passed meets every limit on the dense sampling.
     """
     guess = excitation_guess(pose, int(control_points))
@@ -131,8 +119,10 @@ def optimize_excitation(robot, pose, duration: float, limits: FreeLimits | None 
         poses, dots, ddots = (jnp.asarray(v[::step]) for v in out[:3])
         return float(np.exp(_dense_condition(robot, poses, dots, ddots)))
 
-    sol = _optimize_spline(robot, pose, pose, duration, vias, actuators, None, limits,
-                           control_points, samples, rate, max_iter, rounds, "condition",
-                           force_limits=force_limits, guess_points=guess, score=score)
+    problem = SplineProblem(robot, pose, pose, duration, vias=vias, actuators=actuators,
+                            limits=limits, control_points=control_points, samples=samples,
+                            rate=rate, guess_points=guess)
+    objective = SmoothObjective(spline_log_condition, force_limits=force_limits, score=score)
+    sol = solve_spline_nlp(problem, objective, max_iter=max_iter, rounds=rounds)
     return (sol, trajectory_condition_number(robot, sol.trajectory, step),
             trajectory_condition_number(robot, sol.baseline, step))

@@ -38,6 +38,21 @@ def check_range(name: str, value, low: float, high: float = np.inf, *, above: bo
     raise InputError(f"{name} must be finite and {bound}, got {shown}")
 
 
+def check_actuators(actuators, values, name: str):
+    """(actuators as a tuple of ints, ``values`` as a float array or None): ``actuators`` distinct
+    numbers 1..6 and ``values`` (e.g. weights or force limits) None or one finite value > 0 per
+    actuator, else :class:`InputError` naming ``name``."""
+    actuators = tuple(int(j) for j in actuators)
+    if not actuators or any(j < 1 or j > 6 for j in actuators) or len(set(actuators)) != len(actuators):
+        raise InputError(f"actuators must be distinct numbers 1..6, got {list(actuators)}")
+    if values is None:
+        return actuators, None
+    values = np.asarray(values, dtype=float).reshape(-1)
+    if values.size != len(actuators):
+        raise InputError(f"{name}: {values.size} value(s) for {len(actuators)} actuator(s)")
+    return actuators, check_range(name, values, 0.0, above=True)
+
+
 def add_robot_option(parser: argparse.ArgumentParser, *, required: bool = False) -> None:
     """Add ``--robot FILE`` (TOML) to a subcommand's parser; optional unless ``required``."""
     if required:
