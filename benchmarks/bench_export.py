@@ -9,7 +9,9 @@ The paper's robot with friction (Coulomb 1 N, viscous 2 N s/m per actuator) is e
 benchmarks/build/export/ (float64 and float32), compiled with the README's ``cc -O2 -std=c99`` and
 with ``-O3 -march=native``, and each function is timed by a C driver: ``N`` samples in memory, the
 loop over them repeated until ``--min-time`` s, best of ``--runs`` (clock_gettime, one thread;
-the best of many short runs is the least disturbed by other jobs on a shared machine). Pose form:
+the best of many short runs is the least disturbed by other jobs on a shared machine). Both the
+wall time and the thread's CPU time (CLOCK_THREAD_CPUTIME_ID, which leaves out the time the
+thread waited for a core) are reported. Pose form:
 random workspace samples (bench_common.random_samples). Joint forms and forward kinematics: the
 paper's helix at 1 kHz (4713 samples, consecutive, so the warm start is the previous cycle's).
 """
@@ -38,6 +40,7 @@ DRIVER = r"""#define _POSIX_C_SOURCE 199309L
 typedef REAL real;
 
 static double now(void) { struct timespec t; clock_gettime(CLOCK_MONOTONIC, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
+static double cpu(void) { struct timespec t; clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t); return t.tv_sec + 1e-9 * t.tv_nsec; }
 
 int main(int argc, char **argv) {
   if (argc < 6) { fprintf(stderr, "usage: %s form n min_time runs in.bin\n", argv[0]); return 2; }
@@ -46,9 +49,9 @@ int main(int argc, char **argv) {
   FILE *f = fopen(argv[5], "rb");
   if (!f || fread(in, sizeof(real), 18 * n, f) != (size_t)(18 * n)) { fprintf(stderr, "bad input\n"); return 1; }
   fclose(f);
-  double best = 1e30; long bad = 0;
+  double best = 1e30, best_cpu = 1e30; long bad = 0;
   for (int r = 0; r < runs; ++r) {
-    long calls = 0; double t0 = now(), dt;
+    long calls = 0; double t0 = now(), c0 = cpu(), dt;
     do {
       if (form == 3) ttrs_forward_kinematics(in, NULL, pose, u);  /* warm state at sample 0 */
       for (long i = 0; i < n; ++i) {
@@ -64,8 +67,9 @@ int main(int argc, char **argv) {
       calls += n; dt = now() - t0;
     } while (dt < min_time);
     if (dt / calls < best) best = dt / calls;
+    if ((cpu() - c0) / calls < best_cpu) best_cpu = (cpu() - c0) / calls;
   }
-  printf("ns_per_call %.2f invalid %ld\n", 1e9 * best, bad);
+  printf("ns_per_call %.2f cpu_ns_per_call %.2f invalid %ld\n", 1e9 * best, 1e9 * best_cpu, bad);
   return 0;
 }
 """
@@ -81,13 +85,14 @@ def build(folder: Path, float32: bool, flags: list[str]) -> Path:
     return exe
 
 
-def time_form(exe: Path, form: str, inputs: np.ndarray, min_time: float, runs: int) -> tuple[float, int]:
+def time_form(exe: Path, form: str, inputs: np.ndarray, min_time: float, runs: int) -> tuple[float, float, int]:
     src = exe.parent / f"in_{form}.bin"
     inputs.tofile(src)
     out = subprocess.run([str(exe), str(FORMS[form]), str(inputs.shape[0]), str(min_time), str(runs), str(src)],
                          check=True, capture_output=True, text=True).stdout.split()
     src.unlink()
-    return float(out[out.index("ns_per_call") + 1]), int(out[out.index("invalid") + 1])
+    return (float(out[out.index("ns_per_call") + 1]), float(out[out.index("cpu_ns_per_call") + 1]),
+            int(out[out.index("invalid") + 1]))
 
 
 def main():
@@ -134,11 +139,12 @@ def main():
                 if float32 and form != "pose":
                     continue
                 inputs = pose_inputs if form == "pose" else joint_inputs
-                ns, invalid = time_form(exe, form, np.ascontiguousarray(inputs, dtype), args.min_time, args.runs)
+                ns, cpu_ns, invalid = time_form(exe, form, np.ascontiguousarray(inputs, dtype), args.min_time, args.runs)
                 row = {"real": dtype.__name__, "flags": " ".join(flags), "form": form, "ns_per_call": ns,
+                       "cpu_ns_per_call": cpu_ns,
                        "invalid": invalid, "export_s": round(t_export, 2), "cc_s": round(t_cc, 2)}
                 report["rows"].append(row)
-                print(f"{row['real']:8s} {row['flags']:18s} {form:20s} {ns:9.1f} ns/call  "
+                print(f"{row['real']:8s} {row['flags']:18s} {form:20s} {ns:9.1f} ns/call wall, {cpu_ns:9.1f} thread CPU  "
                       f"({1e3 / ns:6.2f} M calls/s, invalid {invalid}; export {t_export:.1f} s, cc {t_cc:.1f} s)")
 
     n = args.batch_n
