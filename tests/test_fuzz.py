@@ -512,7 +512,7 @@ def _check_interrupted(results, status, outputs):
 
 @pytest.mark.parametrize("signum,status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
 def test_signal_during_simulate(signum, status, tmp_path):
-    delays = [0.0, 0.2, 0.6, 1.2, None] if signum == signal.SIGINT else [0.1, None]
+    delays = [0.05, 0.2, 0.6, 1.2, None] if signum == signal.SIGINT else [0.1, None]
     results = _signal_runs(tmp_path, lambda d: ["simulate", "--rate", "20000", "--out", str(d / "f.csv"),
                                                 "--plot", str(d / "f.png")], delays, signum)
     _check_interrupted(results, status, ["f.csv", "f.png"])

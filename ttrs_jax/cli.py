@@ -16,6 +16,7 @@ import numpy as np
 
 from .checks import POSE_COLUMNS, add_robot_option, robot_from_args
 from .errors import InputError
+from .interrupts import Interrupted, handle_signals, received  # no JAX: signals from the start
 from .io import (
     atomic_outputs,
     check_finite_output,
@@ -275,7 +276,6 @@ def run_command(args) -> int:
     import warnings
 
     from .compile_cache import enable_compilation_cache
-    from .interrupts import Interrupted, handle_signals, received
 
     with handle_signals(), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -317,8 +317,6 @@ def main(argv=None) -> int:
     """``ttrs`` with ``argv`` (default ``sys.argv[1:]``). From the command line (``argv`` None) an
     interrupted run ends at once with its status, without the interpreter's shutdown (XLA
     threads still running there could crash it)."""
-    from .interrupts import Interrupted, handle_signals
-
     try:
         with handle_signals():
             args = build_parser().parse_args(argv)
