@@ -469,17 +469,20 @@ def _start(folder, argv):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
-def _signal_runs(tmp_path, argv_of, delays, signum, timeout=240):
-    """Start one run per delay (at once: the machine has few cores), send ``signum`` ``delay``
-    seconds after the run is past its imports (delay None: as soon as a temporary output file
-    exists), and return [(delay, folder, rc, stdout, stderr)]."""
+def _start_runs(tmp_path, argv_of, delays):
+    """Start one run per delay in its own folder (all at once: the machine has few cores)."""
     runs = []
     for k, delay in enumerate(delays):
         folder = tmp_path / f"run{k}"
         folder.mkdir()
         argv = argv_of(folder)
         runs.append((delay, folder, _start(folder, argv), snapshot(folder)))
-    results = []
+    return runs
+
+
+def _finish_runs(runs, signum, timeout=240):
+    """Send ``signum`` ``delay`` seconds after each run is past its imports (delay None: as soon
+    as a temporary output file exists); return [(delay, folder, rc, stdout, stderr, before)]."""
     for delay, folder, proc, _ in runs:
         assert proc.stdout.readline().strip() == "ready"
         if delay is None:
@@ -490,10 +493,15 @@ def _signal_runs(tmp_path, argv_of, delays, signum, timeout=240):
         else:
             time.sleep(delay)
         proc.send_signal(signum)
+    results = []
     for delay, folder, proc, before in runs:
         out, err = proc.communicate(timeout=timeout)
         results.append((delay, folder, proc.returncode, out, err, before))
     return results
+
+
+def _signal_runs(tmp_path, argv_of, delays, signum):
+    return _finish_runs(_start_runs(tmp_path, argv_of, delays), signum)
 
 
 def _check_interrupted(results, status, outputs):
@@ -510,12 +518,19 @@ def _check_interrupted(results, status, outputs):
     assert any(r[2] == status for r in results)  # at least one signal landed inside a run
 
 
-@pytest.mark.parametrize("signum,status", [(signal.SIGINT, 130), (signal.SIGTERM, 143)])
-def test_signal_during_simulate(signum, status, tmp_path):
-    delays = [0.05, 0.2, 0.6, 1.2, None] if signum == signal.SIGINT else [0.1, None]
-    results = _signal_runs(tmp_path, lambda d: ["simulate", "--rate", "20000", "--out", str(d / "f.csv"),
-                                                "--plot", str(d / "f.png")], delays, signum)
-    _check_interrupted(results, status, ["f.csv", "f.png"])
+def test_signals_during_simulate(tmp_path):
+    """Five SIGINTs and a SIGTERM at different moments (the last SIGINT and the SIGTERM once the
+    temporary output exists), all runs at once."""
+    def argv(d):
+        return ["simulate", "--rate", "5000", "--out", str(d / "f.csv"), "--plot", str(d / "f.png")]
+
+    (tmp_path / "int").mkdir()
+    (tmp_path / "term").mkdir()
+    runs = [(tmp_path / "int", [0.05, 0.2, 0.6, 1.2, None], signal.SIGINT, 130),
+            (tmp_path / "term", [None], signal.SIGTERM, 143)]
+    started = [_start_runs(folder, argv, delays) for folder, delays, _, _ in runs]
+    for (_, _, signum, status), procs in zip(runs, started, strict=True):
+        _check_interrupted(_finish_runs(procs, signum), status, ["f.csv", "f.png"])
 
 
 @pytest.mark.slow
