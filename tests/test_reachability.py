@@ -262,3 +262,37 @@ def test_no_nan_in_gradients_when_infeasible_or_unlimited(robot):
     grad = jax.jit(jax.grad(total))
     for k in (jnp.full(3, 0.01), jnp.full(3, 8.0), jnp.full(3, 1e9)):
         assert np.all(np.isfinite(np.asarray(grad(k))))
+
+
+def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
+    """``ttrs optimize timing --paths``: one row per path, the infeasible one with its reason, and
+    the 1 kHz trajectory of each feasible path, whose duration is the row's."""
+    import ttrs_jax.cli as cli
+    from trajopt.cli import register
+    from ttrs_jax.io import read_csv_columns
+
+    class EntryPoint:
+        name = "optimize"
+
+        @staticmethod
+        def load():
+            return register
+
+    monkeypatch.setattr(cli, "entry_points", lambda group: [EntryPoint()])
+    waypoints = np.stack([_waypoints(i) for i in range(3)])
+    waypoints[1, 2, 0] = 0.6  # out of reach
+    npz, out, folder = tmp_path / "paths.npz", tmp_path / "rows.csv", tmp_path / "traj"
+    np.savez(npz, waypoints=waypoints)
+    assert cli.main(["optimize", "timing", "--paths", str(npz), "--max-force", "8,8,8", "--nodes",
+                     "40", "--out", str(out), "--out-dir", str(folder)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "path,duration,feasible,reason" and len(lines) == 4
+    assert lines[2].startswith("1,,0,") and "workspace" in lines[2]
+    single = to.minimize_time(tj.paper_robot(), to.spline_path(waypoints[2]), LIMITS, nodes=40)
+    assert float(lines[3].split(",")[1]) == pytest.approx(single.duration, rel=1e-9)
+    traj = read_csv_columns(folder / "path_00002.csv", ["t", "Q1"])
+    assert traj["t"][-1] == pytest.approx(single.duration, rel=1e-9)
+    assert sorted(p.name for p in folder.iterdir()) == ["path_00000.csv", "path_00002.csv"]
+    assert cli.main(["optimize", "timing", "--paths", str(tmp_path / "none.npz"), "--max-force",
+                     "8", "--out", str(out)]) == 1
+    assert "none.npz" in capsys.readouterr().err

@@ -11,9 +11,8 @@ variables. Joint velocity limits |dq_j/ds| sdot <= v_j give rows b_k + theta ds 
 Backward pass (Pham & Pham 2018, controllable sets): K_N = {b_N}; K_k = the b_k for which some a_k
 meets stage k's rows with b_k + 2 ds a_k in K_{k+1}. Each K_k is an interval, the projection on b of
 a 2-variable polygon, computed exactly by Fourier-Motzkin elimination of a: every row that bounds
-a from above combined with every row that bounds it from below gives one bound on b. The pairs of
-a stage's own rows do not depend on K_{k+1} and are computed for all stages at once; inside
-``lax.scan`` only the two rows of K_{k+1} are paired with the stage's rows (O(rows) per stage).
+a from above combined with every row that bounds it from below gives one bound on b (O(rows^2)
+per stage, inside ``lax.scan``).
 Forward pass: from b_0, the largest a_k that meets stage k's rows and keeps b_{k+1} in K_{k+1}
 (a 1-D LP, closed form). This greedy profile is the time-optimal one (Pham & Pham 2018, Thm. 2),
 i.e. the optimum of :func:`trajopt.timing.minimize_time`'s convex problem on the same constraints.
@@ -151,14 +150,11 @@ def stage_rows(m, c, g, lower, upper, speed_cap, ds, extra_c=0.0) -> StageRows:
                      jnp.minimum(cap[:, 0], B_CAP))
 
 
-def _static_sets(rows: StageRows):
-    """[N] (low, high) of b_k from stage k's own rows: all upper x lower pairs, and b alone."""
-    low, high = _pair_bounds(rows.upper_p[:, :, None], rows.upper_q[:, :, None],
-                             rows.upper_h[:, :, None], rows.lower_p[:, None, :],
-                             rows.lower_q[:, None, :], rows.lower_h[:, None, :])
-    low = jnp.maximum(low.max(axis=(1, 2)), rows.b_low)
-    high = jnp.minimum(high.min(axis=(1, 2)), rows.b_high)
-    return low, high
+def _static_bounds(up_p, up_q, up_h, low_p, low_q, low_h, b_low, b_high):
+    """(low, high) of b_k from one stage's own rows [U], [L]: all upper x lower pairs, and b alone."""
+    low, high = _pair_bounds(up_p[:, None], up_q[:, None], up_h[:, None], low_p[None, :],
+                             low_q[None, :], low_h[None, :])
+    return jnp.maximum(low.max(), b_low), jnp.minimum(high.min(), b_high)
 
 
 def controllable_sets(rows: StageRows, b_end, ds):
@@ -166,12 +162,14 @@ def controllable_sets(rows: StageRows, b_end, ds):
 
     failed_stage: the largest k with K_k empty (-1 when none); sets below it are not meaningful.
     """
-    static_low, static_high = _static_sets(rows)
     two_ds = 2 * ds
 
     def step(carry, stage):
         (nxt_low, nxt_high), failed, k = carry
-        up_p, up_q, up_h, low_p, low_q, low_h, s_low, s_high = stage
+        up_p, up_q, up_h, low_p, low_q, low_h, b_low, b_high = stage
+        # The stage's own pairs are computed here, not for all stages at once: per stage they
+        # stay in cache, which matters once the pass is vmapped over many paths.
+        s_low, s_high = _static_bounds(*stage)
         # b + 2 ds a <= nxt_high (an upper row) against the stage's lower rows, and the stage's
         # upper rows against -(b + 2 ds a) <= -nxt_low (a lower row).
         lo1, hi1 = _pair_bounds(two_ds, 1.0, nxt_high, low_p, low_q, low_h)
@@ -186,9 +184,8 @@ def controllable_sets(rows: StageRows, b_end, ds):
 
     n = rows.upper_p.shape[0]
     b_end = jnp.asarray(b_end, dtype=rows.upper_p.dtype)
-    stages = (*rows[:6], static_low, static_high)
     init = ((b_end, b_end), jnp.asarray(-1), jnp.asarray(n - 1))
-    (_, failed, _), sets = jax.lax.scan(step, init, stages, reverse=True)
+    (_, failed, _), sets = jax.lax.scan(step, init, tuple(rows), reverse=True)
     sets = jnp.concatenate([sets, jnp.stack([b_end, b_end])[None]], axis=0)
     return sets, failed
 
