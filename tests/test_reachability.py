@@ -143,16 +143,28 @@ def test_batch_equals_a_loop_of_single_paths(robot):
     stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
     limits = np.array([[8.0, 8.0, 8.0], [6.0, 7.0, 8.0], [0.5, 0.5, 0.5]])
     out = to.batch_minimize_time(robot, stacked, limits, nodes=40)
-    for i, path in enumerate(paths[:2]):
+    for i, path in enumerate(paths[:2]):  # coefficients by the closed-form model in the batch
         single = to.minimize_time(robot, path, limits[i], nodes=40)
-        assert out.duration[i] == pytest.approx(single.duration, rel=1e-12)
-        np.testing.assert_allclose(out.b[i], single.b, rtol=1e-12, atol=1e-14)
-        assert out.peak[i] == pytest.approx(single.peak, rel=1e-12)
+        assert out.duration[i] == pytest.approx(single.duration, rel=1e-11)
+        np.testing.assert_allclose(out.b[i], single.b, rtol=1e-10, atol=1e-13)
+        assert out.peak[i] == pytest.approx(single.peak, rel=1e-11)
     assert out.feasible.tolist() == [True, True, False] and out.valid.all()
     assert out.duration[2] == np.inf and out.failed_stage[2] >= 0
     assert out.reasons()[:2] == ["ok", "ok"] and "controllable set is empty" in out.reasons()[2]
     with pytest.raises(to.TimingError, match=f"empty at node {out.failed_stage[2]} "):
         to.minimize_time(robot, paths[2], limits[2], nodes=40)
+
+
+@pytest.mark.parametrize("name, path", _paths()[:2])
+def test_closed_form_path_dynamics_equal_the_reference(robot, name, path):
+    s = jnp.linspace(0.0, 1.0, 81)
+    fast = jax.jit(reach.fast_path_dynamics)(robot, path, s)
+    ref = to.batched_path_dynamics(robot, path, s)
+    for field in ("m", "c", "g", "joint_rates"):
+        expected = np.asarray(getattr(ref, field))
+        np.testing.assert_allclose(getattr(fast, field), expected, rtol=0,
+                                   atol=1e-12 * np.abs(expected).max())
+    assert np.array_equal(fast.valid, ref.valid)
 
 
 def test_batch_reports_a_path_out_of_the_workspace(robot):

@@ -385,6 +385,44 @@ class BatchTiming(NamedTuple):
         return out
 
 
+class FastPathDynamics(NamedTuple):
+    """m, c, g, joint_rates [P, 6] and valid [P] at P path parameters (see
+    :class:`trajopt.path_dynamics.PathDynamics`)."""
+
+    m: jax.Array
+    c: jax.Array
+    g: jax.Array
+    joint_rates: jax.Array
+    valid: jax.Array
+
+
+def _coefficients_soa(robot, pose, d1, d2) -> FastPathDynamics:
+    """:class:`FastPathDynamics` from pose, pose', pose'' [..., 6] (any batch shape)."""
+    from ttrs_jax.fast_dynamics import inverse_dynamics_soa, stack_components
+
+    from .path_dynamics import frictionless
+
+    def soa(*motions):  # [6, 3, ...]: the three motions side by side, batch as the minor axes
+        return jnp.moveaxis(jnp.stack(motions), -1, 0)
+
+    zero = jnp.zeros_like(pose)
+    out = inverse_dynamics_soa(frictionless(robot), soa(pose, pose, pose), soa(zero, zero, d1),
+                               soa(zero, d1, d2))
+    q = jnp.moveaxis(stack_components(out.actuator_forces), 0, -1)  # [3, ..., 6]
+    rates = jnp.moveaxis(stack_components(out.actuated_velocities), 0, -1)[2]
+    return FastPathDynamics(q[1] - q[0], q[2] - q[0], q[0], rates, out.valid[2] & out.valid[0])
+
+
+def fast_path_dynamics(robot, path, s) -> FastPathDynamics:
+    """:func:`trajopt.path_dynamics.path_dynamics` at the path parameters s [P] through the
+    closed-form structure-of-arrays model (:mod:`ttrs_jax.fast_dynamics`, equal to the reference
+    to round-off): g = Q(pose, 0, 0), m = Q(pose, 0, pose') - g (Q is affine in pose_ddot),
+    c = Q(pose, pose', pose'') - g, joint rates the joint velocities at pose_dot = pose'."""
+    from .paths import path_derivatives
+
+    return _coefficients_soa(robot, *jax.vmap(path_derivatives, (None, 0))(path, s))
+
+
 _BATCH: dict = {}
 
 
@@ -392,14 +430,11 @@ def _batch_chunk(treedef, nodes: int, actuators: tuple[int, ...], friction: bool
     """The map_chunked function for one path type and problem size (cached: one compilation)."""
     key = (treedef, nodes, actuators, friction)
     if key not in _BATCH:
-        from .path_dynamics import path_dynamics
+        from .paths import path_derivatives
 
         idx = jnp.asarray(actuators) - 1
 
-        def one(robot, leaves, limits, max_velocity):
-            path = jax.tree_util.tree_unflatten(treedef, leaves)
-            s = jnp.linspace(0.0, 1.0, 2 * nodes + 1, dtype=limits.dtype)
-            dyn = jax.vmap(path_dynamics, (None, None, 0))(robot, path, s)
+        def one(robot, dyn, limits, max_velocity):
             valid = dyn.valid & jnp.all(jnp.isfinite(dyn.m) & jnp.isfinite(dyn.c)
                                         & jnp.isfinite(dyn.g), axis=1)
             clean = jax.tree_util.tree_map(lambda v: jnp.where(valid[:, None], v, 0.0),
@@ -428,7 +463,11 @@ def _batch_chunk(treedef, nodes: int, actuators: tuple[int, ...], friction: bool
 
         def chunk(robot, *batched):
             *leaves, limits, max_velocity = batched
-            return jax.vmap(one, (None, 0, 0, 0))(robot, leaves, limits, max_velocity)
+            paths = jax.tree_util.tree_unflatten(treedef, leaves)
+            s = jnp.linspace(0.0, 1.0, 2 * nodes + 1, dtype=limits.dtype)
+            derivatives = jax.vmap(lambda p: jax.vmap(path_derivatives, (None, 0))(p, s))(paths)
+            dyn = _coefficients_soa(robot, *derivatives)  # one SoA call for the whole chunk
+            return jax.vmap(one, (None, 0, 0, 0))(robot, dyn, limits, max_velocity)
 
         _BATCH[key] = chunk
     return _BATCH[key]
