@@ -16,7 +16,13 @@ import numpy as np
 
 from .checks import POSE_COLUMNS, add_robot_option, robot_from_args
 from .errors import InputError
-from .interrupts import Interrupted, handle_signals, received  # no JAX: signals from the start
+from .interrupts import (  # no JAX: signals from the start
+    Interrupted,
+    handle_signals,
+    quiet_interrupt_notices,
+    received,
+    settle,
+)
 from .io import (
     atomic_outputs,
     check_finite_output,
@@ -277,7 +283,7 @@ def run_command(args) -> int:
 
     from .compile_cache import enable_compilation_cache
 
-    with handle_signals(), warnings.catch_warnings(record=True) as caught:
+    with handle_signals(), quiet_interrupt_notices(), warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
             import jax
@@ -289,9 +295,11 @@ def run_command(args) -> int:
                                inputs=_input_files(args))
             status = args.func(args)
         except Interrupted as e:
+            settle()
             print("ttrs: interrupted", file=sys.stderr)
             return e.exit_status
         except (InputError, OSError) as e:  # OSError: e.g. a disk full while writing; others are bugs
+            settle()
             signum = received()
             if signum is not None:  # a solver caught the signal and reported a failure instead
                 print("ttrs: interrupted", file=sys.stderr)
@@ -300,6 +308,7 @@ def run_command(args) -> int:
             print(f"ttrs: error: {msg}", file=sys.stderr)
             return 1
         except Exception:
+            settle()
             signum = received()
             if signum is None:  # a bug: keep its traceback
                 raise

@@ -49,21 +49,38 @@ def _inside_native_callers(frame) -> bool:
     return False
 
 
+_REPEAT_SECONDS = 1.0
+"""After raising, the signal is sent again this often while the handlers are installed: a library
+that caught the exception (CasADi's callbacks end IPOPT with it and go on) cannot keep running."""
+
+
 def _send_again(signum: int) -> None:
     if _state["active"]:
         os.kill(os.getpid(), signum)
 
 
+def _send_later(signum: int, seconds: float) -> None:
+    timer = threading.Timer(seconds, _send_again, (signum,))
+    timer.daemon = True
+    timer.start()
+
+
 def _handler(signum, frame):
     _state["signal"] = signum
+    if not _state["active"]:  # settled: the command is ending, only record
+        return
     if _state["defer"]:
         _state["pending"] = True
     elif _inside_native_callers(frame):  # raise once the main thread is back in plain Python
-        timer = threading.Timer(_RETRY_SECONDS, _send_again, (signum,))
-        timer.daemon = True
-        timer.start()
+        _send_later(signum, _RETRY_SECONDS)
     else:
+        _send_later(signum, _REPEAT_SECONDS)
         raise Interrupted(signum)
+
+
+def settle() -> None:
+    """From now on a signal is only recorded (the command is reporting and ending)."""
+    _state["active"] = False
 
 
 def received() -> int | None:
@@ -72,8 +89,9 @@ def received() -> int | None:
 
 
 def raise_if_interrupted() -> None:
-    """Raise :class:`Interrupted` if a signal arrived (for loops whose callee swallowed it)."""
-    if _state["signal"] is not None:
+    """Raise :class:`Interrupted` if a signal arrived (for loops whose callee swallowed it, and
+    before an output is written)."""
+    if _state["signal"] is not None and _state["active"]:
         raise Interrupted(_state["signal"])
 
 
@@ -94,8 +112,8 @@ def deferred() -> Iterator[None]:
 @contextlib.contextmanager
 def handle_signals() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` inside the block (main thread only; the
-    previous handlers come back afterwards)."""
-    if threading.current_thread() is not threading.main_thread():
+    previous handlers come back afterwards). Re-entered (nested), it keeps the outer state."""
+    if threading.current_thread() is not threading.main_thread() or _state["active"]:
         yield
         return
     _state.update(signal=None, pending=False, active=True)
@@ -106,3 +124,44 @@ def handle_signals() -> Iterator[None]:
         _state["active"] = False
         for s, h in previous.items():
             signal.signal(s, h)
+
+
+class _InterruptNoticeFilter:
+    """A stderr proxy that drops the lines a library prints about the interrupt it caught
+    (CasADi: ``WARNING("KeyboardInterruptException")``), so Ctrl-C stays one line."""
+
+    _MARKERS = ("KeyboardInterrupt", "Interrupted: SIGINT", "Interrupted: SIGTERM")
+
+    def __init__(self, stream):
+        self._stream, self._line = stream, ""
+
+    def write(self, text):
+        self._line += text
+        *lines, self._line = self._line.split("\n")
+        for line in lines:
+            if not any(m in line for m in self._MARKERS):
+                self._stream.write(line + "\n")
+        return len(text)
+
+    def flush(self):
+        if self._line and not any(m in self._line for m in self._MARKERS):
+            self._stream.write(self._line)
+        self._line = ""
+        self._stream.flush()
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
+@contextlib.contextmanager
+def quiet_interrupt_notices() -> Iterator[None]:
+    """Within the block, ``sys.stderr`` drops libraries' own notices of a caught interrupt."""
+    import sys
+
+    stream = sys.stderr
+    sys.stderr = proxy = _InterruptNoticeFilter(stream)
+    try:
+        yield
+    finally:
+        proxy.flush()
+        sys.stderr = stream

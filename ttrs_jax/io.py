@@ -135,8 +135,9 @@ def atomic_outputs(*paths: str | os.PathLike | None) -> Iterator[list[Path | Non
     all renamed onto their targets only after the block succeeds, so a command that fails on
     its second output leaves none of them. Creating, renaming and removing the temporary files
     is not interrupted by a signal (:func:`ttrs_jax.interrupts.deferred`)."""
-    from .interrupts import deferred
+    from .interrupts import deferred, raise_if_interrupted
 
+    raise_if_interrupted()  # a solver that swallowed the signal must not get its result written
     check_output_paths(*paths)
     made: list[tuple[Path, Path]] = []
     try:
