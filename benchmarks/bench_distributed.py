@@ -2,7 +2,7 @@
 """Sharded trajectory metrics: a local Dask cluster against the same run in one process.
 
     python benchmarks/bench_distributed.py [--samples 1e7] [--shards 8] [--traj-samples 1000]
-        [--workers 2] [--tiny 200] [--dir DIR] [--json out.json]
+        [--workers 2] [--tiny 200] [--repeat 1] [--dir DIR] [--json out.json]
 
 Writes ``--shards`` .npz shards of random valid samples (``bench_common.random_samples``, with
 their derivatives, so no spline runs) totalling ``--samples`` samples in trajectories of
@@ -18,13 +18,15 @@ their derivatives, so no spline runs) totalling ``--samples`` samples in traject
   task), and ``--tiny`` tiny shards (3 x 24 samples) through ``batch_metrics`` on the cluster
   against in-process (the difference per task).
 
-Prints one JSON object (also to ``--json``). The files are removed at the end.
+``--repeat`` alternates in-process and cluster runs (the load of a shared machine drifts). Prints
+one JSON object (also to ``--json``). The files are removed at the end.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -100,6 +102,7 @@ def main():
     ap.add_argument("--traj-samples", type=int, default=1000)
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--tiny", type=int, default=200)
+    ap.add_argument("--repeat", type=int, default=1, help="in-process and cluster runs, alternated")
     ap.add_argument("--dir", default=None)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
@@ -126,11 +129,6 @@ def main():
         result["write_inputs_s"] = time.perf_counter() - t0
         result["input_bytes"] = sum(p.stat().st_size for p in (tmp / "shards").glob("*.npz"))
 
-        run = subprocess.run([sys.executable, "-c", IN_PROCESS, str(tmp / "warm"), str(tmp / "shards"),
-                              str(tmp / "out_local"), str(tmp / "tiny"), str(tmp / "tiny_out_local")],
-                             capture_output=True, text=True, check=True)
-        result["in_process"] = json.loads(run.stdout.strip().splitlines()[-1])
-
         env = dist.worker_environment()
         env["JAX_ENABLE_X64"] = "1"
         with dist.local_cluster(args.workers, env=env) as cluster, Client(cluster) as client:
@@ -138,37 +136,47 @@ def main():
             _warm(client, tmp / "warm" / "shard0000.npz", tmp)
             result["cluster_warmup_s"] = time.perf_counter() - t0
             _warm(client, tmp / "tiny_warm" / "shard0000.npz", tmp)
-            t0 = time.perf_counter()
-            s = dist.batch_metrics(client, tmp / "shards", None, tmp / "out_cluster")
-            wall = time.perf_counter() - t0
-            assert s.ok, s.failure_line()
-            result["cluster"] = {"wall_s": wall, "task_s": sum(e["wall_s"] for e in s.entries.values()),
-                                 "task_walls_s": sorted(e["wall_s"] for e in s.entries.values())}
+            result["in_process"], result["cluster"] = [], []
+            for r in range(args.repeat):  # alternated, so that both see the same load drift
+                run = subprocess.run([sys.executable, "-c", IN_PROCESS, str(tmp / "warm"), str(tmp / "shards"),
+                                      str(tmp / f"out_local{r}"), str(tmp / "tiny"), str(tmp / f"tiny_out_local{r}")],
+                                     capture_output=True, text=True, check=True)
+                result["in_process"].append(json.loads(run.stdout.strip().splitlines()[-1]))
+                result["in_process"][-1]["loadavg_1min_after"] = os.getloadavg()[0]
+                t0 = time.perf_counter()
+                s = dist.batch_metrics(client, tmp / "shards", None, tmp / f"out_cluster{r}")
+                wall = time.perf_counter() - t0
+                assert s.ok, s.failure_line()
+                t0 = time.perf_counter()
+                st = dist.batch_metrics(client, tmp / "tiny", None, tmp / f"tiny_out_cluster{r}")
+                result["cluster"].append({
+                    "wall_s": wall, "task_s": sum(e["wall_s"] for e in s.entries.values()),
+                    "task_walls_s": sorted(e["wall_s"] for e in s.entries.values()),
+                    "tiny_wall_s": time.perf_counter() - t0,
+                    "tiny_task_s": sum(e["wall_s"] for e in st.entries.values()),
+                    "loadavg_1min_after": os.getloadavg()[0]})
             # the two runs agree
             import pyarrow.parquet as pq
 
             worst = 0.0
-            for p in sorted((tmp / "out_cluster").glob("*.parquet")):
+            for p in sorted((tmp / "out_cluster0").glob("*.parquet")):
                 a = pq.read_table(p).to_pydict()
-                b = pq.read_table(tmp / "out_local" / p.name).to_pydict()
+                b = pq.read_table(tmp / "out_local0" / p.name).to_pydict()
                 worst = max(worst, max(float(np.max(np.abs(np.subtract(a[k], b[k])))) for k in a if k != "shard"))
             result["max_abs_difference"] = worst
-            # scheduler overhead: empty tasks, then tiny shards
+            # scheduler round trip of an empty task
             client.gather(client.map(_noop, range(20), pure=False))
             t0 = time.perf_counter()
             client.gather(client.map(_noop, range(args.tiny), pure=False))
             result["empty_task_ms"] = 1e3 * (time.perf_counter() - t0) / args.tiny
-            t0 = time.perf_counter()
-            st = dist.batch_metrics(client, tmp / "tiny", None, tmp / "tiny_out_cluster")
-            result["cluster"]["tiny_wall_s"] = time.perf_counter() - t0
-            result["cluster"]["tiny_task_s"] = sum(e["wall_s"] for e in st.entries.values())
-    ip, cl = result["in_process"], result["cluster"]
-    result["cluster_over_in_process"] = cl["wall_s"] / ip["wall_s"] - 1.0
-    result["in_process_over_bare_metrics"] = ip["wall_s"] / ip["bare_metrics_s"] - 1.0
-    result["tiny_ms_per_task"] = {"in_process": 1e3 * ip["tiny_wall_s"] / args.tiny,
-                                  "cluster": 1e3 * cl["tiny_wall_s"] / args.tiny}
-    result["samples_per_s"] = {"in_process": result["samples"] / ip["wall_s"],
-                               "cluster": result["samples"] / cl["wall_s"]}
+    pairs = list(zip(result["in_process"], result["cluster"], strict=True))
+    result["cluster_over_in_process"] = [cl["wall_s"] / ip["wall_s"] - 1.0 for ip, cl in pairs]
+    result["in_process_over_bare_metrics"] = [ip["wall_s"] / ip["bare_metrics_s"] - 1.0 for ip, _ in pairs]
+    result["tiny_ms_per_task"] = [{"in_process": 1e3 * ip["tiny_wall_s"] / args.tiny,
+                                   "cluster": 1e3 * cl["tiny_wall_s"] / args.tiny,
+                                   "cluster_inside_tasks": 1e3 * cl["tiny_task_s"] / args.tiny} for ip, cl in pairs]
+    result["samples_per_s"] = [{"in_process": result["samples"] / ip["wall_s"],
+                                "cluster": result["samples"] / cl["wall_s"]} for ip, cl in pairs]
     text = json.dumps(result, indent=1)
     print(text)
     if args.json:

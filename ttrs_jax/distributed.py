@@ -16,7 +16,8 @@ Outputs, in one folder:
   ``variant_name`` and the variant's parameters, then the columns of the ``ttrs batch`` CSV
   (:func:`ttrs_jax.trajectory_metrics.metrics_columns`: ``trajectory``, ``all_valid``, ...,
   ``peak_Q1`` ...).
-- ``manifest.json``, rewritten atomically as each task finishes and last of all, one entry per task
+- ``manifest.json``, rewritten atomically as tasks finish (at most every :data:`MANIFEST_INTERVAL`
+  seconds), on Ctrl-C and last of all, one entry per task
   (key: the task name, the shard name for a batch): ``input``, ``input_size`` [bytes],
   ``input_checksum``, ``robot``, ``robot_sha256``, ``ttrs_jax_version``, ``jax_version``,
   ``options``, ``rows``, ``output``, ``output_sha256``, ``wall_s`` (task wall time [s]), ``status``
@@ -64,6 +65,10 @@ MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ttrs-manifest/1"
 DEFAULT_BLOCK = 16
 """Robot variants per sweep task."""
+
+MANIFEST_INTERVAL = 1.0
+"""Seconds between rewrites of the manifest while tasks finish (also written on Ctrl-C and at the
+end; a client killed outright loses at most this much of the record, whose tasks then rerun)."""
 
 _HASH_BLOCK = 1 << 20
 
@@ -358,11 +363,15 @@ def _execute(client, tasks: list[Task], out_dir: str | os.PathLike, header: dict
     _remove_temporaries(out_dir, todo)
     bar = _progress_bar(len(tasks), len(skipped), progress_bar)
 
+    last_write = [0.0]
+
     def record(entry: dict) -> None:
         name = entry["name"]
         entries[name] = entry
         (computed if entry["status"] == "ok" else failed).append(name)
-        _write_manifest(out_dir, header, entries, complete=False)
+        if time.perf_counter() - last_write[0] >= MANIFEST_INTERVAL:  # O(entries) per write: throttled
+            _write_manifest(out_dir, header, entries, complete=False)
+            last_write[0] = time.perf_counter()
         if bar is not None:
             bar.update(1)
         if progress is not None:
