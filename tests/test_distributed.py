@@ -25,6 +25,7 @@ from helpers import asymmetric_robot, wobble  # noqa: E402
 import ttrs_jax as tj  # noqa: E402
 from ttrs_jax import distributed as dist  # noqa: E402
 from ttrs_jax.cli import main  # noqa: E402
+from ttrs_jax.io import TEMP_PREFIX  # noqa: E402
 
 N_TRAJ, N_SAMPLES = 3, 24  # every shard the same shape: one compilation for all tests
 ROBOT_FILE = Path(tj.__file__).parent / "data" / "paper_robot.toml"
@@ -151,8 +152,10 @@ def test_interrupted_run_then_rerun_computes_only_the_missing(tmp_path):
     assert manifest["complete"] is False and sorted(manifest["tasks"]) == sorted(seen)
     assert sorted(p.name for p in out.glob("*.parquet")) == sorted(f"{n}.parquet" for n in seen)
     _no_temporaries(out)
+    (out / (TEMP_PREFIX + "killed.parquet")).write_bytes(b"PAR1")  # left by a writer killed outright
     s = dist.batch_metrics(None, tmp_path / "in", ROBOT_FILE, out)
     assert len(s.computed) == 3 and sorted(s.skipped) == sorted(seen)
+    _no_temporaries(out)
     assert set(s.computed).isdisjoint(seen)
 
 

@@ -319,7 +319,7 @@ def _write_manifest(out_dir: Path, header: dict, entries: dict, complete: bool) 
 def _up_to_date(entry: dict | None, task: Task, out_dir: Path) -> bool:
     if not entry or entry.get("status") != "ok":
         return False
-    if any(entry.get(k) != v for k, v in task.identity.items()):
+    if any(entry.get(k) != v for k, v in task.identity.items() if k != "robot"):  # "robot": a label
         return False
     output = out_dir / str(entry.get("output", ""))
     if output.name != Path(task.output).name or not output.is_file():
@@ -327,11 +327,13 @@ def _up_to_date(entry: dict | None, task: Task, out_dir: Path) -> bool:
     return file_sha256(output) == entry.get("output_sha256")
 
 
-def _remove_temporaries(out_dir: Path, tasks: Sequence[Task]) -> None:
-    """Delete temporary files of :func:`ttrs_jax.io.atomic_output` left by killed writers."""
-    for task in tasks:
-        stem = Path(task.output).stem
-        for tmp in out_dir.glob(f".{globlib.escape(stem)}.*.parquet"):
+def _remove_temporaries(out_dir: Path) -> None:
+    """Delete the temporary Parquet and manifest files of :func:`ttrs_jax.io.atomic_output`
+    (:data:`ttrs_jax.io.TEMP_PREFIX`) that killed writers left in ``out_dir``."""
+    from .io import TEMP_PREFIX
+
+    for pattern in ("*.parquet", "*.json"):
+        for tmp in out_dir.glob(globlib.escape(TEMP_PREFIX) + pattern):
             tmp.unlink(missing_ok=True)
 
 
@@ -360,7 +362,7 @@ def _execute(client, tasks: list[Task], out_dir: str | os.PathLike, header: dict
     todo = [t for t in tasks if t.name not in set(skipped)]
     computed: list[str] = []
     failed: list[str] = []
-    _remove_temporaries(out_dir, todo)
+    _remove_temporaries(out_dir)
     bar = _progress_bar(len(tasks), len(skipped), progress_bar)
 
     last_write = [0.0]
@@ -404,13 +406,13 @@ def _execute(client, tasks: list[Task], out_dir: str | os.PathLike, header: dict
         if futures:
             client.cancel([f for f in futures if f.status == "pending"])
         _write_manifest(out_dir, header, entries, complete=False)
-        _remove_temporaries(out_dir, todo)
+        _remove_temporaries(out_dir)
         raise
     finally:
         if bar is not None:
             bar.close()
     _write_manifest(out_dir, header, entries, complete=not failed)
-    _remove_temporaries(out_dir, todo)
+    _remove_temporaries(out_dir)
     return RunSummary(computed, skipped, failed, entries, out_dir / MANIFEST, time.perf_counter() - t0)
 
 
