@@ -63,8 +63,7 @@ class MotionLog:
 def check_joint_jumps(log: MotionLog) -> None:
     """Raise :class:`InputError` naming the line and column of the first raw joint sample that
     jumps from its predecessor faster than :data:`MAX_JOINT_STEP_SPEED`."""
-    step = float(np.median(np.diff(log.times)))
-    speed = np.abs(np.diff(log.joints, axis=0)) / step
+    speed = np.abs(np.diff(log.joints, axis=0)) / np.diff(log.times)[:, None]  # gaps: their own step
     jumps = np.flatnonzero(np.any(speed > MAX_JOINT_STEP_SPEED, axis=1))
     if jumps.size:
         k = int(jumps[0])  # the jump from sample k (line k + 2) to sample k + 1
