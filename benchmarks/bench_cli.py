@@ -11,8 +11,10 @@ the range of ``--repeats`` runs are printed as a Markdown table, with the machin
 
 The identification log (``--log-minutes`` at 1 kHz, columns ``t,q1..q6,Q1..Q6``) is simulated with
 :func:`identification.simulate_log` on :func:`identification.true_test_robot` and written as CSV
-before anything is timed; the robot file is the paper's robot. With the defaults the script takes
-about 5 minutes on 2 cores.
+before anything is timed; the robot file is the paper's robot. ``--commands`` picks rows; a row's
+numbers go to stderr as soon as it is done. With the defaults the script runs 11 processes per
+command; on 2 busy cores (load 10-17) it took 35 minutes, most of it identify and writing the
+470 MB log (``--log-minutes 10`` for a quicker run).
 """
 
 from __future__ import annotations
@@ -52,7 +54,8 @@ def run(argv, cache: Path) -> float:
                           stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     elapsed = time.perf_counter() - start
     if done.returncode != 0:
-        raise SystemExit(f"ttrs {' '.join(argv)} failed ({done.returncode}): {done.stderr.strip()}")
+        last = (done.stderr.strip().splitlines() or [""])[-1]
+        raise RuntimeError(f"ttrs {argv[0]} failed ({done.returncode}): {last}")
     return elapsed
 
 
@@ -104,16 +107,19 @@ def main() -> None:
         rows = []
         for name in args.commands:
             argv = table[name]
-            if name == "help":
-                times = [run(argv, tmp / "help-cache") for _ in range(args.repeats)]
-                rows.append((name, argv, summary(times), "same (nothing compiled)"))
-            else:
-                cold = [run(argv, tmp / f"cold-{name}-{i}") for i in range(args.repeats)]
-                warm_dir = tmp / f"warm-{name}"
-                run(argv, warm_dir)  # fills the cache, not timed
-                warm = [run(argv, warm_dir) for _ in range(args.repeats)]
-                rows.append((name, argv, summary(cold), summary(warm)))
-            print(f"{name}: done", file=sys.stderr)
+            try:
+                if name == "help":
+                    times = [run(argv, tmp / "help-cache") for _ in range(args.repeats)]
+                    rows.append((name, argv, summary(times), "same (nothing compiled)"))
+                else:
+                    cold = [run(argv, tmp / f"cold-{name}-{i}") for i in range(args.repeats)]
+                    warm_dir = tmp / f"warm-{name}"
+                    run(argv, warm_dir)  # fills the cache, not timed
+                    warm = [run(argv, warm_dir) for _ in range(args.repeats)]
+                    rows.append((name, argv, summary(cold), summary(warm)))
+            except RuntimeError as e:  # one failed command does not lose the other rows
+                rows.append((name, argv, str(e), ""))
+            print(f"{name}: cold {rows[-1][2]}, warm {rows[-1][3]} s", file=sys.stderr, flush=True)
         load_after = os.getloadavg()
 
     machine = machine_description()
