@@ -440,3 +440,36 @@ def test_cluster_sweep_equals_in_process(tmp_path, cluster_client):
         y = pq.read_table(tmp_path / "local" / f"{name}.parquet").to_pydict()
         assert list(x) == list(y)
         _check_equal(x, {k: v for k, v in y.items() if k not in ("shard", "variant_name")})
+
+
+@pytest.mark.slow
+def test_ctrl_c_of_the_command_keeps_what_finished(tmp_path):
+    """SIGINT to ``ttrs batch SHARDS --out-dir`` once the manifest exists (the first shards are
+    recorded): exit 130, no temporary or partial Parquet file, and a rerun computes the rest."""
+    import subprocess
+    import sys
+    import time
+
+    shards = _write_shards(tmp_path / "in", 40)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "ttrs_jax.cli", "batch", str(tmp_path / "in"), "--out-dir", str(out),
+           "--robot", str(ROBOT_FILE)]
+    env = dict(os.environ, TTRS_NO_CACHE="1")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    deadline = time.monotonic() + 300
+    while not (out / "manifest.json").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    if proc.returncode == 0:
+        pytest.skip("the run finished before the signal")
+    assert proc.returncode == 130 and "ttrs: interrupted" in err
+    _no_temporaries(out)
+    recorded = {n for n, e in json.loads((out / "manifest.json").read_text())["tasks"].items() if e["status"] == "ok"}
+    outputs = {p.stem for p in out.glob("*.parquet")}
+    assert recorded and recorded <= outputs and len(recorded) < 40
+    for p in out.glob("*.parquet"):
+        assert pq.read_table(p).num_rows == N_TRAJ  # complete files only
+    s = dist.batch_metrics(None, tmp_path / "in", ROBOT_FILE, out)
+    assert len(s.computed) == 40 - len(recorded) and sorted(s.skipped) == sorted(recorded)
+    _check_manifest(out, shards, N_TRAJ)
