@@ -87,25 +87,12 @@ from ttrs_jax.batch import batch_inverse_dynamics  # noqa: E402
 
 def resident_rate(robot, poses, dots, ddots) -> float:
     """Evaluations/s of batch_inverse_dynamics's compiled chunk function with every chunk already
-    on the devices and the outputs left there (chunks and blocks as ``map_chunked`` makes them;
-    placement not timed): the conditions of the C loop, which reads and writes arrays in memory.
-    Uses the batch module's internals on purpose, to separate the computation from the copies."""
-    from ttrs_jax import batch
+    on the devices and the outputs left there (``ttrs_jax.batch.resident_inverse_dynamics``,
+    placement not timed): the conditions of the C loop, which reads and writes arrays in memory."""
+    from ttrs_jax.batch import resident_inverse_dynamics
 
-    mesh = batch.local_mesh()
-    block = batch._effective_block_size(mesh, batch._BLOCK_SIZES["fast"])
-    n = len(poses)
-    length = batch._chunk_length(n, batch._default_chunk_size(n, block), mesh.devices.size, block)
-    jitted, rep, data = batch._compiled(batch._FORCES["fast"], mesh, 1, 3, block)
-    replicated = jax.device_put((np.bool_(True), jax.tree_util.tree_map(np.asarray, robot)), rep)
-    share = length // mesh.devices.size
-    chunks = []
-    for shares in batch._chunk_plan(n, length, mesh.devices.size):
-        chunk = [jax.device_put(batch._chunk_rows(x, shares, share), data) for x in (poses, dots, ddots)]
-        if block:  # blocks per device, as map_chunked passes them
-            chunk.insert(0, jax.device_put(batch._blocks_per_device(shares, block), data))
-        chunks.append(chunk)
-    return n / best_time(lambda: jax.block_until_ready([jitted(*replicated, *c) for c in chunks]))
+    run = resident_inverse_dynamics(robot, poses, dots, ddots)
+    return len(poses) / best_time(lambda: jax.block_until_ready(run()))
 
 
 def throughput(sizes, max_peer, max_ref, with_peers, max_pinocchio=1e4, max_numpy=1e6):

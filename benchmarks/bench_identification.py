@@ -1,4 +1,4 @@
-"""Identification time for 1 minute, 10 minutes and 1 hour of 1 kHz log (issue 4).
+"""Identification time for 1 minute, 10 minutes and 1 hour of 1 kHz log.
 
     python benchmarks/bench_identification.py [--minutes 1 10 60] [--decimate 1] [--format npz]
 

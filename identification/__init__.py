@@ -27,7 +27,7 @@ _EXPORTS = {
         "pi_from_body",
     ),
     ".pipeline": ("Identification", "identify"),
-    ".regressor": ("NormalEquations", "accumulate", "actuator_forces", "exact_regressor", "regressor"),
+    ".regressor": ("NormalEquations", "accumulate", "actuator_forces", "regressor"),
     ".report": (
         "identification_table",
         "payload_inertia_table",

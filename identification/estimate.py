@@ -63,18 +63,16 @@ COMBINATION_TOLERANCE = 0.2
 """An independent parameter k takes part in the combination of a dependent parameter l (and is
 unidentifiable) when |beta_kl| |Y_k| / |Y_l| > COMBINATION_TOLERANCE: on the column-scaled
 regressor, column k carries more than this share of the (unit-norm) dependent column l. Two
-collinear columns give 1; the spurious couplings that 1 um encoder noise adds to the exact
-platform-payload dependence of a pure translation stay below 0.1."""
+collinear columns give 1."""
+# Above the spurious couplings that encoder noise adds to an exact dependence (results.md).
 POORLY_DETERMINED_RELATIVE_STD = 10.0
 """Relative standard deviation [%] above which an identifiable parameter is named poorly determined."""
 HIGH_CONDITION_NUMBER = 1000.0
 """Condition number of the column-scaled base regressor above which the output cautions that the
 std may understate the error. They count the force noise (and what the residuals show) only;
 errors of the regressor itself (encoder quantisation, filtered derivatives) are not random
-across the columns and are amplified by the condition number. Measured on a 3 s pure-translation
-log (condition number 5500, 1 um encoders): estimates within 1 std of the truth with 0.2 N force
-noise, 3.5 std off with 0.02 N; on a 3 s exciting log (condition number 660) within 3 std even at
-0.002 N."""
+across the columns and are amplified by the condition number (benchmarks/results.md,
+identification notes)."""
 PRIOR_DOMINATED_RATIO = 0.5
 """With a prior, an estimate whose posterior std exceeds this fraction of its prior std is named
 prior-dominated (the log reduced the prior's variance by less than a factor 4)."""
@@ -234,6 +232,34 @@ class Estimate:
         return regressor_samples[:, :, self.base.independent] @ self.theta_base
 
 
+def scaled_solve(h: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H^-1 rhs [P], H^-1 [P, P], symmetrised) for a symmetric positive definite H [P, P]:
+    Cholesky on the column-scaled S H S, S = diag(H)^-1/2, so that parameters of very different
+    units (kg, N, N s/m) do not set the round-off."""
+    s = 1.0 / np.sqrt(np.diag(h))
+    hs = h * np.outer(s, s)
+    x = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(hs), s * rhs)
+    cov = scipy.linalg.inv(hs) * np.outer(s, s)
+    return x, 0.5 * (cov + cov.T)
+
+
+def relative_std(std, value, where=True) -> np.ndarray:
+    """100 std / |value| [%] (Gautier's relative standard deviation), inf where not ``where``
+    and where it is undefined (std and value both 0)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative = np.where(where, 100.0 * np.asarray(std) / np.abs(value), np.inf)
+    return np.where(np.isnan(relative), np.inf, relative)
+
+
+def scaled_condition_number(gram: np.ndarray, columns) -> float:
+    """Condition number of the column-scaled regressor restricted to ``columns`` (indices), from
+    its Gram matrix [P, P] (sqrt of the scaled Gram matrix's condition number)."""
+    g = gram[np.ix_(columns, columns)]
+    s = np.sqrt(np.diag(g))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return float(np.sqrt(np.linalg.cond(g / np.outer(s, s))))
+
+
 def weighted_least_squares(normal: NormalEquations, free, fixed=(), fixed_values=()):
     """OLS, then two per-actuator WLS passes with sigma_j from the previous residuals
     (dof = N - P/6), on the columns ``free`` (indices) of ``normal``, the columns ``fixed``
@@ -254,12 +280,8 @@ def weighted_least_squares(normal: NormalEquations, free, fixed=(), fixed_values
 
     def solve(sigma):
         h = np.einsum("j,jpq->pq", 1.0 / sigma**2, gram)
-        s = 1.0 / np.sqrt(np.diag(h))
-        hs = h * np.outer(s, s)
-        t = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(hs),
-                                       s * np.einsum("j,jp->p", 1.0 / sigma**2, mom))
-        cov = scipy.linalg.inv(hs) * np.outer(s, s)
-        return t, h, 0.5 * (cov + cov.T)
+        t, cov = scaled_solve(h, np.einsum("j,jp->p", 1.0 / sigma**2, mom))
+        return t, h, cov
 
     def rss(t):
         return np.maximum(energy - 2 * mom @ t + np.einsum("jpq,p,q->j", gram, t, t), 0.0)
@@ -386,9 +408,7 @@ def _data_estimate(normal: NormalEquations, prior_theta, tolerance: float) -> Es
     theta_linear[sel] = (theta_b - shift)[positive]
     std[sel] = std_b[positive]
     covariance[np.ix_(sel, sel)] = cov_b[np.ix_(positive, positive)]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        relative = np.where(identifiable, 100.0 * std / np.abs(theta), np.inf)
-    relative = np.where(np.isnan(relative), np.inf, relative)
+    relative = relative_std(std, theta, identifiable)
     if not np.any(relative <= 100.0):
         raise _excitation_error(base, "no parameter is determined to better than 100 %")
 
@@ -403,8 +423,7 @@ def _data_estimate(normal: NormalEquations, prior_theta, tolerance: float) -> Es
         combinations.append(Combination(
             names=tuple(t[0] for t in terms), coefficients=tuple(t[1] for t in terms),
             value=float(theta_ref_base[k]), std=float(std_b[k]), unit=PARAMETER_UNITS[i]))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cond = float(np.sqrt(np.linalg.cond(_scaled(normal.gram.sum(axis=0), b_idx))))
+    cond = scaled_condition_number(normal.gram.sum(axis=0), b_idx)
     return Estimate(
         theta=theta, theta_linear=theta_linear, std=std, relative_std=relative,
         identifiable=identifiable, combinations=tuple(combinations), noise_std=sigma,
@@ -430,11 +449,7 @@ def _posterior(est: Estimate, normal: NormalEquations, prior_theta, prior_std) -
     h = gram[np.ix_(free, free)] + np.diag(precision[free])
     rhs = (moment[free] - gram[np.ix_(free, fixed)] @ prior_theta[fixed]
            + precision[free] * prior_theta[free])
-    s = 1.0 / np.sqrt(np.diag(h))  # column scaling: H = S^-1 (S H S) S^-1
-    hs = h * np.outer(s, s)
-    cov_s = scipy.linalg.inv(hs)
-    cov = 0.5 * (cov_s + cov_s.T) * np.outer(s, s)
-    t_map = s * scipy.linalg.cho_solve(scipy.linalg.cho_factor(hs), s * rhs)
+    t_map, cov = scaled_solve(h, rhs)
     std_f = np.sqrt(np.maximum(np.diag(cov), 0.0))
     names = [n for n, f in zip(PARAMETER_NAMES, free, strict=True) if f]
     t_ref, refinement = _refine(t_map, h, np.ones(t_map.size, dtype=bool), std_f, names)
@@ -444,9 +459,7 @@ def _posterior(est: Estimate, normal: NormalEquations, prior_theta, prior_std) -
     std[free] = std_f
     covariance = np.zeros((N_PARAMETERS, N_PARAMETERS))
     covariance[np.ix_(free, free)] = cov
-    with np.errstate(divide="ignore", invalid="ignore"):
-        relative = np.where(free, 100.0 * std / np.abs(theta), np.inf)
-    relative = np.where(np.isnan(relative), np.inf, relative)
+    relative = relative_std(std, theta, free)
     rss = np.maximum(normal.residual_sum_of_squares(theta), 0.0)
     return dataclasses.replace(
         est, theta=theta, theta_linear=theta_linear, std=std, relative_std=relative,
@@ -455,12 +468,6 @@ def _posterior(est: Estimate, normal: NormalEquations, prior_theta, prior_std) -
         .replace("negative LS", "negative MAP"),
         prior_std=prior_std,
     )
-
-
-def _scaled(gram, idx):
-    g = gram[np.ix_(idx, idx)]
-    s = np.sqrt(np.diag(g))
-    return g / np.outer(s, s)
 
 
 def cramer_rao_std(regressor_samples: np.ndarray, noise_std) -> np.ndarray:

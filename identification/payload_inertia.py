@@ -1,5 +1,5 @@
 """Full payload inertial parameters (mass, centre of mass, inertia tensor) with the continuous-mass
-model (issue 4, method step 7; opt-in: ``ttrs identify --payload-inertia``).
+model (opt-in: ``ttrs identify --payload-inertia``).
 
 Parameters and convention. The payload's 10 standard inertial parameters
 
@@ -50,7 +50,6 @@ mass after a pure translation), and ``physically_consistent`` is None (not check
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 
 import jax
@@ -60,7 +59,7 @@ import numpy as np
 import ttrs_jax as tj
 from ttrs_jax.io import InputError
 from ttrs_jax.linalg3 import solve3
-from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
+from ttrs_jax.parameters import PARAMETER_NAMES, parameter_vector
 from ttrs_jax.rigid_bodies import RigidBodyInertias, rigid_body_inverse_dynamics
 from ttrs_jax.rotations import angular_velocity_acceleration
 from ttrs_jax.workspace import WorkspaceError
@@ -69,9 +68,17 @@ from .estimate import (
     POORLY_DETERMINED_RELATIVE_STD,
     RANK_TOLERANCE,
     base_parameters,
+    relative_std,
+    scaled_condition_number,
     weighted_least_squares,
 )
-from .regressor import NormalEquations, chunk_regressor, padded_chunks
+from .regressor import (
+    ChunkEquations,
+    NormalEquations,
+    accumulate_normal_equations,
+    chunk_normal_equations,
+    chunk_regressor,
+)
 
 PI_NAMES = ("m", "mc_x", "mc_y", "mc_z", "I_xx", "I_xy", "I_xz", "I_yy", "I_yz", "I_zz")
 """Keys of the payload's 10 inertial parameters (see module doc)."""
@@ -83,7 +90,6 @@ LUMPED_COLUMNS = tuple(i for i in range(len(PARAMETER_NAMES)) if i not in (PLATF
 """The 19 lumped parameters estimated jointly with pi (all but platform and payload)."""
 JOINT_NAMES = tuple(PARAMETER_NAMES[i] for i in LUMPED_COLUMNS) + tuple(
     f"payload.{n}" for n in PI_NAMES)
-JOINT_UNITS = tuple(PARAMETER_UNITS[i] for i in LUMPED_COLUMNS) + PI_UNITS
 N_JOINT = len(JOINT_NAMES)
 PI_SLICE = slice(len(LUMPED_COLUMNS), N_JOINT)
 PHYSICAL_SCALE_FRACTION = 0.5
@@ -211,9 +217,10 @@ def payload_regressor_from_joints(robot: tj.Robot, joints, actuated_velocities,
 
 
 @jax.jit
-def _chunk_normal_equations(robot, positions, velocities, accelerations, forces, mask):
-    """Joint regressor [C, 6, 29] of a chunk, bad [C], and its per-actuator normal equations
-    (target Q - M_file Y_platform)."""
+def joint_chunk_regressor(robot, positions, velocities, accelerations, forces, mask) -> ChunkEquations:
+    """:class:`identification.regressor.ChunkEquations` of one chunk ([C, 6] arrays; mask [C]
+    marks the real samples) with the 29 joint parameters (JOINT_NAMES), for the target
+    Q - M_file Y_platform."""
     y, joints, bad, _, _, _ = chunk_regressor(robot, positions, velocities, accelerations, forces,
                                               mask)
     yp = jax.vmap(payload_regressor_from_joints, (None, 0, 0, 0))(robot, joints, velocities,
@@ -221,35 +228,25 @@ def _chunk_normal_equations(robot, positions, velocities, accelerations, forces,
     x = jnp.concatenate([y[:, :, jnp.asarray(LUMPED_COLUMNS)], yp], axis=2)
     target = forces - robot.platform_mass * y[:, :, PLATFORM_INDEX]
     w = jnp.where(mask & ~bad, 1.0, 0.0).astype(positions.dtype)
-    gram = jnp.einsum("c,cjp,cjq->jpq", w, x, x)
-    moment = jnp.einsum("c,cjp,cj->jp", w, x, target)
-    energy = jnp.einsum("c,cj,cj->j", w, target, target)
-    return x, bad, gram, moment, energy
+    return ChunkEquations(x, joints, bad, *chunk_normal_equations(x, target, w))
 
 
 def accumulate_joint(robot: tj.Robot, positions, velocities, accelerations, forces, *,
                      chunk_size: int = DEFAULT_CHUNK, source: str = "log",
                      progress: bool = False) -> NormalEquations:
     """Normal equations [6, 29, 29] of the joint (19 lumped + 10 payload) model for a segment of
-    filtered joint states ([N, 6] arrays) and forces [N, 6], chunk by chunk."""
-    n = int(np.shape(positions)[0])
-    dtype = robot.gravity.dtype
-    gram = np.zeros((6, N_JOINT, N_JOINT))
-    moment = np.zeros((6, N_JOINT))
-    energy = np.zeros(6)
-    chunks = padded_chunks((positions, velocities, accelerations, forces), chunk_size, dtype,
-                           "payload inertia" if progress else None)
-    with contextlib.closing(chunks):  # closes the progress bar before an error is printed
-        for start, _, chunk, mask in chunks:
-            _, bad, g, b, e = _chunk_normal_equations(robot, *chunk, mask)
-            bad = np.asarray(bad)
-            if bad.any():
-                raise WorkspaceError(f"{source}: sample {start + int(np.argmax(bad))} of the segment is "
-                                     "outside the workspace or singular (payload-inertia regressor)")
-            gram += np.asarray(g, dtype=float)
-            moment += np.asarray(b, dtype=float)
-            energy += np.asarray(e, dtype=float)
-    return NormalEquations(gram, moment, energy, n)
+    filtered joint states ([N, 6] arrays) and forces [N, 6], chunk by chunk
+    (:func:`identification.regressor.accumulate_normal_equations`). Raises
+    :class:`WorkspaceError` naming the first sample outside the workspace or singular."""
+
+    def failure(i):
+        return WorkspaceError(f"{source}: sample {i} of the segment is outside the workspace or "
+                              "singular (payload-inertia regressor)")
+
+    normal, _ = accumulate_normal_equations(
+        joint_chunk_regressor, robot, (positions, velocities, accelerations, forces), N_JOINT,
+        chunk_size=chunk_size, failure=failure, progress="payload inertia" if progress else None)
+    return normal
 
 
 # ---------------------------------------------------------------------------------------------
@@ -304,9 +301,7 @@ class PayloadInertia:
     @property
     def relative_std(self) -> np.ndarray:
         """100 std / |pi| [%] of the 10 pi entries (inf where unidentifiable or pi = 0)."""
-        with np.errstate(divide="ignore", invalid="ignore"):
-            rel = 100.0 * self.pi_std / np.abs(self.pi)
-        return np.where(np.isnan(rel), np.inf, rel)
+        return relative_std(self.pi_std, self.pi)
 
     @property
     def unidentifiable(self) -> tuple[str, ...]:
@@ -382,11 +377,7 @@ def estimate_payload_inertia(normal: NormalEquations, robot: tj.Robot, validatio
     if validation is not None and validation.count:
         validation_rms = np.sqrt(np.maximum(validation.residual_sum_of_squares(theta), 0.0)
                                  / validation.count)
-    free = np.flatnonzero(identifiable)
-    g = total[np.ix_(free, free)]
-    s = np.sqrt(np.diag(g))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cond = float(np.sqrt(np.linalg.cond(g / np.outer(s, s))))
+    cond = scaled_condition_number(total, np.flatnonzero(identifiable))
     return PayloadInertia(
         theta=theta, std=std, covariance=covariance, identifiable=identifiable,
         mass=float(derived[0]), mass_std=float(d_std[0]), com=derived[1:4], com_std=d_std[1:4],

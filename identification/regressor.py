@@ -12,15 +12,14 @@ with no offset (gravity enters through the masses). Per sample, :func:`regressor
 ``jax.jacfwd`` of :func:`ttrs_jax.inverse_dynamics_from_joints` with respect to theta (the
 reference); logs go through :func:`regressor_soa`, the same derivative of the closed-form
 structure-of-arrays model (:mod:`ttrs_jax.fast_joint_space`), with the kinematics computed once
-per sample and only the theta-linear stage differentiated (equal to the reference to round-off,
-about 10x faster).
+per sample and only the theta-linear stage differentiated (equal to the reference to round-off).
 
 For a log, the passive angles u1..u3 come from the direct geometric model (Newton on eq. 5,
 :func:`ttrs_jax.fast_joint_space.passive_joints_soa`, the rule of
 :func:`ttrs_jax.forward_kinematics`) of each sample's six actuated joints. Samples are processed in
 chunks of fixed size (one compilation): within a chunk, every 64th sample is solved from the
 default guess (rods vertical), the others start from linear interpolations of solved samples and
-need only a few Newton steps (three levels, see :func:`_chunk_passive_joints`). Per actuator j,
+need only a few Newton steps (three levels, see :func:`chunk_passive_joints`). Per actuator j,
 the normal equations
 G_j = sum Y_j^T Y_j, b_j = sum Y_j^T Q_j and Q_j^T Q_j are accumulated in float64 on the host, so
 an hour of 1 kHz log never has to sit in memory as a regressor.
@@ -29,6 +28,8 @@ an hour of 1 kHz log never has to sit in memory as a regressor.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -36,16 +37,16 @@ import numpy as np
 
 import ttrs_jax as tj
 import ttrs_jax.fast_dynamics as fd
+from ttrs_jax.batch import host_chunks
+from ttrs_jax.errors import WorkspaceError
 from ttrs_jax.fast_joint_space import chains_from_joints_soa, passive_joints_soa
-from ttrs_jax.io import InputError
 from ttrs_jax.parameters import N_PARAMETERS, parameter_vector, with_parameters
-from ttrs_jax.workspace import WorkspaceError, invalid_reason
+from ttrs_jax.workspace import invalid_reason
 
 DEFAULT_CHUNK_SIZE = (1 << 13) - 8
-"""Samples per chunk of :func:`accumulate` (and ``ttrs identify --chunk-size``): 8 short of a
-power of two, so that the chunk's intermediate arrays do not lie a multiple of 4 KiB apart (see
-``ttrs_jax.batch.block_size_for_cache``). A 10-minute log (600,000 samples), whole
-``identify``, best / median of 3: 8192 1.01-1.09 / 1.11-1.15 s, 8184 0.78-0.84 / 0.86-1.03 s."""
+"""Samples per chunk of :func:`accumulate` (and ``ttrs identify --chunk-size``)."""
+# 8 short of a power of two: the chunk's arrays then never lie a multiple of 4 KiB apart, where
+# they alias in L1 (benchmarks/results.md, identification chunk size).
 
 N_MASSES = 9
 """theta[:9] are the masses (kg), theta[9:] the friction coefficients."""
@@ -91,7 +92,7 @@ def _interpolated_guess(solved, solved_index, size, dtype):
     return tuple(jnp.interp(index, at, u) for u in solved)
 
 
-def _chunk_passive_joints(robot, actuated):
+def chunk_passive_joints(robot, actuated):
     """Forward kinematics of a chunk (q1..q6, 6 components [C]) -> u (3 components [C]),
     converged [C] (see module doc).
 
@@ -135,10 +136,10 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
     :func:`regressor`.
     """
     keep = jnp.isfinite(robot.rod_length)
-    # Stored once (materialize): XLA's CPU backend would recompute them in every column (3x slower).
+    # Stored once (materialize): XLA's CPU backend would recompute them in every column.
     chains = fd.materialize(
         chains_from_joints_soa(robot, joints, actuated_velocities, actuated_accelerations), keep)
-    system = fd.materialize(fd.multiplier_system_soa(robot, chains), keep)
+    system = fd.materialize(fd.multiplier_system_of_chains(robot, chains), keep)
     theta = parameter_vector(robot)
 
     def inertial_forces(masses):
@@ -146,7 +147,7 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
         return fd.actuated_forces_soa(system, fd.generalized_forces_soa(with_masses, chains))
 
     mass_rows = jax.jacfwd(inertial_forces)(theta[:N_MASSES])  # 6 x [..., 9]
-    velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
+    velocities = fd.actuated_velocities_soa(chains)
     friction = fd.friction_regressor_soa(robot, velocities)
     zero = jnp.zeros_like(velocities[0])
     rows = []
@@ -154,16 +155,38 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
         coulomb = [friction[j][0] if k == j else zero for k in range(6)]
         viscous = [friction[j][1] if k == j else zero for k in range(6)]
         rows.append(jnp.concatenate([mass_rows[j], jnp.stack(coulomb + viscous, axis=-1)], axis=-1))
-    return tuple(rows), fd.validity_soa(chains, system["conditioning"])
+    return tuple(rows), fd.validity_soa(chains, system.conditioning)
+
+
+class ChunkEquations(NamedTuple):
+    """One chunk's regressor and per-actuator normal equations (C samples, P parameters).
+
+    regressor: [C, 6, P] Y. joints: [C, 9] q1..q6 [m], u1..u3 [rad]. bad: [C] bool, a real
+    sample (mask) whose forward kinematics did not converge or which is invalid. gram: [6, P, P]
+    sum Y_j^T Y_j, moment: [6, P] sum Y_j^T Q_j, energy: [6] sum Q_j^2 over the good real samples.
+    """
+
+    regressor: jax.Array
+    joints: jax.Array
+    bad: jax.Array
+    gram: jax.Array
+    moment: jax.Array
+    energy: jax.Array
+
+
+def chunk_normal_equations(y, forces, weights) -> tuple:
+    """(gram [6, P, P], moment [6, P], energy [6]) of a chunk's regressor y [C, 6, P] and forces
+    [C, 6], each sample weighted by weights [C] (0 or 1)."""
+    return (jnp.einsum("c,cjp,cjq->jpq", weights, y, y), jnp.einsum("c,cjp,cj->jp", weights, y, forces),
+            jnp.einsum("c,cj,cj->j", weights, forces, forces))
 
 
 @jax.jit
-def chunk_regressor(robot, positions, velocities, accelerations, forces, mask):
-    """One chunk ([C, 6] arrays): regressor Y [C, 6, 21], joints [C, 9], bad [C]
-    (mask & not (converged & valid)), and the chunk's per-actuator normal equations
-    G [6, 21, 21], b [6, 21], Q^T Q [6]."""
+def chunk_regressor(robot, positions, velocities, accelerations, forces, mask) -> ChunkEquations:
+    """:class:`ChunkEquations` of one chunk ([C, 6] arrays; mask [C] marks the real samples) with
+    the 21 lumped parameters."""
     actuated = tuple(positions.T)
-    u, converged = _chunk_passive_joints(robot, actuated)
+    u, converged = chunk_passive_joints(robot, actuated)
     joints = actuated + tuple(u)
     y, valid = regressor_soa(robot, joints, tuple(velocities.T), tuple(accelerations.T))
     ok = converged & valid
@@ -171,7 +194,8 @@ def chunk_regressor(robot, positions, velocities, accelerations, forces, mask):
     gram = jnp.stack([jnp.einsum("c,cp,cq->pq", w, yj, yj) for yj in y])
     moment = jnp.stack([jnp.einsum("c,cp,c->p", w, yj, forces[:, j]) for j, yj in enumerate(y)])
     energy = jnp.einsum("c,cj,cj->j", w, forces, forces)
-    return (jnp.stack(y, axis=1), jnp.stack(joints, axis=1), mask & ~ok, gram, moment, energy)
+    return ChunkEquations(jnp.stack(y, axis=1), jnp.stack(joints, axis=1), mask & ~ok, gram, moment,
+                          energy)
 
 
 @dataclasses.dataclass
@@ -221,34 +245,63 @@ def _failure(robot, times, positions, velocities, accelerations, i, source):
     return WorkspaceError(f"{source}: sample {i}{when} is {reason}")
 
 
-def padded_chunks(arrays, chunk_size: int, dtype, progress: str | None = None):
-    """Yield (start, stop, chunks, mask) over [N, ...] arrays in chunks of ``chunk_size`` rows
-    (one compilation): the last chunk is padded by repeating its last sample (keeps the padded
-    rows valid); mask [chunk_size] marks the real rows. ``progress``: a progress-bar label (tqdm),
-    or None for no bar."""
+def accumulate_normal_equations(
+    chunk_fn: Callable[..., ChunkEquations],
+    robot: tj.Robot,
+    arrays,
+    n_parameters: int,
+    *,
+    chunk_size: int,
+    failure: Callable[[int], Exception],
+    progress: str | None = None,
+    keep=None,
+) -> tuple[NormalEquations, dict]:
+    """Normal equations of a segment, chunk by chunk: ``chunk_fn(robot, *chunk, mask)`` (a jitted
+    function returning :class:`ChunkEquations` with ``n_parameters`` columns) on chunks of
+    ``chunk_size`` samples of ``arrays`` (positions, velocities, accelerations, forces [N, 6];
+    the last chunk padded, :func:`ttrs_jax.batch.host_chunks`), summed in float64 on the host.
+
+    failure(i): the exception raised for segment sample i, the first bad sample.
+    progress: a progress-bar label (tqdm), or None for no bar. keep: optional (start, stop) range
+    of samples whose regressor and joints are returned in the dict (float64).
+    """
     n = int(np.shape(arrays[0])[0])
+    dtype = robot.gravity.dtype
+    gram = np.zeros((6, n_parameters, n_parameters))
+    moment = np.zeros((6, n_parameters))
+    energy = np.zeros(6)
+    kept_y, kept_joints = [], []
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="sample", unit_scale=True, desc=progress, leave=False)
     try:
-        for start in range(0, n, chunk_size):
-            stop = min(start + chunk_size, n)
-            pad = chunk_size - (stop - start)
-
-            def take(a, start=start, stop=stop, pad=pad):
-                a = np.asarray(a[start:stop])
-                if pad:
-                    a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
-                return jnp.asarray(a, dtype=dtype)
-
-            yield start, stop, [take(a) for a in arrays], jnp.asarray(np.arange(chunk_size) < stop - start)
+        for start, stop, chunk in host_chunks(arrays, chunk_size, dtype):
+            mask = jnp.asarray(np.arange(chunk_size) < stop - start)
+            out = chunk_fn(robot, *chunk, mask)
+            bad = np.asarray(out.bad)
+            if bad.any():
+                raise failure(start + int(np.argmax(bad)))
+            sums = out.gram, out.moment, out.energy
+            if dtype == np.float32:  # sums in float64: see _host_normal_equations
+                sums = _host_normal_equations(out.regressor, chunk[3], mask)
+            gram += np.asarray(sums[0], dtype=float)
+            moment += np.asarray(sums[1], dtype=float)
+            energy += np.asarray(sums[2], dtype=float)
+            if keep is not None and start < keep[1] and stop > keep[0]:
+                lo, hi = max(start, keep[0]), min(stop, keep[1])
+                kept_y.append(np.asarray(out.regressor[lo - start : hi - start], dtype=float))
+                kept_joints.append(np.asarray(out.joints[lo - start : hi - start], dtype=float))
             if bar is not None:
                 bar.update(stop - start)
     finally:
         if bar is not None:
-            bar.close()
+            bar.close()  # before an error is printed
+    extra = {}
+    if keep is not None and kept_y:
+        extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
+    return NormalEquations(gram, moment, energy, n), extra
 
 
 def accumulate(
@@ -266,54 +319,31 @@ def accumulate(
     index_stride: int = 1,
     keep=None,
 ) -> tuple[NormalEquations, dict]:
-    """Normal equations of a segment ([N] times, [N, 6] arrays), chunk by chunk.
+    """Normal equations of a segment ([N] times, [N, 6] arrays) for the 21 lumped parameters,
+    chunk by chunk (:func:`accumulate_normal_equations` of :func:`chunk_regressor`).
 
     Raises :class:`WorkspaceError` naming the first sample (segment sample i is reported as
     ``index_offset + i * index_stride``, its number in the original log) whose
     forward kinematics does not converge or which is out of the workspace / singular.
     ``keep``: optional (start, stop) range of samples whose Y, joints are returned in the dict.
     """
-    n = int(np.shape(times)[0])
-    dtype = robot.gravity.dtype
-    gram = np.zeros((6, N_PARAMETERS, N_PARAMETERS))
-    moment = np.zeros((6, N_PARAMETERS))
-    energy = np.zeros(6)
-    kept_y, kept_joints = [], []
-    chunks = padded_chunks((positions, velocities, accelerations, forces), chunk_size, dtype,
-                           "regressor" if progress else None)
-    try:
-        for start, stop, chunk, mask in chunks:
-            y, joints, bad, g, b, e = chunk_regressor(robot, *chunk, mask)
-            bad = np.asarray(bad)
-            if bad.any():
-                i = start + int(np.argmax(bad))
-                raise _failure(robot, np.asarray(times), positions, velocities, accelerations, i,
-                               source) from None
-            if dtype == np.float32:  # sums in float64: see _host_normal_equations
-                g, b, e = _host_normal_equations(y, chunk[3], mask)
-            gram += np.asarray(g, dtype=float)
-            moment += np.asarray(b, dtype=float)
-            energy += np.asarray(e, dtype=float)
-            if keep is not None and start < keep[1] and stop > keep[0]:
-                lo, hi = max(start, keep[0]), min(stop, keep[1])
-                kept_y.append(np.asarray(y[lo - start : hi - start], dtype=float))
-                kept_joints.append(np.asarray(joints[lo - start : hi - start], dtype=float))
-    except WorkspaceError as e:
+    times = np.asarray(times)
+
+    def failure(i):
+        error = _failure(robot, times, positions, velocities, accelerations, i, source)
         if index_offset or index_stride != 1:
-            raise WorkspaceError(_renumber(str(e), index_offset, index_stride)) from None
-        raise
-    finally:
-        chunks.close()  # closes the progress bar before an error is printed
-    extra = {}
-    if keep is not None and kept_y:
-        extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
-    return NormalEquations(gram, moment, energy, n), extra
+            return WorkspaceError(_renumber(str(error), index_offset, index_stride))
+        return error
+
+    return accumulate_normal_equations(
+        chunk_regressor, robot, (positions, velocities, accelerations, forces), N_PARAMETERS,
+        chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None, keep=keep)
 
 
 def _host_normal_equations(y, forces, mask):
     """A chunk's normal equations summed in float64 on the host from a float32 regressor: in
     float32 the sums over a chunk of the gravity-dominated mass columns lose the information that
-    separates those masses (measured: estimates 2 std off the float64 ones)."""
+    separates those masses."""
     y = np.asarray(y, dtype=float)[np.asarray(mask)]
     forces = np.asarray(forces, dtype=float)[np.asarray(mask)]
     return (np.einsum("cjp,cjq->jpq", y, y), np.einsum("cjp,cj->jp", y, forces),
@@ -325,14 +355,3 @@ def _renumber(message: str, offset: int, stride: int) -> str:
 
     return re.sub(r"sample (\d+)", lambda m: f"sample {offset + stride * int(m.group(1))}",
                   message, count=1)
-
-
-def exact_regressor(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
-    """Y [N, 6, 21] for exact joint states (e.g. from :func:`ttrs_jax.joint_kinematics`); for the
-    Cramer-Rao bound in tests. Raises :class:`InputError` if a sample is invalid."""
-    y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(
-        robot, joints, actuated_velocities, actuated_accelerations
-    )
-    if not bool(np.all(np.asarray(valid))):
-        raise InputError("exact_regressor: invalid sample(s)")
-    return y

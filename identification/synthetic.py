@@ -29,6 +29,7 @@ AMPLITUDES = (
     (0.040, 0.015, 0.008),
 )
 HARMONICS = (1.0, 3.0, 5.0)
+# per coordinate: phases [rad] of the same harmonics (a table of AMPLITUDES' shape, not a copy)
 PHASES = (
     (0.0, 1.1, 2.3),
     (1.6, 0.4, 3.0),
@@ -107,7 +108,9 @@ def simulate_log(
 
 
 def true_test_robot() -> tj.Robot:
-    """The paper's robot with unequal slider masses and actuator friction (a test truth)."""
+    """The paper's robot with unequal slider masses and actuator friction: the truth behind the
+    synthetic logs of the example, the identification benchmark and the tests (here, not in the
+    tests, so that the example and the benchmark need not import the test suite)."""
     return tj.paper_robot().replace(
         horizontal_slider_masses=[0.45, 0.5, 0.55],
         vertical_slider_masses=[0.6, 0.5, 0.4],

@@ -52,3 +52,17 @@ def normal_equations(y, forces):
         energy=np.einsum("nj,nj->j", forces, forces),
         count=y.shape[0],
     )
+
+
+def exact_regressor(robot, joints, actuated_velocities, actuated_accelerations):
+    """Y [N, 6, 21] for exact joint states (e.g. from :func:`ttrs_jax.joint_kinematics`), for the
+    Cramer-Rao bound; every sample must be valid."""
+    import jax
+
+    from identification import regressor
+
+    y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(
+        robot, joints, actuated_velocities, actuated_accelerations
+    )
+    assert bool(np.all(np.asarray(valid))), "exact_regressor: invalid sample(s)"
+    return y

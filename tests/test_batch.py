@@ -188,7 +188,7 @@ def test_map_chunked_progress_and_memmap(tmp_path):
     out = map_chunked(lambda a: (a[:, 0] * 2, a[:, 1]), (x,), chunk_size=300, progress=done.append)
     np.testing.assert_array_equal(out[:, 0], 2 * np.asarray(x[:, 0]))
     np.testing.assert_array_equal(out[:, 1], x[:, 1])
-    assert done == [304, 304, 304, 88]  # chunks of 300 are 16 x 19 items (_chunk_length)
+    assert done == [304, 304, 304, 88]  # chunks of 300 are 16 x 19 items (chunk_length)
 
 
 def test_complex_columns_are_two_real_columns():
@@ -520,19 +520,19 @@ def test_chunk_length_holds_whole_blocks_on_every_device():
     """Chunks are whole blocks on every device when they hold more than one block per device (so
     the loop needs no padding); otherwise each device gets 16 x an odd number of items (64-byte
     aligned shares that are never a power of two), at most one block; small N use a power of two."""
-    from ttrs_jax.batch import _chunk_length
+    from ttrs_jax.batch import chunk_length
 
-    assert _chunk_length(10**6, 125_000, 2, 256) == 125_440  # 245 blocks of 256 per device
-    assert _chunk_length(1000, 16384, 2, 256) == 1024  # 2 blocks of 256 per device
-    assert _chunk_length(1000, 16384, 2, 384) == 1536  # 2 blocks of 384 per device
-    assert _chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
-    assert _chunk_length(1000, 16384, 2, 504) == 1008  # the bucket (1024) would hold 2 blocks per device
-    assert _chunk_length(1000, 16384, 2, 512) == 1024  # one block per device: not rounded up past it
-    assert _chunk_length(10**6, 125_000, 2, None) == 2 * 16 * 3907
-    assert _chunk_length(10**6, 16384, 1, None) == 16400
-    assert _chunk_length(300, 300, 1, None) == 304
+    assert chunk_length(10**6, 125_000, 2, 256) == 125_440  # 245 blocks of 256 per device
+    assert chunk_length(1000, 16384, 2, 256) == 1024  # 2 blocks of 256 per device
+    assert chunk_length(1000, 16384, 2, 384) == 1536  # 2 blocks of 384 per device
+    assert chunk_length(5001, 4000, 4, 96) == 4224  # 11 blocks per device
+    assert chunk_length(1000, 16384, 2, 504) == 1008  # the bucket (1024) would hold 2 blocks per device
+    assert chunk_length(1000, 16384, 2, 512) == 1024  # one block per device: not rounded up past it
+    assert chunk_length(10**6, 125_000, 2, None) == 2 * 16 * 3907
+    assert chunk_length(10**6, 16384, 1, None) == 16400
+    assert chunk_length(300, 300, 1, None) == 304
     for n, chunk, devices in [(1, 1, 1), (5, 3, 2), (1001, 250, 4), (10**6, 16384, 3), (70_000, 65536, 2)]:
-        share = _chunk_length(n, chunk, devices, None) // devices
+        share = chunk_length(n, chunk, devices, None) // devices
         assert share % 16 == 0 and (share // 16) % 2 == 1 and share * devices >= min(chunk, n)
 
 
@@ -563,14 +563,14 @@ def test_replicated_arguments_are_cached_by_value_not_by_identity():
     np.testing.assert_array_equal(map_chunked(scaled, (x,), (w,)), x * np.array([1.0, 5.0]))
     mesh = batch.local_mesh()
     rep = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    assert batch._placed((w.copy(),), rep) is batch._placed((w,), rep)
-    assert batch._placed((w + 1,), rep) is not batch._placed((w,), rep)
+    assert batch.placed_replicated((w.copy(),), rep) is batch.placed_replicated((w,), rep)
+    assert batch.placed_replicated((w + 1,), rep) is not batch.placed_replicated((w,), rep)
 
 
 def test_level_2_cache_is_read_from_sysfs_and_shared_among_its_cpus(tmp_path):
     """sysfs sizes with K/M suffixes, divided among the CPUs of shared_cpu_list; unreadable or
     missing entries give None (then block_size_for_cache picks 504)."""
-    from ttrs_jax.batch import _per_core_l2_bytes
+    from ttrs_jax.batch import per_core_l2_bytes
 
     def cache(index, level, size, shared=None):
         folder = tmp_path / f"index{index}"
@@ -580,17 +580,17 @@ def test_level_2_cache_is_read_from_sysfs_and_shared_among_its_cpus(tmp_path):
         if shared is not None:
             (folder / "shared_cpu_list").write_text(f"{shared}\n")
 
-    assert _per_core_l2_bytes(str(tmp_path)) is None
+    assert per_core_l2_bytes(str(tmp_path)) is None
     cache(0, 1, "32K", "0")
     cache(2, 2, "2M", "0-1")
-    assert _per_core_l2_bytes(str(tmp_path)) == 1 << 20
+    assert per_core_l2_bytes(str(tmp_path)) == 1 << 20
     (tmp_path / "index2" / "shared_cpu_list").write_text("0,4-6\n")
-    assert _per_core_l2_bytes(str(tmp_path)) == (2 << 20) // 4
+    assert per_core_l2_bytes(str(tmp_path)) == (2 << 20) // 4
     (tmp_path / "index2" / "shared_cpu_list").unlink()
     (tmp_path / "index2" / "size").write_text("512K\n")
-    assert _per_core_l2_bytes(str(tmp_path)) == 512 << 10
+    assert per_core_l2_bytes(str(tmp_path)) == 512 << 10
     (tmp_path / "index2" / "size").write_text("garbled\n")
-    assert _per_core_l2_bytes(str(tmp_path)) is None
+    assert per_core_l2_bytes(str(tmp_path)) is None
 
 
 def test_placed_values_follow_the_x64_setting():
@@ -625,22 +625,22 @@ def test_mixed_column_types_promote_as_numpy():
 def test_default_chunks_are_few_powers_of_two():
     """With blocks the default chunk follows N (about 8 chunks) but only as a power of two within
     16384 .. 131072, so varying N compile at most 4 chunk shapes; without blocks it is 16384."""
-    from ttrs_jax.batch import BLOCKED_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, _default_chunk_size
+    from ttrs_jax.batch import BLOCKED_CHUNK_SIZE, DEFAULT_CHUNK_SIZE, default_chunk_size
 
-    sizes = {_default_chunk_size(n, 256) for n in range(1, 3_000_000, 7919)}
+    sizes = {default_chunk_size(n, 256) for n in range(1, 3_000_000, 7919)}
     assert sizes == {DEFAULT_CHUNK_SIZE, 2 * DEFAULT_CHUNK_SIZE, 4 * DEFAULT_CHUNK_SIZE, BLOCKED_CHUNK_SIZE}
-    assert _default_chunk_size(10**6, 256) == BLOCKED_CHUNK_SIZE >= 10**6 // 8
-    assert _default_chunk_size(10**6, None) == DEFAULT_CHUNK_SIZE
+    assert default_chunk_size(10**6, 256) == BLOCKED_CHUNK_SIZE >= 10**6 // 8
+    assert default_chunk_size(10**6, None) == DEFAULT_CHUNK_SIZE
 
 
 def test_chunk_plan_covers_every_item_once():
     """Whole chunks start at the aligning offset; the rest and the first ``offset`` items form one
     last chunk split evenly over the devices; never more chunks than ceil(n / length)."""
-    from ttrs_jax.batch import _chunk_plan
+    from ttrs_jax.batch import chunk_plan
 
     for n, length, devices, offset in [(10, 4, 1, 1), (9, 4, 2, 1), (9, 4, 2, 2), (8, 4, 2, 1), (13, 4, 2, 3),
                                        (1, 4, 4, 0), (2, 4, 4, 1), (1000, 252, 4, 3), (999, 96, 3, 2)]:
-        plan = _chunk_plan(n, length, devices, offset)
+        plan = chunk_plan(n, length, devices, offset)
         items = [i for shares in plan for share in shares for a, b in share for i in range(a, b)]
         assert sorted(items) == list(range(n)), (n, length, devices, offset)
         assert len(plan) <= -(-n // length)
@@ -648,31 +648,31 @@ def test_chunk_plan_covers_every_item_once():
         assert all(sum(b - a for a, b in share) <= length // devices for shares in plan for share in shares)
         sizes = [sum(b - a for a, b in share) for share in plan[-1]]
         assert max(sizes) - min(sizes) <= 1  # the last chunk is balanced
-    assert _chunk_plan(10, 4, 1, 1)[0] == (((1, 5),),)  # one device, one range
-    assert _chunk_plan(9, 4, 2, 2) == _chunk_plan(9, 4, 2, 0)  # the rest (5) would not fit a chunk
+    assert chunk_plan(10, 4, 1, 1)[0] == (((1, 5),),)  # one device, one range
+    assert chunk_plan(9, 4, 2, 2) == chunk_plan(9, 4, 2, 0)  # the rest (5) would not fit a chunk
 
 
 def test_aligned_chunks_are_placed_without_a_copy():
-    """_aligned_offset finds the first row on a 64-byte boundary, and jax.device_put places such
+    """aligned_offset finds the first row on a 64-byte boundary, and jax.device_put places such
     a host slice without copying it (what map_chunked relies on to skip the input copies)."""
-    from ttrs_jax.batch import _aligned_offset
+    from ttrs_jax.batch import aligned_offset
 
     base = np.zeros((1003, 6))
     for k in range(4):
         a = base[k:]
-        offset = _aligned_offset((a, a[:, :]), a.dtype)
+        offset = aligned_offset((a, a[:, :]), a.dtype)
         assert a[offset:].ctypes.data % 64 == 0 and 0 <= offset < 4
         placed = jax.device_put(a[offset:offset + 512], jax.devices()[0])
         assert placed.unsafe_buffer_pointer() == a[offset:].ctypes.data
-    assert _aligned_offset((base.astype(np.float32),), np.float64) == 0  # cast on the host: no offset
-    assert _aligned_offset((base[:, ::2],), None) == 0  # not contiguous
+    assert aligned_offset((base.astype(np.float32),), np.float64) == 0  # cast on the host: no offset
+    assert aligned_offset((base[:, ::2],), None) == 0  # not contiguous
 
 
 def test_blocks_past_the_count_are_skipped():
-    """_in_blocks computes only the first ``blocks[0]`` blocks of a share; the rest stay zero."""
-    from ttrs_jax.batch import _in_blocks
+    """in_blocks computes only the first ``blocks[0]`` blocks of a share; the rest stay zero."""
+    from ttrs_jax.batch import in_blocks
 
-    calls = jax.jit(_in_blocks(lambda x: x * 2.0 + 1.0, 0, 4))
+    calls = jax.jit(in_blocks(lambda x: x * 2.0 + 1.0, 0, 4))
     x = jnp.arange(12.0)
     np.testing.assert_array_equal(calls(jnp.array([3]), x), x * 2 + 1)
     np.testing.assert_array_equal(calls(jnp.array([2]), x), np.r_[x[:8] * 2 + 1, np.zeros(4)])

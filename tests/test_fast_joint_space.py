@@ -9,7 +9,7 @@ import pytest
 from helpers import asymmetric_robot, wobble
 
 import ttrs_jax as tj
-from identification.regressor import _chunk_passive_joints, regressor, regressor_soa
+from identification.regressor import chunk_passive_joints, regressor, regressor_soa
 from ttrs_jax.fast_joint_space import inverse_dynamics_from_joints_soa, passive_joints_soa
 
 
@@ -68,7 +68,7 @@ def test_passive_joints_flag_unreachable_and_flipped_branches(samples):
 
 def test_chunk_forward_kinematics_tracks_the_motion(samples):
     robot, joints, _, _ = samples
-    u, converged = jax.jit(_chunk_passive_joints)(robot, soa(joints[:, :6]))
+    u, converged = jax.jit(chunk_passive_joints)(robot, soa(joints[:, :6]))
     assert bool(jnp.all(converged))
     np.testing.assert_allclose(np.stack(u, axis=1), joints[:, 6:], rtol=0, atol=1e-12)
 

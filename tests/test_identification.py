@@ -13,6 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.stats
+from helpers import exact_regressor
 
 try:
     import tomllib
@@ -24,7 +25,6 @@ from identification import (
     PARAMETER_NAMES,
     actuator_forces,
     cramer_rao_std,
-    exact_regressor,
     exciting_trajectory,
     identify,
     parameter_vector,

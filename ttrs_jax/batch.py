@@ -19,9 +19,9 @@ computation of the process (both set process-wide XLA options, which the library
 import). With multi-output fusion XLA stores shared intermediates once instead of recomputing them
 in every loop, and each device computes its share of a chunk block by block (a loop over
 :data:`DEFAULT_BLOCK_SIZE` samples, intermediates in cache) on one core, hence one host device per
-core: 1.7-1.9x XLA's defaults at N >= 1e6 on 2 cores, and 3.4x for the trajectory metrics
-(``benchmarks/results.md``, runs T-W). The blocks are used only where a probe compile shows
-multi-output fusions (:func:`multi_output_fusion_active`): without them blocks are slower.
+core (speed-ups in ``benchmarks/results.md``, runs T-W). The blocks are used only where a probe
+compile shows multi-output fusions (:func:`multi_output_fusion_active`): without them blocks are
+slower.
 
 Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
 thread pool (1.4-1.8 of 2 cores). The device count can also be set before Python starts::
@@ -34,8 +34,8 @@ has them), passed to ``jax.jit`` for these functions only.
 On GPUs nothing is needed either: every local GPU is used.
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
-with float64 to about 3e-7 of the largest force (measured in ``tests/test_batch.py`` and
-``benchmarks/results.md``) and run about 1.7x faster. The inputs are cast to the robot's dtype.
+with float64 to about 3e-7 of the largest force (``tests/test_batch.py`` checks 1e-6). The inputs
+are cast to the robot's dtype (:func:`robot_dtype`).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ from .errors import InputError
 DEFAULT_CHUNK_SIZE = 1 << 14
 """Samples per chunk without blocks (all devices together): big enough to amortise dispatch (see
 ``benchmarks/results.md``, scaling vs chunk size), small enough for caches and memory; rounded by
-:func:`_chunk_length` to 16 x an odd number of samples per device (16400 on one device)."""
+:func:`chunk_length` to 16 x an odd number of samples per device (16400 on one device)."""
 
 def _cpu_count_in(cpu_list: str) -> int:
     """Number of CPUs in a Linux CPU list such as ``"0-3,8"``."""
@@ -63,7 +63,7 @@ def _cpu_count_in(cpu_list: str) -> int:
     return count
 
 
-def _per_core_l2_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") -> int | None:
+def per_core_l2_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") -> int | None:
     """Level-2 cache of CPU 0 [bytes] divided among the CPUs that share it (Linux sysfs), or None
     where unknown."""
     import glob
@@ -89,29 +89,22 @@ def _per_core_l2_bytes(cache_dir: str = "/sys/devices/system/cpu/cpu0/cache") ->
 
 
 def block_size_for_cache(l2_bytes: int | None) -> int:
-    """Samples per block for a per-core L2 cache of ``l2_bytes``: the power of two nearest below
-    L2 / 1 KiB within 256 .. 1024, less 8 (504 where the size is unknown).
-
-    Less 8 because a block's float64 arrays are then an odd multiple of 64 bytes long: XLA lays
-    the block's intermediates out back to back, and at a power of two they sit a multiple of 4 KiB
-    apart, where loads and stores of one fused loop alias in the L1 cache and in the CPU's
-    store-to-load check. Measured on an AMD EPYC VM (512 KiB L2 per core, 2 host devices, one
-    chunk of ~131072 on the devices, best / median of 16-20 rounds): blocks of 256 11.5 / 10.3 M/s,
-    248 12.3 / 11.1, 456 15.7 / 14.8, 504 14.7 / 13.4, 512 7.6 / 6.8, 1016 13.7 / 12.3, 1024
-    8.2-8.7 (``benchmarks/results.md``)."""
+    """Samples per block for a per-core L2 cache of ``l2_bytes`` bytes: the power of two at or
+    below L2 / 1 KiB within 256 .. 1024, less 8 (504 when unknown)."""
+    # 2^k - 8: arrays exactly 4 KiB apart alias in L1 (benchmarks/results.md, runs T-W).
     if not l2_bytes:
         return 504
     return (1 << min(10, max(8, (int(l2_bytes) // 1024).bit_length() - 1))) - 8
 
 
-DEFAULT_BLOCK_SIZE = block_size_for_cache(_per_core_l2_bytes())
+DEFAULT_BLOCK_SIZE = block_size_for_cache(per_core_l2_bytes())
 """Samples per block of :func:`batch_inverse_dynamics`'s closed-form model on CPU devices with
 multi-output fusion (``map_chunked(block_size=...)``): :func:`block_size_for_cache` of this
 machine's level-2 cache."""
 BLOCKED_CHUNK_SIZE = 1 << 17
 """Largest default samples per chunk when blocks are used (the blocks keep the intermediates in
-cache, so larger chunks only amortise the per-call cost: 1.16x over 16384 at N = 1e6, run L in
-``benchmarks/results.md``); rounded up to whole blocks by :func:`_chunk_length`."""
+cache, so larger chunks only amortise the per-call cost; run L in ``benchmarks/results.md``);
+rounded up to whole blocks by :func:`chunk_length`."""
 
 _MIN_BUCKET = 64
 
@@ -152,11 +145,10 @@ def use_multi_output_fusion() -> bool:
     """Turn on XLA:CPU's multi-output loop fusion for this process. Returns True when it took effect.
 
     By default XLA's CPU backend gives every fused loop one output, so each value stored to memory
-    recomputes its whole expression tree (the closed-form model: ~3900 flops per sample, against
-    ~1000 with multi-output fusion). With it, :func:`batch_inverse_dynamics` and the trajectory
-    metrics compute each device's share of a chunk in cache-sized blocks (``map_chunked``'s
-    ``block_size``) on one core: use it with :func:`use_all_cpu_cores` (together 1.7-1.9x at
-    N >= 1e6 on 2 cores, ``benchmarks/results.md``).
+    recomputes its whole expression tree. With it, :func:`batch_inverse_dynamics` and the
+    trajectory metrics compute each device's share of a chunk in cache-sized blocks
+    (``map_chunked``'s ``block_size``) on one core: use it with :func:`use_all_cpu_cores`
+    (``benchmarks/results.md``, runs T-W).
 
     A process-wide backend setting (it goes into ``XLA_FLAGS``, which XLA reads once, when its
     backend starts): call it before the first JAX computation (``import jax`` and ``import
@@ -167,14 +159,23 @@ def use_multi_output_fusion() -> bool:
     """
     from importlib.util import find_spec
 
-    from jax._src import xla_bridge
-
     flags = os.environ.get("XLA_FLAGS", "")
-    if (xla_bridge.backends_are_initialized() or "xla_backend_extra_options" in flags
+    if (_backends_started() or "xla_backend_extra_options" in flags
             or find_spec("jax_plugins") is not None or find_spec("libtpu") is not None):
         return False
     os.environ["XLA_FLAGS"] = f"{flags} {MULTI_OUTPUT_FUSION_FLAG}".strip()
     return True
+
+
+def _backends_started() -> bool:
+    """Whether JAX's backends are up (``XLA_FLAGS`` is read once, when they start)."""
+    # JAX has no public query for this; jax.config's own "set before the backend" checks use
+    # this private one. The one use of jax._src in the project.
+    try:
+        from jax._src.xla_bridge import backends_are_initialized
+    except ImportError:  # moved in a later JAX: assume not started (the flag then may not apply)
+        return False
+    return backends_are_initialized()
 
 
 def local_mesh(devices: Sequence[Any] | None = None):
@@ -188,9 +189,9 @@ def local_mesh(devices: Sequence[Any] | None = None):
 CPU_COMPILER_OPTIONS: dict[str, Any] = {"xla_cpu_prefer_vector_width": 512}
 """XLA options for the functions :func:`map_chunked` compiles for CPU devices (only those
 executables; no global flag is touched). XLA's CPU backend otherwise asks LLVM for 256-bit
-vectors; allowing 512 bits ran the closed-form model 1.25x faster on an AVX-512 CPU, in float64
-and float32 (``benchmarks/results.md``). LLVM caps it at the widest vectors the CPU has, so it is
-harmless elsewhere. Set to ``{}`` before the first call to get XLA's defaults."""
+vectors; 512 bits pay off on AVX-512 CPUs (``benchmarks/results.md``, runs E-G), and LLVM caps
+it at the widest vectors the CPU has, so it is harmless elsewhere. Set to ``{}`` before the first
+call to get XLA's defaults."""
 
 _COMPILED: dict[Any, Any] = {}
 _SHAPES: dict[Any, Any] = {}
@@ -216,7 +217,7 @@ def _abstract_key(tree) -> tuple:
 def _output_shapes(fn, replicated, probe):
     """Output shapes of the compiled ``_columns_stacked(fn)`` for ``replicated`` (``keep`` first)
     and ``probe`` (``jax.eval_shape``), cached per function, pytree structure, leaf shapes and
-    dtypes, and x64 mode: tracing the function again on every call costs ~1 ms."""
+    dtypes, and x64 mode (tracing again on every call would dominate small batches)."""
     import jax
 
     key = (fn, _abstract_key(tuple(replicated)), _abstract_key(tuple(probe)), bool(jax.config.jax_enable_x64))
@@ -250,12 +251,11 @@ def multi_output_fusion_active() -> bool:
 _MULTI_OUTPUT_FUSION: bool | None = None
 
 
-def _in_blocks(fn, n_replicated: int, block_size: int):
+def in_blocks(fn, n_replicated: int, block_size: int):
     """``fn`` applied block by block (``block_size`` items) to one device's share of a chunk (a
-    multiple of ``block_size`` by :func:`_chunk_length`, or at most one block), in a loop that
+    multiple of ``block_size`` by :func:`chunk_length`, or at most one block), in a loop that
     stops after ``blocks[0]`` blocks (a runtime [1] int32 after the replicated arguments): the
-    blocks past the share's real items are not computed (their rows stay zero; at N = 1e6 in
-    chunks of 131072 the last chunk is 37 % padding). As fast as ``lax.map`` over the blocks."""
+    blocks past the share's real items are not computed (their rows stay zero)."""
     import jax
     import jax.numpy as jnp
 
@@ -296,9 +296,9 @@ def _columns_stacked(fn, store: bool = True):
     one [chunk, k] array of NumPy's common type (a complex column gives two: real, imaginary),
     behind a leading ``keep`` argument (a runtime True). With ``store`` (CPU devices) the columns
     are stored first (:func:`ttrs_jax.fast_dynamics.materialize` on ``keep``): a stack of unstored
-    columns makes XLA's CPU backend compute every column inside one concatenate loop (measured 200x
-    slower). Stacked rows go to the host as one contiguous copy per device share, instead of k
-    strided column writes per chunk on the host."""
+    columns makes XLA's CPU backend compute every column inside one concatenate loop
+    (``benchmarks/results.md``, notes of runs O-R). Stacked rows go to the host as one contiguous
+    copy per device share, instead of k strided column writes per chunk on the host."""
     import jax
     import jax.numpy as jnp
 
@@ -319,7 +319,7 @@ def _columns_stacked(fn, store: bool = True):
 
 def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | None = None):
     """The jitted, sharded ``_columns_stacked(fn)``, cached. With ``block_size``, blocks per device
-    (:func:`_in_blocks`), and a [devices] int32 argument before the batched ones: how many blocks
+    (:func:`in_blocks`), and a [devices] int32 argument before the batched ones: how many blocks
     each device computes."""
     import jax
     from jax.sharding import NamedSharding, PartitionSpec
@@ -335,7 +335,7 @@ def _compiled(fn, mesh, n_replicated: int, n_batched: int, block_size: int | Non
         if block_size:  # each device loops over its own share (shard_map), block by block
             n_batched += 1  # blocks to compute per device
             local = jax.shard_map(
-                _in_blocks(local, n_replicated, block_size), mesh=mesh,
+                in_blocks(local, n_replicated, block_size), mesh=mesh,
                 in_specs=(PartitionSpec(),) * n_replicated + (PartitionSpec("batch"),) * n_batched,
                 out_specs=PartitionSpec("batch"), check_vma=False,  # the loop's zero rows are per device
             )
@@ -352,10 +352,10 @@ _PLACED: dict[Any, Any] = {}
 _MAX_PLACED = 32
 
 
-def _placed(replicated, sharding):
+def placed_replicated(replicated, sharding):
     """``replicated`` (pytrees of arrays) placed on ``sharding``'s devices, cached by value (leaf
-    bytes, shapes, dtypes, tree structure): a robot has ~15 leaves, whose transfers cost ~0.4 ms
-    per call (a call at N = 1e3 went from 1.04 to 0.64 ms)."""
+    bytes, shapes, dtypes, tree structure): placing a robot's ~15 leaves on every call would
+    dominate small batches (``benchmarks/results.md``, notes of runs O-R)."""
     import jax
 
     leaves, treedef = jax.tree_util.tree_flatten(jax.tree_util.tree_map(np.asarray, replicated))
@@ -369,12 +369,11 @@ def _placed(replicated, sharding):
     return placed
 
 
-def _default_chunk_size(n: int, block_size: int | None) -> int:
+def default_chunk_size(n: int, block_size: int | None) -> int:
     """:data:`DEFAULT_CHUNK_SIZE`; with blocks, big chunks but about 8 of them at least, so that
     the transfers overlap the computation: the power of two at or above N / 8 within
     DEFAULT_CHUNK_SIZE .. BLOCKED_CHUNK_SIZE (one of 4 sizes, so that varying N reuse 4 shapes
-    instead of compiling one per N; at N = 1e6, 131072 ran at 8.05 M/s and 65536 at 7.23, median
-    of 5)."""
+    instead of compiling one per N; ``benchmarks/results.md``, notes of runs O-R)."""
     if not block_size:
         return DEFAULT_CHUNK_SIZE
     return min(BLOCKED_CHUNK_SIZE, max(DEFAULT_CHUNK_SIZE, 1 << (max(1, n // 8) - 1).bit_length()))
@@ -385,17 +384,17 @@ def default_samples_per_chunk(n_samples: int, devices: Sequence[Any] | None = No
     on ``devices`` (default all local): :data:`DEFAULT_CHUNK_SIZE`, or with blocks (CPU devices with
     multi-output fusion) a power of two near N / 8 up to :data:`BLOCKED_CHUNK_SIZE`. For callers
     whose items are groups of samples (the trajectory metrics)."""
-    return _default_chunk_size(n_samples, _effective_block_size(local_mesh(devices), DEFAULT_BLOCK_SIZE))
+    return default_chunk_size(n_samples, _effective_block_size(local_mesh(devices), DEFAULT_BLOCK_SIZE))
 
 
-def _chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | None) -> int:
+def chunk_length(n: int, chunk_size: int, n_devices: int, block_size: int | None) -> int:
     """Chunk length, about ``chunk_size`` (for small N the next power of two >= N, so that varying
     small N reuse a few compilations), as the devices' shares: whole blocks of ``block_size`` on
     every device when a share holds more than one block, else 16 x an odd number of items per
     device (at most one block). Odd, so that a share's arrays never lie a multiple of 4 KiB apart
-    (:func:`block_size_for_cache`; XLA's default fusion, one device, N = 1e6, best / median of 5:
-    16384 6.2 / 5.9 M/s, 16376 7.1 / 6.4); 16, so that aligned shares of items of 4 bytes or
-    more start on 64-byte boundaries (placed without a copy, :func:`_aligned_offset`)."""
+    (:func:`block_size_for_cache`; runs T-W in ``benchmarks/results.md``); 16, so that aligned
+    shares of items of 4 bytes or more start on 64-byte boundaries (placed without a copy,
+    :func:`aligned_offset`)."""
     bucket = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
     length = min(max(1, int(chunk_size)), bucket)
     if block_size and length > n_devices * block_size:
@@ -411,7 +410,7 @@ _ALIGNMENT = 64
 """Host memory that XLA's CPU client places without a copy must start on a 64-byte boundary."""
 
 
-def _aligned_offset(batched, dtype) -> int:
+def aligned_offset(batched, dtype) -> int:
     """First item from which the chunks of as many ``batched`` arrays as possible start on
     64-byte boundaries, so that ``jax.device_put`` places them on CPU devices without a copy (it
     aliases aligned host memory; NumPy's large arrays start 16 bytes past a boundary). 0 where no
@@ -451,9 +450,9 @@ def _split_rows(ranges, parts: int) -> Shares:
     return tuple(pieces)
 
 
-def _chunk_plan(n: int, length: int, n_devices: int, offset: int = 0) -> list[Shares]:
+def chunk_plan(n: int, length: int, n_devices: int, offset: int = 0) -> list[Shares]:
     """Every chunk's :data:`Shares`: whole chunks of ``length`` items from ``offset`` (aligned by
-    :func:`_aligned_offset`), then one chunk with the rest and the first ``offset`` items, split
+    :func:`aligned_offset`), then one chunk with the rest and the first ``offset`` items, split
     evenly over the devices (each device computes only the blocks its items need). ``offset`` is
     dropped where the rest would not fit one chunk."""
     if offset and (n <= length or (n - offset) % length + offset > length):
@@ -500,8 +499,23 @@ def _chunk_rows(b, shares: Shares, share_length: int, dtype=None):
     return out
 
 
+def host_chunks(batched: Sequence[Any], chunk_size: int, dtype=None):
+    """Yield (start, stop, chunk) over the leading axis of ``batched`` (arrays of a common
+    leading length N): ``chunk`` holds each array's items start..stop-1 as a [chunk_size, ...]
+    NumPy array (floating arrays cast to ``dtype``; default: keep), the last chunk padded by
+    repeating its last item, so that one compiled function takes every chunk. For callers that
+    reduce chunk by chunk on the host (e.g. normal equations), where :func:`map_chunked`'s
+    per-item outputs do not fit."""
+    batched = [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched]
+    n = int(np.shape(batched[0])[0])
+    for start in range(0, n, chunk_size):
+        stop = min(start + chunk_size, n)
+        shares = (((start, stop),),)
+        yield start, stop, [_chunk_rows(b, shares, chunk_size, dtype) for b in batched]
+
+
 def _blocks_per_device(shares: Shares, block_size: int) -> np.ndarray:
-    """[devices] int32: how many blocks of its share each device computes (:func:`_in_blocks`
+    """[devices] int32: how many blocks of its share each device computes (:func:`in_blocks`
     skips the blocks that hold only padding)."""
     return np.asarray([-(-sum(b - a for a, b in share) // block_size) for share in shares], np.int32)
 
@@ -512,6 +526,56 @@ def _scatter_share(out, rows, ranges) -> None:
     for start, stop in ranges:
         out[start:stop] = rows[position:position + stop - start]
         position += stop - start
+
+
+def _setup(fn, batched, replicated, chunk_size, devices, block_size):
+    """What :func:`map_chunked` and :func:`resident_chunks` share: checked ``batched`` arrays, N,
+    the effective block size, the chunk length, the compiled function, the data sharding and the
+    placed replicated arguments (``keep`` first; placed once per value, :func:`placed_replicated`)."""
+    if not batched:
+        raise InputError("map_chunked needs at least one batched array")
+    n = int(np.shape(batched[0])[0])
+    for b in batched:
+        if int(np.shape(b)[0]) != n:
+            raise InputError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
+    if n < 1:
+        raise InputError("empty batch")
+    batched = [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched]
+    mesh = local_mesh(devices)
+    block_size = _effective_block_size(mesh, block_size)
+    if chunk_size is None:
+        chunk_size = default_chunk_size(n, block_size)
+    length = chunk_length(n, chunk_size, mesh.devices.size, block_size)
+    jitted, rep_sharding, data_sharding = _compiled(fn, mesh, len(replicated), len(batched), block_size)
+    replicated = placed_replicated((np.bool_(True),) + tuple(replicated), rep_sharding)
+    return batched, n, block_size, length, jitted, data_sharding, replicated
+
+
+def resident_chunks(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
+                    chunk_size: int | None = None, devices: Sequence[Any] | None = None,
+                    dtype: Any = None, block_size: int | None = None) -> Callable[[], list]:
+    """:func:`map_chunked`'s computation with every chunk already on the devices: places all
+    chunks of ``batched`` (same arguments and chunks as :func:`map_chunked`) and returns ``run``,
+    a function of no arguments that calls the compiled chunk function on each and returns its
+    outputs, left on the devices (per chunk, padded rows included). For timing the computation
+    apart from the host copies, or for inputs that fit the devices' memory whole."""
+    import jax
+
+    batched, n, block_size, length, jitted, data_sharding, replicated = _setup(
+        fn, batched, replicated, chunk_size, devices, block_size)
+    n_dev = data_sharding.mesh.devices.size
+    calls = []
+    for shares in chunk_plan(n, length, n_dev):
+        chunk = [jax.device_put(_chunk_rows(b, shares, length // n_dev, dtype), data_sharding)
+                 for b in batched]
+        if block_size:  # blocks per device, as map_chunked passes them
+            chunk.insert(0, jax.device_put(_blocks_per_device(shares, block_size), data_sharding))
+        calls.append(chunk)
+
+    def run() -> list:
+        return [jitted(*replicated, *chunk) for chunk in calls]
+
+    return run
 
 
 def map_chunked(
@@ -538,7 +602,7 @@ def map_chunked(
     replicated: pytrees of arrays passed whole to every device (e.g. the robot); converted to NumPy
       and placed on the devices once per value (cached across calls), so keep them small.
     chunk_size: items per chunk over all devices together; rounded up to equal shares per device
-      (16 x an odd number of items, or whole blocks, :func:`_chunk_length`). The last chunk's items are
+      (16 x an odd number of items, or whole blocks, :func:`chunk_length`). The last chunk's items are
       spread evenly over the devices, each share padded by repeating its last item; padded
       results are dropped (with blocks, padding-only blocks are not computed).
       Default :data:`DEFAULT_CHUNK_SIZE`; with blocks the power of two at or above N / 8 within
@@ -547,35 +611,20 @@ def map_chunked(
     dtype: cast floating inputs to it on the host (default: keep).
     progress: called with the number of items finished after each chunk.
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
-      device computes its share of a chunk in blocks of this many items (:func:`_in_blocks`), whose
+      device computes its share of a chunk in blocks of this many items (:func:`in_blocks`), whose
       intermediates stay in cache; ignored otherwise (without that fusion, blocks are slower).
     """
     import jax
 
-    if not batched:
-        raise InputError("map_chunked needs at least one batched array")
-    n = int(np.shape(batched[0])[0])
-    for b in batched:
-        if int(np.shape(b)[0]) != n:
-            raise InputError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
-    if n < 1:
-        raise InputError("empty batch")
-    batched = [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched]
-    mesh = local_mesh(devices)
-    n_dev = mesh.devices.size
-    block_size = _effective_block_size(mesh, block_size)
-    if chunk_size is None:
-        chunk_size = _default_chunk_size(n, block_size)
-    length = _chunk_length(n, chunk_size, n_dev, block_size)
-    jitted, rep_sharding, data_sharding = _compiled(fn, mesh, len(replicated), len(batched), block_size)
-    # The replicated arguments are placed on the devices once per value (_placed). One chunk: its
-    # host (NumPy) arrays go straight into the jitted call, which places them by its in_shardings.
-    # Several chunks: each by an explicit device_put (measured 1.2-1.3x faster per chunk than host
-    # arguments with two devices, benchmarks/results.md).
-    replicated = _placed((np.bool_(True),) + tuple(replicated), rep_sharding)
+    batched, n, block_size, length, jitted, data_sharding, replicated = _setup(
+        fn, batched, replicated, chunk_size, devices, block_size)
+    # One chunk: its host (NumPy) arrays go straight into the jitted call, which places them by
+    # its in_shardings. Several chunks: each by an explicit device_put (faster than host
+    # arguments with several devices, benchmarks/results.md).
     several = n > length
-    share_length = length // n_dev
-    plan = _chunk_plan(n, length, n_dev, _aligned_offset(batched, dtype) if several else 0)
+    share_length = length // data_sharding.mesh.devices.size
+    plan = chunk_plan(n, length, data_sharding.mesh.devices.size,
+                       aligned_offset(batched, dtype) if several else 0)
     placed_blocks: dict[bytes, Any] = {}
 
     def blocks_of(shares):
@@ -587,7 +636,7 @@ def map_chunked(
 
     def launch(shares):
         chunk = [_chunk_rows(b, shares, share_length, dtype) for b in batched]
-        if several:  # an aligned host slice is placed without a copy (see _aligned_offset)
+        if several:  # an aligned host slice is placed without a copy (see aligned_offset)
             chunk = [jax.device_put(a, data_sharding) for a in chunk]
         return shares, jitted(*replicated, *(blocks_of(shares) if block_size else ()), *chunk)
 
@@ -673,30 +722,24 @@ def _check_inputs(poses, pose_dots, pose_ddots):
         raise InputError("poses, pose_dots and pose_ddots must have the same length")
 
 
-def _devices_for(method: str, devices):
-    """``devices`` after checking ``method``. (Both methods shard over several CPU host devices
-    too: the reference once hung there through batched LAPACK calls, which the model no longer
-    makes, see :mod:`ttrs_jax.linalg3`.)"""
+def _run_method(runner, chunk_fns, robot, poses, pose_dots, pose_ddots, method, **options):
+    """``runner`` (:func:`map_chunked` or :func:`resident_chunks`) of ``chunk_fns[method]`` on
+    the checked pose inputs, in the robot's dtype, with the method's block size."""
+    _check_inputs(poses, pose_dots, pose_ddots)
     if method not in _METHODS:
         raise InputError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
-    return devices
+    return runner(chunk_fns[method], (poses, pose_dots, pose_ddots), (robot,),
+                  dtype=robot_dtype(robot), block_size=_BLOCK_SIZES[method], **options)
 
 
-def _robot_dtype(robot):
+def robot_dtype(robot) -> np.dtype:
+    """The dtype ``robot`` computes in (that of its leaves, e.g. float64 or float32)."""
     return np.asarray(robot.rod_length).dtype
 
 
-def batch_inverse_dynamics(
-    robot,
-    poses,
-    pose_dots,
-    pose_ddots,
-    *,
-    chunk_size: int | None = None,
-    method: str = "fast",
-    devices: Sequence[Any] | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> np.ndarray:
+def batch_inverse_dynamics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int | None = None,
+                           method: str = "fast", devices: Sequence[Any] | None = None,
+                           progress: Callable[[int], None] | None = None) -> np.ndarray:
     """Actuator forces Q1..Q6 [N, 6] (N, newtons) for poses, pose_dots, pose_ddots [N, 6].
 
     Chunked and sharded over every local device (:func:`map_chunked`); memory is the output
@@ -705,28 +748,24 @@ def batch_inverse_dynamics(
     robot's dtype. Returns a NumPy array; for gradients differentiate the JAX functions themselves.
     Check validity with :func:`batch_inverse_dynamics_detailed`.
     """
-    _check_inputs(poses, pose_dots, pose_ddots)
-    devices = _devices_for(method, devices)
-    return map_chunked(_FORCES[method], (poses, pose_dots, pose_ddots), (robot,),
-                       chunk_size=chunk_size, devices=devices, dtype=_robot_dtype(robot),
-                       progress=progress, block_size=_BLOCK_SIZES[method])
+    return _run_method(map_chunked, _FORCES, robot, poses, pose_dots, pose_ddots, method,
+                       chunk_size=chunk_size, devices=devices, progress=progress)
 
 
-def batch_inverse_dynamics_detailed(
-    robot,
-    poses,
-    pose_dots,
-    pose_ddots,
-    *,
-    chunk_size: int | None = None,
-    method: str = "fast",
-    devices: Sequence[Any] | None = None,
-    progress: Callable[[int], None] | None = None,
-) -> BatchResult:
+def resident_inverse_dynamics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int | None = None,
+                              method: str = "fast", devices: Sequence[Any] | None = None):
+    """:func:`resident_chunks` of :func:`batch_inverse_dynamics`: ``run()`` computes the actuator
+    forces of every chunk from inputs already on the devices and leaves them there (the
+    conditions of a loop over arrays in memory; benchmarks time it)."""
+    return _run_method(resident_chunks, _FORCES, robot, poses, pose_dots, pose_ddots, method,
+                       chunk_size=chunk_size, devices=devices)
+
+
+def batch_inverse_dynamics_detailed(robot, poses, pose_dots, pose_ddots, *,
+                                    chunk_size: int | None = None, method: str = "fast",
+                                    devices: Sequence[Any] | None = None,
+                                    progress: Callable[[int], None] | None = None) -> BatchResult:
     """Like :func:`batch_inverse_dynamics`, returning a :class:`BatchResult` (forces, actuated
     joints and velocities, rod sines, conditioning, validity of every sample)."""
-    _check_inputs(poses, pose_dots, pose_ddots)
-    devices = _devices_for(method, devices)
-    return map_chunked(_METHODS[method], (poses, pose_dots, pose_ddots), (robot,),
-                       chunk_size=chunk_size, devices=devices, dtype=_robot_dtype(robot),
-                       progress=progress, block_size=_BLOCK_SIZES[method])
+    return _run_method(map_chunked, _METHODS, robot, poses, pose_dots, pose_ddots, method,
+                       chunk_size=chunk_size, devices=devices, progress=progress)

@@ -13,7 +13,8 @@ closure pair (a, b)). Stages, as in :mod:`ttrs_jax.dynamics`:
 
 Equal to the reference to round-off everywhere (also outside the workspace, where both are
 finite and flagged invalid): the rod angle's cosine and sine are renormalised exactly like
-``cos(arctan2(s, c))`` in the reference. Tested against it to 1e-10 N in float64.
+``cos(arctan2(s, c))`` in the reference (tested to 1e-10 N in float64). The stages pass typed state
+(:class:`ttrs_jax._soa.ChainState`, :class:`ttrs_jax._soa.MultiplierSystem`).
 """
 
 from __future__ import annotations
@@ -23,12 +24,11 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ._soa import PAIRS, ChainState, MultiplierSystem, cross, guiding_point, robot_constants
 from .dynamics import MIN_CONDITIONING
-from .kinematics import _MIN_SINE_SQ, MIN_ROD_SINE, payload_weights, usable_rod
+from .kinematics import MIN_ROD_SINE, clamped_rod_sine, usable_rod
 from .robot import Robot
 from .trig import sincos
-
-_PAIRS = ((0, 1), (1, 2), (2, 0))  # closure pairs (a, b) of eq. (5)
 
 
 class FastResult(NamedTuple):
@@ -55,10 +55,10 @@ def materialize(tree, pred):
     """``tree`` unchanged (``pred``: a traced boolean that is true), but stored to memory once.
 
     XLA's CPU backend otherwise fuses (and recomputes) shared intermediates such as the
-    Euler-angle sines into every consumer loop: measured 204 transcendentals per sample instead
-    of 21, and 4x slower. A conditional is not fusible, and its runtime predicate (true for any
-    finite robot) keeps it from being simplified away; ``optimization_barrier`` did not help.
+    Euler-angle sines into every consumer loop. A conditional is not fusible, and its runtime
+    predicate (true for any finite robot) keeps it from being simplified away.
     """
+    # optimization_barrier does not stop the recomputation (benchmarks/results.md).
     return jax.lax.cond(pred, lambda t: t, lambda t: jax.tree_util.tree_map(jnp.zeros_like, t), tree)
 
 
@@ -67,8 +67,7 @@ def pack_pairs(components) -> tuple:
 
     XLA's CPU backend compiles every output of a computation into its own loop, which recomputes
     everything the output depends on; one complex output is one loop that computes both of its
-    parts with their shared subexpressions once (measured 1.2-1.4x faster for the multipliers and
-    the forces, ``benchmarks/results.md``). :func:`unpack_pairs` is the inverse.
+    parts with their shared subexpressions once. :func:`unpack_pairs` is the inverse.
     """
     c = tuple(components)
     pairs = tuple(jax.lax.complex(c[k], c[k + 1]) for k in range(0, len(c) - 1, 2))
@@ -88,18 +87,6 @@ def materialize_pairs(components, pred) -> tuple:
     return unpack_pairs(materialize(pack_pairs(components), pred))
 
 
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _constants(robot: Robot):
-    """Per-robot constants: cos/sin of the base angles, platform points p_i, payload weights."""
-    cd, sd = jnp.cos(robot.base_angles), jnp.sin(robot.base_angles)
-    px = robot.platform_radius * jnp.cos(robot.platform_angles)
-    py = robot.platform_radius * jnp.sin(robot.platform_angles)
-    return cd, sd, px, py, payload_weights(robot)
-
-
 def inverse_dynamics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> FastResult:
     """Lumped inverse dynamics on structure-of-arrays inputs [6, ...] each (eq. 2-13).
 
@@ -111,18 +98,16 @@ def inverse_dynamics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> FastResult:
     return dynamics_from_chains_soa(robot, chain_kinematics_soa(robot, pose, pose_dot, pose_ddot))
 
 
-def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict, ...]:
-    """Stage 1 (eq. 2-7): per chain i, a dict of components of the joint state and of the
-    guiding-point and rod-point accelerations, from SoA pose inputs [6, ...]. ``cos_u``, ``sin_u``
-    are the geometry's (for validity), ``c``, ``s`` those the chain is computed with (a vertical
-    rod where sin u_i < MIN_ROD_SINE, as :func:`ttrs_jax.kinematics.usable_rod`).
+def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[ChainState, ...]:
+    """Stage 1 (eq. 2-7): per chain i, a :class:`ttrs_jax._soa.ChainState` (joint state,
+    guiding-point and rod-point accelerations) from SoA pose inputs [6, ...]. ``cos_u``,
+    ``sin_u`` are the geometry's (for validity), ``c``, ``s`` those the chain is computed with
+    (a vertical rod where sin u_i < MIN_ROD_SINE, as :func:`ttrs_jax.kinematics.usable_rod`).
 
-    :mod:`ttrs_jax.batch` compiles stages 1 and 2 together; the shared trigonometry is stored
-    once (:func:`materialize`), since XLA's CPU backend would otherwise recompute it in every
-    output loop. Storing more intermediates (these chain outputs, the point accelerations, or
-    the inputs of the multiplier solve) was measured (``benchmarks/results.md``): fewer flops,
-    more memory traffic and loops, no faster.
+    The shared trigonometry is stored once (:func:`materialize`), since XLA's CPU backend would
+    otherwise recompute it in every output loop.
     """
+    # Storing more intermediates is no faster: fewer flops, more traffic (benchmarks/results.md).
     x, y, z, psi, theta, phi = (pose[k] for k in range(6))
     dx, dy, dz, dpsi, dtheta, dphi = (pose_dot[k] for k in range(6))
     ddx, ddy, ddz, ddpsi, ddtheta, ddphi = (pose_ddot[k] for k in range(6))
@@ -145,14 +130,15 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
 
     length = robot.rod_length
     base_radius = robot.base_radius
-    cd, sd, px, py, _ = _constants(robot)
+    constants = robot_constants(robot)
+    cd, sd, px, py = constants.base_cos, constants.base_sin, constants.platform_x, constants.platform_y
 
     chains = []
     for i in range(3):
         rp = (r00 * px[i] + r01 * py[i], r10 * px[i] + r11 * py[i], r20 * px[i] + r21 * py[i])
-        w_r = _cross(omega, rp)
-        e_r = _cross(eps, rp)
-        w_w_r = _cross(omega, w_r)
+        w_r = cross(omega, rp)
+        e_r = cross(eps, rp)
+        w_w_r = cross(omega, w_r)
         pos = (x + rp[0], y + rp[1], z + rp[2])
         vel = (dx + w_r[0], dy + w_r[1], dz + w_r[2])
         acc = (ddx + e_r[0] + w_w_r[0], ddy + e_r[1] + w_w_r[1], ddz + e_r[2] + w_w_r[2])
@@ -165,7 +151,7 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
 
         # Eq. (3)-(4): joints; eq. (6)-(7) solved per chain with J = [n, k, l w].
         rod_cosine = (base_radius - along_e(pos)) / length
-        rod_sine = jnp.sqrt(jnp.maximum(1.0 - rod_cosine * rod_cosine, _MIN_SINE_SQ))
+        rod_sine = clamped_rod_sine(rod_cosine)
         cos_u, sin_u = usable_rod(rod_cosine, rod_sine)  # a vertical rod where invalid
         q_h = along_n(pos)
         q_v = pos[2] - length * sin_u
@@ -185,16 +171,12 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[dict,
         rod_z = length * (udd * c - ud * ud * s)
         a_rod = (rod_h * cd[i], rod_h * sd[i], rod_z)
         a_a = tuple(a_c[k] + a_rod[k] for k in range(3))
-        # Guiding point recomputed from the joints (as constraint_jacobian does, eq. 1).
-        point = (
-            base_radius * cd[i] - q_h * sd[i] - length * c * cd[i],
-            base_radius * sd[i] + q_h * cd[i] - length * c * sd[i],
-            q_v + length * s,
-        )
-        chains.append(
-            dict(q_h=q_h, q_v=q_v, qd_h=qd_h, qd_v=qd_v, qdd_h=qdd_h, c=c, s=s, cos_u=rod_cosine,
-                 sin_u=rod_sine, a_c=a_c, a_rod=a_rod, a_a=a_a, point=point)
-        )
+        chains.append(ChainState(
+            q_h=q_h, q_v=q_v, qd_h=qd_h, qd_v=qd_v, qdd_h=qdd_h, c=c, s=s, cos_u=rod_cosine,
+            sin_u=rod_sine, a_c=a_c, a_rod=a_rod, a_a=a_a,
+            # Recomputed from the joints, as constraint_jacobian does (eq. 1).
+            point=guiding_point(robot, constants, i, q_h, q_v, c, s),
+        ))
     return tuple(chains)
 
 
@@ -207,52 +189,52 @@ def generalized_forces_soa(robot: Robot, chains) -> list:
     c l f.w_i to chain i's coordinates. Linear in the nine masses (the regressor differentiates it).
     """
     length = robot.rod_length
-    cd, sd, _, _, weights = _constants(robot)
+    constants = robot_constants(robot)
+    cd, sd, weights = constants.base_cos, constants.base_sin, constants.weights
     m_b, m_plat, m_load = robot.rod_mass, robot.platform_mass, robot.payload_mass
-    mean_a = tuple((chains[0]["a_a"][k] + chains[1]["a_a"][k] + chains[2]["a_a"][k]) / 3 for k in range(3))
-    load_a = tuple(sum(weights[i] * chains[i]["a_a"][k] for i in range(3)) for k in range(3))
+    mean_a = tuple((chains[0].a_a[k] + chains[1].a_a[k] + chains[2].a_a[k]) / 3 for k in range(3))
+    load_a = tuple(sum(weights[i] * chains[i].a_a[k] for i in range(3)) for k in range(3))
     gz = (0.0, 0.0, robot.gravity)
     f_h, f_v, f_u = [], [], []
     for i, ch in enumerate(chains):
         f_a = tuple(
-            (m_b / 6 + m_plat / 12) * (ch["a_a"][k] + gz[k])
+            (m_b / 6 + m_plat / 12) * (ch.a_a[k] + gz[k])
             + (m_plat / 4) * (mean_a[k] + gz[k])
             + (m_load * weights[i]) * (load_a[k] + gz[k])
             for k in range(3)
         )
-        f_c = tuple((robot.vertical_slider_masses[i] + m_b / 6) * (ch["a_c"][k] + gz[k]) for k in range(3))
-        f_mid = tuple((2 * m_b / 3) * (ch["a_c"][k] + ch["a_rod"][k] / 2 + gz[k]) for k in range(3))
+        f_c = tuple((robot.vertical_slider_masses[i] + m_b / 6) * (ch.a_c[k] + gz[k]) for k in range(3))
+        f_mid = tuple((2 * m_b / 3) * (ch.a_c[k] + ch.a_rod[k] / 2 + gz[k]) for k in range(3))
         f_ck = tuple(f_c[k] + f_mid[k] + f_a[k] for k in range(3))
-        f_h.append(robot.horizontal_slider_masses[i] * ch["qdd_h"] - f_ck[0] * sd[i] + f_ck[1] * cd[i])
+        f_h.append(robot.horizontal_slider_masses[i] * ch.qdd_h - f_ck[0] * sd[i] + f_ck[1] * cd[i])
         f_v.append(f_ck[2])
         f_w = tuple(f_mid[k] / 2 + f_a[k] for k in range(3))
-        f_u.append(length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * ch["s"] + f_w[2] * ch["c"]))
+        f_u.append(length * ((f_w[0] * cd[i] + f_w[1] * sd[i]) * ch.s + f_w[2] * ch.c))
     return f_h + f_v + f_u
 
 
-def multiplier_system_soa(robot: Robot, chains) -> dict:
+def multiplier_system_soa(robot: Robot, points, cosines, sines) -> MultiplierSystem:
     """The constraint Jacobian's entries (eq. 9) that the multiplier solve and the projection
     onto the actuators need, and the conditioning of A_u.
 
     Row k of pair (a, b), d = A_b - A_a, dA_i/dq_h = n_i, dA_i/dq_v = k, dA_i/du_i = l w_i:
     d_n_a, d_n_b = 2 d.n_a, 2 d.n_b; d_z = 2 d_z; alpha = -A_u[k, a], beta = A_u[k, b]; so
-    A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]], det = det A_u. ``unit_alpha``,
-    ``unit_beta``, ``row_norms``, ``safe_unit_det``: the same rows scaled to unit length, which the
-    multiplier solve uses (finite float32 gradients where A_u is tiny). ``ok``: A_u usable
-    (conditioning above eps). Needs only each chain's ``point`` (A_i), ``s`` and ``c`` (sin and
-    cos of u_i) and ``q_h`` (for the dtype).
+    A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]], det = det A_u, as a
+    :class:`ttrs_jax._soa.MultiplierSystem`; the unit rows are what the multiplier solve uses
+    (finite float32 gradients where A_u is tiny). From the guiding points A_i (3 3-tuples of
+    components [m]) and cos u_i, sin u_i (3-tuples), e.g. a chain state's ``point``, ``c``, ``s``.
     """
     length = robot.rod_length
-    cd, sd, _, _, _ = _constants(robot)
-    dtype = jnp.result_type(chains[0]["q_h"])
+    constants = robot_constants(robot)
+    cd, sd = constants.base_cos, constants.base_sin
+    dtype = jnp.result_type(points[0][0])
     ds, d_n_a, d_n_b, d_z, alpha, beta = [], [], [], [], [], []
-    for a, b in _PAIRS:
-        d = tuple(chains[b]["point"][k] - chains[a]["point"][k] for k in range(3))
+    for a, b in PAIRS:
+        d = tuple(points[b][k] - points[a][k] for k in range(3))
         ds.append(d)
 
         def d_dot_w(i, d=d):
-            ch = chains[i]
-            return (d[0] * cd[i] + d[1] * sd[i]) * ch["s"] + d[2] * ch["c"]
+            return (d[0] * cd[i] + d[1] * sd[i]) * sines[i] + d[2] * cosines[i]
 
         d_n_a.append(2.0 * (-d[0] * sd[a] + d[1] * cd[a]))
         d_n_b.append(2.0 * (-d[0] * sd[b] + d[1] * cd[b]))
@@ -277,30 +259,38 @@ def multiplier_system_soa(robot: Robot, chains) -> dict:
     unit_det = unit_beta[0] * unit_beta[1] * unit_beta[2] - unit_alpha[0] * unit_alpha[1] * unit_alpha[2]
     conditioning = jnp.where(usable, jnp.abs(unit_det), 0.0)
     ok = conditioning > jnp.finfo(dtype).eps
-    return dict(d=ds, d_n_a=d_n_a, d_n_b=d_n_b, d_z=d_z, alpha=alpha, beta=beta, det=det, ok=ok,
-                safe_det=jnp.where(ok, det, 1.0), conditioning=conditioning,
-                unit_alpha=unit_alpha, unit_beta=unit_beta, row_norms=row_norms,
-                safe_unit_det=jnp.where(ok, unit_det, 1.0), keep=jnp.isfinite(robot.rod_length))
+    return MultiplierSystem(
+        d=tuple(ds), d_n_a=tuple(d_n_a), d_n_b=tuple(d_n_b), d_z=tuple(d_z), alpha=tuple(alpha),
+        beta=tuple(beta), det=det, ok=ok, safe_det=jnp.where(ok, det, 1.0),
+        conditioning=conditioning, unit_alpha=tuple(unit_alpha), unit_beta=tuple(unit_beta),
+        row_norms=tuple(row_norms), safe_unit_det=jnp.where(ok, unit_det, 1.0),
+        keep=jnp.isfinite(robot.rod_length))
 
 
-def actuated_forces_soa(system: dict, generalized) -> list:
+def multiplier_system_of_chains(robot: Robot, chains) -> MultiplierSystem:
+    """:func:`multiplier_system_soa` of the chain states' guiding points and rod angles."""
+    return multiplier_system_soa(robot, [ch.point for ch in chains], [ch.c for ch in chains],
+                                 [ch.s for ch in chains])
+
+
+def actuated_forces_soa(system: MultiplierSystem, generalized) -> list:
     """Q_j without friction (6 components [N]) from the generalized forces F (9 components):
     lambda from A_u^T lambda = F_u by Cramer's rule (eq. 13; identity where A_u is singular, as
     the reference), then Q = F_a - A_a^T lambda (eq. 11-12)."""
     # With unit rows U (A_u = D U, D the row norms): U^T mu = F_u, lambda = mu / D (float32-safe).
-    a0, a1, a2 = system["unit_alpha"]
-    b0, b1, b2 = system["unit_beta"]
-    n0, n1, n2 = system["row_norms"]
+    a0, a1, a2 = system.unit_alpha
+    b0, b1, b2 = system.unit_beta
+    n0, n1, n2 = system.row_norms
     fu0, fu1, fu2 = generalized[6:]
-    ok, safe_det = system["ok"], system["safe_unit_det"]
+    ok, safe_det = system.ok, system.safe_unit_det
     lam = (
         jnp.where(ok, (fu0 * a1 * a2 + b2 * (fu1 * b1 + a1 * fu2)) / (safe_det * n0), fu0),
         jnp.where(ok, (a0 * a2 * fu1 + a2 * b0 * fu0 + b0 * b2 * fu2) / (safe_det * n1), fu1),
         jnp.where(ok, (a0 * a1 * fu2 + a0 * b1 * fu1 + b0 * b1 * fu0) / (safe_det * n2), fu2),
     )
-    lam = materialize_pairs(lam, system["keep"])
+    lam = materialize_pairs(lam, system.keep)
     # Chain i is 'b' of pair i-1 and 'a' of pair i.
-    d_n_a, d_n_b, d_z = system["d_n_a"], system["d_n_b"], system["d_z"]
+    d_n_a, d_n_b, d_z = system.d_n_a, system.d_n_b, system.d_z
     forces_h, forces_v = [], []
     for i in range(3):
         k_b, k_a = (i - 1) % 3, i
@@ -315,30 +305,35 @@ def friction_regressor_soa(robot: Robot, velocities):
     return [(jnp.tanh(v / v_s), v) for v in velocities]
 
 
+def actuated_velocities_soa(chains) -> list:
+    """qd1..qd6 [m/s] (6 components) of the chain states."""
+    return [ch.qd_h for ch in chains] + [ch.qd_v for ch in chains]
+
+
 def validity_soa(chains, conditioning):
     """The rule of :class:`ttrs_jax.dynamics.InverseDynamicsResult` ``.valid``: reachable, every
     sin u_i >= MIN_ROD_SINE, conditioning >= MIN_CONDITIONING."""
     valid = conditioning >= MIN_CONDITIONING
     for ch in chains:
-        valid = valid & (ch["cos_u"] ** 2 < 1.0) & (ch["sin_u"] >= MIN_ROD_SINE)
+        valid = valid & (ch.cos_u ** 2 < 1.0) & (ch.sin_u >= MIN_ROD_SINE)
     return valid
 
 
 def dynamics_from_chains_soa(robot: Robot, chains) -> FastResult:
     """Stage 2 (eq. 8-13): lumped forces, constraint Jacobian, multipliers by Cramer's rule and
     actuator forces, from the output of :func:`chain_kinematics_soa`."""
-    system = multiplier_system_soa(robot, chains)
+    system = multiplier_system_of_chains(robot, chains)
     inertial = actuated_forces_soa(system, generalized_forces_soa(robot, chains))
-    velocities = [ch["qd_h"] for ch in chains] + [ch["qd_v"] for ch in chains]
+    velocities = actuated_velocities_soa(chains)
     friction = friction_regressor_soa(robot, velocities)
     forces = [
         f + robot.coulomb_friction[j] * sign + robot.viscous_friction[j] * v
         for j, (f, (sign, v)) in enumerate(zip(inertial, friction, strict=True))
     ]
-    sines = [ch["sin_u"] for ch in chains]
-    conditioning = system["conditioning"]
+    sines = [ch.sin_u for ch in chains]
+    conditioning = system.conditioning
     valid = validity_soa(chains, conditioning)
-    joints = [ch["q_h"] for ch in chains] + [ch["q_v"] for ch in chains]
+    joints = [ch.q_h for ch in chains] + [ch.q_v for ch in chains]
     return FastResult(
         actuator_forces=tuple(forces),
         actuated_joints=tuple(joints),
@@ -353,7 +348,7 @@ def stack_components(components) -> jax.Array:
     """[k, ...] array from a tuple of k arrays, by in-place updates.
 
     ``jnp.stack`` of the outputs of this module makes XLA's CPU backend evaluate every component
-    inside one concatenate loop (measured 20x slower); updates of a zero buffer stay fast.
+    inside one concatenate loop, many times slower; updates of a zero buffer stay fast.
     """
     out = jnp.zeros((len(components),) + jnp.shape(components[0]), jnp.result_type(components[0]))
     for j, c in enumerate(components):

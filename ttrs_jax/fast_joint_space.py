@@ -24,14 +24,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .fast_dynamics import (
-    _PAIRS,
-    FastResult,
-    _constants,
-    dynamics_from_chains_soa,
-    materialize,
-    multiplier_system_soa,
-)
+from ._soa import PAIRS, ChainState, guiding_point, robot_constants
+from .fast_dynamics import FastResult, dynamics_from_chains_soa, materialize, multiplier_system_soa
 from .robot import Robot
 from .trig import sincos
 
@@ -59,29 +53,15 @@ def _cyclic_adjugate_times(alpha, beta, rhs):
 
 
 def _guiding_points(robot: Robot, q_h, q_v, c, s):
-    """A_i = R_b e_i + q_h n_i + q_v k + l(-cos u e_i + sin u k), 3-tuples of components."""
-    cd, sd, _, _, _ = _constants(robot)
-    r, length = robot.base_radius, robot.rod_length
-    return tuple(
-        (
-            (r - length * c[i]) * cd[i] - q_h[i] * sd[i],
-            (r - length * c[i]) * sd[i] + q_h[i] * cd[i],
-            q_v[i] + length * s[i],
-        )
-        for i in range(3)
-    )
-
-
-def _closure_system(robot: Robot, q_h, c, s, points) -> dict:
-    """:func:`ttrs_jax.fast_dynamics.multiplier_system_soa` (d_k, alpha_k, beta_k, det, ok, ...)
-    from the guiding points and the rod angles' cosines and sines."""
-    geometry = [dict(point=points[i], s=s[i], c=c[i], q_h=q_h[i]) for i in range(3)]
-    return multiplier_system_soa(robot, geometry)
+    """A_1..A_3 (3-tuples of components, eq. 1) from 3-tuples of joints and rod cosines, sines."""
+    constants = robot_constants(robot)
+    return tuple(guiding_point(robot, constants, i, q_h[i], q_v[i], c[i], s[i]) for i in range(3))
 
 
 def _side_lengths_sq(robot: Robot):
-    _, _, px, py, _ = _constants(robot)
-    return [(px[b] - px[a]) ** 2 + (py[b] - py[a]) ** 2 for a, b in _PAIRS]
+    constants = robot_constants(robot)
+    px, py = constants.platform_x, constants.platform_y
+    return [(px[b] - px[a]) ** 2 + (py[b] - py[a]) ** 2 for a, b in PAIRS]
 
 
 def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
@@ -102,16 +82,16 @@ def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
     def residuals(u):
         c, s = materialize(_cos_sin(u), keep)
         points = _guiding_points(robot, q_h, q_v, c, s)
-        system = _closure_system(robot, q_h, c, s, points)
+        system = multiplier_system_soa(robot, points, c, s)
         f = [d[0] * d[0] + d[1] * d[1] + d[2] * d[2] - side
-             for d, side in zip(system["d"], sides, strict=True)]
+             for d, side in zip(system.d, sides, strict=True)]
         return f, system, points
 
     def newton_step(_, u):
         f, system, _ = residuals(u)
-        step = _cyclic_adjugate_times(system["alpha"], system["beta"], f)
-        ok = jnp.abs(system["det"]) > 1e-30  # as the reference's damped Newton step
-        safe = jnp.where(ok, system["det"], 1.0)
+        step = _cyclic_adjugate_times(system.alpha, system.beta, f)
+        ok = jnp.abs(system.det) > 1e-30  # as the reference's damped Newton step
+        safe = jnp.where(ok, system.det, 1.0)
         step = [jnp.where(ok, x / safe, 0.0) for x in step]
         biggest = jnp.maximum(jnp.maximum(jnp.abs(step[0]), jnp.abs(step[1])), jnp.abs(step[2]))
         scale = jnp.minimum(1.0, _FK_MAX_STEP / jnp.maximum(biggest, 1e-30))
@@ -123,7 +103,8 @@ def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
     f, _, points = residuals(u)
     residual = jnp.maximum(jnp.maximum(jnp.abs(f[0]), jnp.abs(f[1])), jnp.abs(f[2]))
     tol = 1e3 * jnp.finfo(dtype).eps * robot.platform_radius**2
-    _, _, px, py, _ = _constants(robot)
+    constants = robot_constants(robot)
+    px, py = constants.platform_x, constants.platform_y
     normal_sign = jnp.sign((px[1] - px[0]) * (py[2] - py[0]) - (py[1] - py[0]) * (px[2] - px[0]))
     normal = (points[1][0] - points[0][0]) * (points[2][1] - points[0][1]) - (
         points[1][1] - points[0][1]
@@ -134,13 +115,15 @@ def passive_joints_soa(robot: Robot, actuated, guess, iterations: int):
 
 
 def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_accelerations):
-    """Stage 1 in joint space: the chain dicts of :func:`ttrs_jax.fast_dynamics.chain_kinematics_soa`
-    from joints (9 components: q1..q6 [m], u1..u3 [rad]) and the actuated joints' velocities and
-    accelerations (6 components each), the passive rates solved from the closure (module doc).
+    """Stage 1 in joint space: the chain states (:class:`ttrs_jax._soa.ChainState`) of
+    :func:`ttrs_jax.fast_dynamics.chain_kinematics_soa` from joints (9 components: q1..q6 [m],
+    u1..u3 [rad]) and the actuated joints' velocities and accelerations (6 components each), the
+    passive rates solved from the closure (module doc).
     A singular A_u gives finite, meaningless rates (identity in its place, as the reference);
     the conditioning of the result flags it.
     """
-    cd, sd, _, _, _ = _constants(robot)
+    constants = robot_constants(robot)
+    cd, sd = constants.base_cos, constants.base_sin
     length = robot.rod_length
     q_h, q_v = [joints[i] for i in range(3)], [joints[i + 3] for i in range(3)]
     u = [joints[i + 6] for i in range(3)]
@@ -149,11 +132,11 @@ def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_a
     qdd_v = [actuated_accelerations[i + 3] for i in range(3)]
     c, s = _cos_sin(u)
     points = _guiding_points(robot, q_h, q_v, c, s)
-    system = _closure_system(robot, q_h, c, s, points)
-    ds, ok, safe = system["d"], system["ok"], system["safe_det"]
+    system = multiplier_system_soa(robot, points, c, s)
+    ds, ok, safe = system.d, system.ok, system.safe_det
 
     def solve(rhs):  # A_u x = rhs; identity where A_u is singular (as the reference)
-        x = _cyclic_adjugate_times(system["alpha"], system["beta"], rhs)
+        x = _cyclic_adjugate_times(system.alpha, system.beta, rhs)
         return [jnp.where(ok, x[k] / safe, rhs[k]) for k in range(3)]
 
     def horizontal(value, i):  # value n_i + (.) k: the x, y components of value * n_i
@@ -161,7 +144,7 @@ def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_a
 
     v_c = [(*horizontal(qd_h[i], i), qd_v[i]) for i in range(3)]
     ud = solve([-2.0 * sum(d[x] * (v_c[b][x] - v_c[a][x]) for x in range(3))
-                for d, (a, b) in zip(ds, _PAIRS, strict=True)])
+                for d, (a, b) in zip(ds, PAIRS, strict=True)])
     # w_i = s e_i + c k and lhat_i = -c e_i + s k.
     v_a = [tuple(v_c[i][x] + length * ud[i] * w for x, w in enumerate((s[i] * cd[i], s[i] * sd[i], c[i])))
            for i in range(3)]
@@ -171,7 +154,7 @@ def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_a
         a_c = (*horizontal(qdd_h[i], i), qdd_v[i])
         abar.append((a_c[0] + lud2 * c[i] * cd[i], a_c[1] + lud2 * c[i] * sd[i], a_c[2] - lud2 * s[i]))
     rhs = []
-    for d, (a, b) in zip(ds, _PAIRS, strict=True):
+    for d, (a, b) in zip(ds, PAIRS, strict=True):
         dd = [v_a[b][x] - v_a[a][x] for x in range(3)]
         rhs.append(-2.0 * sum(dd[x] * dd[x] + d[x] * (abar[b][x] - abar[a][x]) for x in range(3)))
     udd = solve(rhs)
@@ -182,11 +165,10 @@ def chains_from_joints_soa(robot: Robot, joints, actuated_velocities, actuated_a
         rod_h = length * (udd[i] * s[i] + ud[i] * ud[i] * c[i])  # along e
         rod_z = length * (udd[i] * c[i] - ud[i] * ud[i] * s[i])
         a_rod = (rod_h * cd[i], rod_h * sd[i], rod_z)
-        chains.append(
-            dict(q_h=q_h[i], q_v=q_v[i], qd_h=qd_h[i], qd_v=qd_v[i], qdd_h=qdd_h[i], c=c[i], s=s[i],
-                 cos_u=c[i], sin_u=s[i], a_c=a_c, a_rod=a_rod,
-                 a_a=tuple(a_c[x] + a_rod[x] for x in range(3)), point=points[i])
-        )
+        chains.append(ChainState(
+            q_h=q_h[i], q_v=q_v[i], qd_h=qd_h[i], qd_v=qd_v[i], qdd_h=qdd_h[i], c=c[i], s=s[i],
+            cos_u=c[i], sin_u=s[i], a_c=a_c, a_rod=a_rod,
+            a_a=tuple(a_c[x] + a_rod[x] for x in range(3)), point=points[i]))
     return tuple(chains)
 
 

@@ -22,9 +22,13 @@ from .linalg3 import solve3
 from .robot import Robot
 from .rotations import angular_velocity_acceleration, euler_zyx_matrix
 
-# sin u is computed as sqrt(max(1 - cos^2 u, _MIN_SINE_SQ)): finite values and gradients at and
-# beyond the workspace edge, where the pose is flagged unreachable instead.
 _MIN_SINE_SQ = 1e-12
+
+
+def clamped_rod_sine(rod_cosine):
+    """sin u_i = sqrt(max(1 - cos^2 u_i, 1e-12)) (eq. 4, rods up): finite values and gradients at
+    and beyond the workspace edge, where the pose is flagged unreachable instead."""
+    return jnp.sqrt(jnp.maximum(1.0 - rod_cosine**2, _MIN_SINE_SQ))
 
 MIN_ROD_SINE = 1e-3
 """sin u_i below this (rod within 0.06 deg of horizontal) is a singular configuration of chain i."""
@@ -112,7 +116,7 @@ def chain_inverse_kinematics(robot: Robot, points, point_velocities, point_accel
     e, n = chain_axes(robot)
     length = robot.rod_length
     rod_cosines = (robot.base_radius - jnp.sum(points * e, axis=1)) / length
-    rod_sines = jnp.sqrt(jnp.maximum(1.0 - rod_cosines**2, _MIN_SINE_SQ))
+    rod_sines = clamped_rod_sine(rod_cosines)
     cos_u, sin_u = usable_rod(rod_cosines, rod_sines)
     q_h = jnp.sum(points * n, axis=1)
     q_v = points[:, 2] - length * sin_u

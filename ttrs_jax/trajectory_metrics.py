@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked
+from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked, robot_dtype
 from .errors import InputError
 
 
@@ -109,33 +109,21 @@ def _reduce(robot, poses, pose_dots, pose_ddots):
     )
 
 
-def _robot_dtype(robot):
-    return np.asarray(robot.rod_length).dtype
-
-
 def _traj_chunk(chunk_size: int, n_samples: int) -> int:
     return max(1, int(chunk_size) // max(1, n_samples))
 
 
 def _trajectories_per_chunk(chunk_size: int | None, n_traj: int, n_samples: int, devices) -> int:
     """Trajectories per chunk for ``chunk_size`` samples (default
-    :func:`ttrs_jax.batch.default_samples_per_chunk`: with blocks, the 10,000 x 1,000 workload ran
-    1.5x faster with 131072 samples per chunk than with 16384, ``benchmarks/results.md``)."""
+    :func:`ttrs_jax.batch.default_samples_per_chunk`, as for single samples: workload run S in
+    ``benchmarks/results.md``)."""
     if chunk_size is None:
         chunk_size = default_samples_per_chunk(n_traj * n_samples, devices)
     return _traj_chunk(chunk_size, n_samples)
 
 
-def trajectory_metrics(
-    robot,
-    poses,
-    pose_dots,
-    pose_ddots,
-    *,
-    chunk_size: int | None = None,
-    devices=None,
-    progress: Callable[[int], None] | None = None,
-) -> TrajectoryMetrics:
+def trajectory_metrics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int | None = None,
+                       devices=None, progress: Callable[[int], None] | None = None) -> TrajectoryMetrics:
     """:class:`TrajectoryMetrics` of sampled trajectories: poses, pose_dots, pose_ddots
     [n_traj, n_samples, 6] (pose = X, Y, Z [m], Z-Y-X Euler angles [rad], and their plain time
     derivatives). ``chunk_size`` counts samples: about chunk_size / n_samples trajectories per
@@ -151,7 +139,7 @@ def trajectory_metrics(
     return map_chunked(
         _reduce, (poses, pose_dots, pose_ddots), (robot,),
         chunk_size=_trajectories_per_chunk(chunk_size, *np.shape(poses)[:2], devices), devices=devices,
-        dtype=_robot_dtype(robot), progress=progress,
+        dtype=robot_dtype(robot), progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, np.shape(poses)[1]),
     )
 
@@ -180,16 +168,9 @@ def _parametric_chunk(trajectory: Callable):
     return _PARAMETRIC[trajectory]
 
 
-def parametric_trajectory_metrics(
-    robot,
-    trajectory: Callable,
-    times,
-    params,
-    *,
-    chunk_size: int | None = None,
-    devices=None,
-    progress: Callable[[int], None] | None = None,
-) -> TrajectoryMetrics:
+def parametric_trajectory_metrics(robot, trajectory: Callable, times, params, *,
+                                  chunk_size: int | None = None, devices=None,
+                                  progress: Callable[[int], None] | None = None) -> TrajectoryMetrics:
     """:class:`TrajectoryMetrics` of a parametric family: ``trajectory(t, p) -> pose [6]`` (a JAX
     function of a scalar time [s] and a parameter vector p [P]), sampled at ``times``
     [n_samples] for each row of ``params`` [n_traj, P]. Velocities and accelerations by
@@ -200,7 +181,7 @@ def parametric_trajectory_metrics(
         raise InputError(f"times must have shape (n_samples,), got {times.shape}")
     if params.ndim != 2:
         raise InputError(f"params must have shape (n_traj, P), got {params.shape}")
-    dtype = _robot_dtype(robot)
+    dtype = robot_dtype(robot)
     return map_chunked(
         _parametric_chunk(trajectory), (params.astype(dtype),), (robot, times.astype(dtype)),
         chunk_size=_trajectories_per_chunk(chunk_size, params.shape[0], times.size, devices), devices=devices,
