@@ -36,7 +36,9 @@ def _identify(args) -> int:
             ("--chunk-size", args.chunk_size, 1, math.inf, False),
             ("--mass-prior", args.mass_prior, 0.0, math.inf, True),
             ("--mass-prior-floor", args.mass_prior_floor, 0.0, math.inf, True),
-            ("--payload-radius", args.payload_radius, 0.0, math.inf, True)):
+            ("--payload-radius", args.payload_radius, 0.0, math.inf, True),
+            ("--max-jitter", args.max_jitter, 0.0, 0.99, True),
+            ("--max-gap", args.max_gap, 0.0, math.inf, True)):
         if value is not None:
             check_range(option, value, low, high, above=above)
     if args.mass_prior is None and args.mass_prior_floor is not None:
@@ -53,7 +55,7 @@ def _identify(args) -> int:
     floor = DEFAULT_MASS_PRIOR_FLOOR if args.mass_prior_floor is None else args.mass_prior_floor
     if args.mass_prior is not None:
         mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
-    log = read_log(args.log)
+    log = read_log(args.log, max_jitter=args.max_jitter, max_gap=args.max_gap)
     progress = not args.no_progress and len(log) > 100_000
     chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
     if args.chunk_size is not None:  # a chunk larger than the data is the data
@@ -65,7 +67,9 @@ def _identify(args) -> int:
                       decimate=args.decimate, chunk_size=chunk_size, progress=progress,
                       mass_prior=args.mass_prior, mass_prior_floor=floor,
                       check_pose_columns=not args.ignore_pose,
-                      payload_inertia=args.payload_inertia, payload_radius=args.payload_radius)
+                      payload_inertia=args.payload_inertia, payload_radius=args.payload_radius,
+                      max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
+                      robust=args.robust)
     # the report is made first, and moved into place only once the robot file is
     with staged_report(result, args.report) if args.report else contextlib.nullcontext() as commit:
         with atomic_output(args.out) as out:
@@ -97,6 +101,15 @@ def _identify(args) -> int:
     print(f"held-out force RMS per actuator [N]: {rms}")
     if result.pose_check is not None:
         print(pose_check_text(result))
+    segments = result.segments
+    if len(segments) > 1 or any(s.jittered for s in segments):
+        print(f"{len(segments)} segment(s) between gaps, each filtered alone:")
+        for k, seg in enumerate(segments):
+            print(f"  segment {k + 1}: {seg.text()}")
+    if result.offsets is not None:
+        print(f"force offsets: {result.offsets.text()}")
+    if result.robust is not None:
+        print(result.robust.text())
     if result.payload_inertia is not None:
         print(payload_inertia_text(result))
     for path in (args.report, args.out):
@@ -152,6 +165,21 @@ def register(subparsers) -> None:
     p.add_argument("--payload-radius", type=float, default=None, metavar="M",
                    help="payload size [m] for naming first moments / inertia unidentifiable when "
                    "their std exceeds half of m r or m r^2 (default: the platform radius)")
+    p.add_argument("--max-jitter", type=float, default=None, metavar="REL",
+                   help="largest relative deviation of a time step from the median step; "
+                   "jittered logs are resampled on a uniform grid for the filter (default 0.4)")
+    p.add_argument("--max-gap", type=float, default=None, metavar="S",
+                   help="a time step longer than S seconds is a gap: it splits the log into "
+                   "segments filtered and trimmed alone (default 3 median steps)")
+    p.add_argument("--offsets", action="store_true",
+                   help="also fit a constant offset per force channel Q1..Q6 [N] (an offset is "
+                   "told apart from Coulomb friction only if its actuator moves both ways; "
+                   "otherwise both are named unidentifiable)")
+    p.add_argument("--robust", choices=("auto", "huber", "none"), default="auto",
+                   help="huber: iteratively reweighted least squares with Huber weights against "
+                   "outlier spikes, outliers listed by line, sandwich std; none: least squares; "
+                   "auto (default): huber when the least-squares residuals show an outlier "
+                   "(beyond 5 robust noise scales)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_identify)
 

@@ -30,7 +30,8 @@ REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
 MIN_SAMPLES = 200
 """Fewest samples accepted (the filter's end transients alone take dozens of samples)."""
 MAX_RATE_JITTER = 0.01
-"""Largest relative deviation of a sampling step from the median step (filters need uniform rate)."""
+"""Largest relative deviation of a step from the median step for which a segment is filtered as
+uniformly sampled; jittered segments are resampled (:mod:`.segments`)."""
 MIN_SAMPLE_RATE = 10.0
 """Lowest accepted sample rate [Hz]: below it a log cannot hold the dynamics of a robot of this
 size (a time column in milliseconds gives 1 Hz at a 1 kHz logger)."""
@@ -200,15 +201,19 @@ def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return _read_csv_fast(path)
 
 
-def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> MotionLog:
+def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
+                     max_jitter: float | None = None, max_gap: float | None = None) -> MotionLog:
     """Check a {column: array} table and build a :class:`MotionLog`.
 
     Errors (one line each): missing column, only some of the pose columns, unequal lengths,
     NaN/inf (naming column and line), a constant force column (a dead or unconnected channel),
     too few samples, time not strictly increasing (duplicated or decreasing), steps below
-    1e-9 s, non-uniform rate, a rate below :data:`MIN_SAMPLE_RATE` (t in ms?), joints or forces
-    beyond :data:`ttrs_jax.limits.MAX_POSITION` / ``MAX_FORCE``. Lines are counted as in a CSV
-    file (line 2 is the first sample).
+    1e-9 s, a step more than ``max_jitter`` (relative, default
+    :data:`.segments.DEFAULT_MAX_JITTER`) off the median step that is not a gap (a step above
+    ``max_gap`` [s], default 3 median steps: :func:`.segments.check_sampling`), a rate below
+    :data:`MIN_SAMPLE_RATE` (t in ms?), joints or forces beyond
+    :data:`ttrs_jax.limits.MAX_POSITION` / ``MAX_FORCE``. Lines are counted as in a CSV file
+    (line 2 is the first sample).
     """
     missing = [c for c in REQUIRED_COLUMNS if c not in columns]
     if missing:
@@ -252,13 +257,10 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
             f"{source}: sample rate {1.0 / median:.4g} Hz (median step {median:.6g} s) is below "
             f"{MIN_SAMPLE_RATE:g} Hz, too slow for the dynamics of a robot; is the time column t in "
             "milliseconds? It must be in seconds")
-    jitter = np.abs(steps - median) / median
-    worst = int(np.argmax(jitter))
-    if jitter[worst] > MAX_RATE_JITTER:
-        raise InputError(
-            f"{source}: non-uniform sampling at line {worst + 3} (step {steps[worst]:.6g} s, "
-            f"median {median:.6g} s); resample the log to a constant rate"
-        )
+    from .segments import DEFAULT_MAX_JITTER, check_sampling
+
+    # jitter up to max_jitter and gaps (steps above max_gap) are accepted (.segments)
+    check_sampling(source, t, DEFAULT_MAX_JITTER if max_jitter is None else max_jitter, max_gap)
     stack = lambda cols: np.column_stack([arrays[c] for c in cols])  # noqa: E731
     return MotionLog(
         times=t,
@@ -269,9 +271,10 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log") -> Mot
     )
 
 
-def read_log(path: str | os.PathLike) -> MotionLog:
+def read_log(path: str | os.PathLike, *, max_jitter: float | None = None,
+             max_gap: float | None = None) -> MotionLog:
     """Read and validate a log file (.csv, .npz, .parquet); see :func:`validate_columns`."""
-    return validate_columns(read_columns(path), str(path))
+    return validate_columns(read_columns(path), str(path), max_jitter=max_jitter, max_gap=max_gap)
 
 
 def write_log_npz(path: str | os.PathLike, log: MotionLog) -> None:

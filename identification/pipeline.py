@@ -31,9 +31,12 @@ from ttrs_jax.errors import ExcitationError, InputError, PoseMismatchError
 from ttrs_jax.parameters import PARAMETER_TABLES, parameter_vector, with_parameters
 
 from .estimate import Estimate, estimate
-from .filtering import differentiate, trim_samples
+from .filtering import trim_samples
 from .log import MotionLog, check_joint_jumps
-from .regressor import DEFAULT_CHUNK_SIZE, accumulate
+from .offsets import accumulate_kept, estimate_with_offsets
+from .offsets import residual_sum_of_squares as offset_rss
+from .regressor import DEFAULT_CHUNK_SIZE
+from .segments import DEFAULT_MAX_JITTER, segment_states
 
 MIN_FIT_SAMPLES = 100
 DEFAULT_MASS_PRIOR_FLOOR = 0.01
@@ -213,6 +216,12 @@ class Identification:
     pose_check: PoseCheck | None = None
     payload_inertia: object | None = None
     """:class:`identification.payload_inertia.PayloadInertia` with ``payload_inertia=True``."""
+    segments: tuple = ()
+    """:class:`identification.segments.Segment` per stretch between gaps (dropped ones included)."""
+    offsets: object | None = None
+    """:class:`identification.offsets.OffsetEstimate` with ``offsets=True``."""
+    robust: object | None = None
+    """:class:`identification.robust.RobustFit` when a robust fit was made."""
 
 
 def identify(
@@ -230,6 +239,10 @@ def identify(
     check_pose_columns: bool = True,
     payload_inertia: bool = False,
     payload_radius: float | None = None,
+    max_jitter: float | None = None,
+    max_gap: float | None = None,
+    offsets: bool = False,
+    robust: str = "none",
 ) -> Identification:
     """Identify masses and friction of ``robot`` (geometry known) from ``log``.
 
@@ -242,8 +255,18 @@ def identify(
     the forward kinematics (:func:`check_pose`). payload_inertia: also identify the payload's
     mass, centre of mass and inertia tensor with the continuous-mass model
     (:mod:`.payload_inertia`; ``payload_radius`` [m] its size for the physical-scale rule, default
-    the platform radius); the lumped estimate is unchanged.
+    the platform radius); the lumped estimate is unchanged. max_jitter, max_gap: sampling
+    tolerance (relative) and gap threshold [s] (:mod:`.segments`: gaps split the log into
+    segments filtered alone, jittered segments are resampled); ``segments`` lists them.
+    offsets: also fit six constant force offsets (:mod:`.offsets`), in ``offsets``. robust: "none"
+    (least squares), "huber" (IRLS, :mod:`.robust`) or "auto" (huber when the least-squares
+    residuals show an outlier); ``robust`` then holds the :class:`.robust.RobustFit`.
     """
+    from .robust import check_method
+
+    check_method(robust)
+    if offsets and payload_inertia:
+        raise InputError("offsets and the payload inertia fit cannot be combined (yet)")
     prior_std = None if mass_prior is None else mass_prior_std(robot, mass_prior, mass_prior_floor)
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
@@ -261,8 +284,10 @@ def identify(
     check_cutoff(log, cutoff, holdout)
     pose_check = check_pose(log, robot) if check_pose_columns else None
     t = log.times
-    q_f, qd, qdd, cutoff = differentiate(t, log.joints, cutoff)
-    trim = trim_samples(rate, cutoff)
+    # gaps split the log, jittered segments are resampled; a clean log as one segment (.segments)
+    states = segment_states(t, log.joints, cutoff, max_gap=max_gap, source=log.source,
+                            max_jitter=DEFAULT_MAX_JITTER if max_jitter is None else max_jitter)
+    cutoff, trim = states.cutoff, states.trim
     if len(t) < SHORT_LOG_FILTER_LENGTHS * trim:
         import warnings
 
@@ -272,8 +297,10 @@ def identify(
                       UserWarning, stacklevel=2)
     if chunk_size > DEFAULT_CHUNK_SIZE:  # a chunk larger than the data is the data (smaller
         chunk_size = max(DEFAULT_CHUNK_SIZE, min(chunk_size, len(t)))  # ones keep one compile)
-    keep = slice(trim, len(t) - trim, decimate)
-    t, q_f, qd, qdd, forces = t[keep], q_f[keep], qd[keep], qdd[keep], log.forces[keep]
+    index = states.index[::decimate]
+    t, forces = t[index], log.forces[index]
+    q_f, qd, qdd = (x[::decimate] for x in (states.positions, states.velocities,
+                                             states.accelerations))
     n = t.size
     n_fit = int(round((1.0 - holdout) * n))
     if n_fit < MIN_FIT_SAMPLES:
@@ -281,16 +308,17 @@ def identify(
             f"{log.source}: log too short: {n_fit} samples to fit after trimming {trim} filter "
             f"samples at each end, at least {MIN_FIT_SAMPLES} needed"
         )
-    first = trim
-    fit, extra_fit = accumulate(
+    fit, extra_fit = accumulate_kept(
         robot, t[:n_fit], q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit],
-        chunk_size=chunk_size, progress=progress, source=log.source, index_offset=first,
-        index_stride=decimate,
-        keep=(0, 0) if n_fit < n else (0, min(n_fit, int(plot_seconds * rate / decimate))),
+        chunk_size=chunk_size, progress=progress, source=log.source, index=index[:n_fit],
+        offsets=offsets, keep=(0, 0) if n_fit < n else (0, min(n_fit, int(plot_seconds * rate / decimate))),
     )
     prior = np.asarray(parameter_vector(robot), dtype=float)
     try:
-        est = estimate(fit, prior, prior_std=prior_std)
+        if offsets:
+            est, offset_est = estimate_with_offsets(fit, prior, prior_std)
+        else:
+            est, offset_est = estimate(fit, prior, prior_std=prior_std), None
     except ExcitationError as e:
         raise ExcitationError(f"{log.source}: {e}") from None
     n_val = n - n_fit
@@ -298,22 +326,39 @@ def identify(
     window = (0, 0)
     if n_val:
         window = (0, min(n_val, max(1, int(plot_seconds * rate / decimate))))
-        val, extra = accumulate(
+        val, extra = accumulate_kept(
             robot, t[n_fit:], q_f[n_fit:], qd[n_fit:], qdd[n_fit:], forces[n_fit:],
-            chunk_size=chunk_size, progress=progress, source=log.source,
-            index_offset=first + n_fit * decimate, index_stride=decimate, keep=window,
+            chunk_size=chunk_size, progress=progress, source=log.source, index=index[n_fit:],
+            offsets=offsets, keep=window,
         )
-        validation_rms = np.sqrt(np.maximum(est.residual_sum_of_squares(val), 0.0) / n_val)
+        rss = (est.residual_sum_of_squares(val) if offset_est is None
+               else offset_rss(val, est.theta, offset_est))
+        validation_rms = np.sqrt(np.maximum(rss, 0.0) / n_val)
         offset = n_fit
     else:
         extra = extra_fit
         window = (0, min(n_fit, int(plot_seconds * rate / decimate)))
         offset = 0
+    robust_fit = None
+    if robust != "none":  # Huber IRLS with a sandwich covariance (.robust)
+        from .robust import detect, huber_fit
+
+        fit_arrays = (q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit])
+        if robust == "huber" or detect(fit_arrays, robot, est, offset_est, chunk_size=chunk_size,
+                                       index=index[:n_fit]):
+            est, offset_est, robust_fit, rms = huber_fit(
+                fit_arrays, robot, prior, est, offset_est, prior_std=prior_std,
+                chunk_size=chunk_size, index=index[:n_fit],
+                val_arrays=(q_f[n_fit:], qd[n_fit:], qdd[n_fit:], forces[n_fit:]),
+                val_index=index[n_fit:])
+            if n_val:
+                validation_rms = rms
     plot = {}
     if extra:
         sl = slice(offset + window[0], offset + window[0] + extra["regressor"].shape[0])
         plot = {"times": t[sl], "measured": forces[sl],
-                "predicted": est.predicted_forces(extra["regressor"]),
+                "predicted": est.predicted_forces(extra["regressor"]) if offset_est is None
+                else extra["regressor"] @ np.r_[est.theta, offset_est.values],
                 "held_out": bool(n_val)}
     payload = None
     if payload_inertia:
@@ -330,5 +375,6 @@ def identify(
         sample_rate=rate, cutoff=cutoff, samples_fit=n_fit, samples_validation=n_val,
         decimate=decimate, plot=plot, source=log.source, mass_prior=mass_prior,
         mass_prior_floor=None if mass_prior is None else mass_prior_floor, pose_check=pose_check,
-        payload_inertia=payload,
+        payload_inertia=payload, segments=states.segments, offsets=offset_est,
+        robust=robust_fit,
     )

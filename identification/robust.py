@@ -1,0 +1,220 @@
+"""Robust fit against outlier spikes (a bus error, a sensor glitch): Huber M-estimation by
+iteratively reweighted least squares, with a sandwich covariance.
+
+Model: per actuator j, residual r_cj = Q_cj - Y_cj theta of sample c, scaled u = r / s_j with the
+robust scale s_j = 1.4826 MAD(r_j) (median absolute deviation, the std for Gaussian noise). The
+estimate minimises sum rho(u) with Huber's rho (quadratic for |u| <= k, linear beyond;
+k = ``HUBER_K`` = 1.345, 95 % efficiency for Gaussian noise). IRLS: each pass over the log
+recomputes the regressor chunk by chunk (:func:`.regressor.chunk_regressor`, or the offsets'
+27-column one), the residuals of the current theta and the weights w = min(1, k / |u|), and the
+next theta is :func:`.estimate.estimate` (or :func:`.offsets.estimate_with_offsets`) of the
+weighted normal equations; s_j is updated from each pass's residuals; it stops when theta moves
+less than ``TOLERANCE`` std, at most ``MAX_ITERATIONS`` passes.
+
+Covariance (the M-estimator's sandwich, Huber 1981): with psi(u) = clip(u, -k, k),
+
+    A = sum_cj psi'(u_cj) Y_cj Y_cj^T / s_j^2,  B = sum_cj psi(u_cj)^2 Y_cj Y_cj^T / s_j^2,
+    Cov = A^-1 B A^-1,
+
+on the base-independent columns of the weighted estimate (and the identifiable offsets). It is
+honest whatever the weights: for Gaussian noise without outliers it is about 1.03x the
+Cramér-Rao bound (1 / sqrt(0.95), Huber's efficiency). A sample is listed as an outlier when
+|u| > ``OUTLIER_THRESHOLD`` on some channel (5 scales: fewer than 6e-7 false ones per sample and
+channel for Gaussian noise).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ttrs_jax.checks import FORCE_COLUMNS
+from ttrs_jax.errors import InputError
+from ttrs_jax.parameters import N_PARAMETERS
+
+HUBER_K = 1.345
+OUTLIER_THRESHOLD = 5.0
+"""|residual| / robust scale above which a sample's channel is listed as an outlier."""
+MAX_ITERATIONS = 20
+TOLERANCE = 1e-3
+"""IRLS stops when no parameter moves by more than this fraction of its std."""
+MAD_TO_STD = 1.4826
+METHODS = ("huber", "none", "auto")
+
+
+class Outlier(NamedTuple):
+    """One outlying force sample: line (CSV line, sample + 2), sample (raw 0-based), channel
+    (Q1..Q6), residual [N], scaled (residual / robust scale)."""
+
+    line: int
+    sample: int
+    channel: str
+    residual: float
+    scaled: float
+
+
+class RobustFit(NamedTuple):
+    """method ('huber'), iterations, scale [6] N (robust noise scale per actuator), outliers:
+    tuple of :class:`Outlier` on the fit and held-out samples, in sample order."""
+
+    method: str
+    iterations: int
+    scale: np.ndarray
+    outliers: tuple
+
+    def text(self, limit: int = 20) -> str:
+        shown = ", ".join(f"line {o.line} {o.channel} ({o.residual:+.3g} N)"
+                          for o in self.outliers[:limit])
+        more = f", ... {len(self.outliers) - limit} more" if len(self.outliers) > limit else ""
+        return (f"robust fit ({self.method}, {self.iterations} passes, noise scale "
+                f"{' '.join(f'{s:.3g}' for s in self.scale)} N): {len(self.outliers)} outlier(s)"
+                f"{': ' + shown + more if self.outliers else ''}")
+
+
+def check_method(method: str) -> str:
+    if method not in METHODS:
+        raise InputError(f"robust method {method!r} must be one of {', '.join(METHODS)}")
+    return method
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _robust_chunk(chunk_fn, robot, theta, scale, positions, velocities, accelerations, forces,
+                  mask):
+    """Residuals [C, 6], bad [C], and the weighted, A and B Gram matrices [6, P, P] and weighted
+    moment [6, P], energy [6] of one chunk (module doc)."""
+    out = chunk_fn(robot, positions, velocities, accelerations, forces, mask)
+    y, bad = out[0], out[2]  # regressor [C, 6, P], bad [C] in both chunk functions
+    ok = (mask & ~bad).astype(positions.dtype)[:, None]
+    r = forces - jnp.einsum("cjp,p->cj", y, theta)
+    u = r / scale
+    big = jnp.abs(u) > HUBER_K
+    w = jnp.where(big, HUBER_K / jnp.where(big, jnp.abs(u), 1.0), 1.0) * ok
+    psi = jnp.clip(u, -HUBER_K, HUBER_K) * ok
+    dpsi = jnp.where(big, 0.0, 1.0) * ok
+    g = lambda a: jnp.einsum("cj,cjp,cjq->jpq", a, y, y)  # noqa: E731
+    return (r, bad, g(w), jnp.einsum("cj,cjp,cj->jp", w, y, forces),
+            jnp.einsum("cj,cj->j", w, forces * forces), g(dpsi) / scale[:, None, None] ** 2,
+            g(psi**2) / scale[:, None, None] ** 2)
+
+
+def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
+    """One pass over a segment: (residuals [N, 6], weighted NormalEquations, A, B)."""
+    from .offsets import padded_chunks
+    from .regressor import NormalEquations
+
+    n = int(np.shape(arrays[0])[0])
+    p = theta.size
+    dtype = robot.gravity.dtype
+    res = np.empty((n, 6))
+    sums = [np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6), np.zeros((6, p, p)),
+            np.zeros((6, p, p))]
+    th, sc = jnp.asarray(theta, dtype), jnp.asarray(scale, dtype)
+    for start, stop, chunk, mask in padded_chunks(arrays, chunk_size, dtype):
+        r, bad, *parts = _robust_chunk(chunk_fn, robot, th, sc, *chunk, mask)
+        res[start:stop] = np.asarray(r, dtype=float)[: stop - start]
+        for total, part in zip(sums, parts, strict=True):
+            total += np.asarray(part, dtype=float)
+    normal = NormalEquations(sums[0], sums[1], sums[2], n)
+    return res, normal, sums[3].sum(axis=0), sums[4].sum(axis=0)
+
+
+def robust_scale(residuals: np.ndarray) -> np.ndarray:
+    """1.4826 MAD [6] of residuals [N, 6] (at least 1e-12 of the largest)."""
+    med = np.median(residuals, axis=0)
+    s = MAD_TO_STD * np.median(np.abs(residuals - med), axis=0)
+    return np.maximum(s, 1e-12 * max(s.max(), 1e-300))
+
+
+def _full_theta(est, offsets):
+    return np.asarray(est.theta, dtype=float) if offsets is None else np.r_[est.theta, offsets.values]
+
+
+def outliers_of(residuals, scale, index) -> list:
+    """:class:`Outlier` for each |residual| > OUTLIER_THRESHOLD scale (residuals [N, 6] of the
+    samples whose raw numbers are index [N])."""
+    u = residuals / scale
+    rows, cols = np.nonzero(np.abs(u) > OUTLIER_THRESHOLD)
+    return [Outlier(int(index[i]) + 2, int(index[i]), FORCE_COLUMNS[j], float(residuals[i, j]),
+                    float(u[i, j])) for i, j in zip(rows, cols, strict=True)]
+
+
+def detect(fit_arrays, robot, est, offsets, *, chunk_size, index) -> bool:
+    """Whether the ordinary estimate leaves an outlier (|r| > OUTLIER_THRESHOLD robust scales)."""
+    from .offsets import chunk_regressor as offsets_chunk
+    from .regressor import chunk_regressor
+
+    chunk_fn = chunk_regressor if offsets is None else offsets_chunk
+    theta = _full_theta(est, offsets)
+    res, _, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, np.ones(6), chunk_size)
+    return bool(outliers_of(res, robust_scale(res), index))
+
+
+def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, chunk_size,
+              index, val_arrays=None, val_index=None):
+    """IRLS from the ordinary estimate ``est`` (and ``offsets``, an OffsetEstimate or None) on
+    the fit samples ``fit_arrays`` (positions, velocities, accelerations, forces [N, 6]; raw
+    sample numbers ``index`` [N]). Returns (estimate, offsets, :class:`RobustFit`,
+    validation_rms [6]: RMS on ``val_arrays`` without its outliers, nan without them)."""
+    from .offsets import chunk_regressor as offsets_chunk
+    from .offsets import estimate_with_offsets
+    from .regressor import chunk_regressor
+
+    use_offsets = offsets is not None
+    chunk_fn = offsets_chunk if use_offsets else chunk_regressor
+    theta = _full_theta(est, offsets)
+    res, _, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, np.ones(6), chunk_size)
+    iterations = 0
+    for iterations in range(1, MAX_ITERATIONS + 1):  # noqa: B007
+        scale = robust_scale(res)
+        _, normal, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, scale, chunk_size)
+        if use_offsets:
+            est, offsets = estimate_with_offsets(normal, prior_theta, prior_std)
+        else:
+            from .estimate import estimate
+
+            est = estimate(normal, prior_theta, prior_std=prior_std)
+        new = _full_theta(est, offsets)
+        std = np.r_[est.std, offsets.std] if use_offsets else est.std
+        moved = np.abs(new - theta) / np.where(np.isfinite(std) & (std > 0), std, np.inf)
+        theta = new
+        res, _, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, scale, chunk_size)
+        if np.max(moved) < TOLERANCE:
+            break
+    scale = robust_scale(res)
+    _, _, a, b = _pass(chunk_fn, robot, fit_arrays, theta, scale, chunk_size)
+    # sandwich on the base-independent lumped columns and the identifiable offsets
+    cols = list(est.base.independent)
+    if use_offsets:
+        cols += [N_PARAMETERS + j for j in np.flatnonzero(offsets.identifiable)]
+    cols = np.asarray(cols)
+    a_inv = np.linalg.inv(a[np.ix_(cols, cols)])
+    cov_c = a_inv @ b[np.ix_(cols, cols)] @ a_inv
+    p = theta.size
+    cov = np.zeros((p, p))
+    cov[np.ix_(cols, cols)] = 0.5 * (cov_c + cov_c.T)
+    std_all = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    ident = est.identifiable
+    std = np.where(ident, std_all[:N_PARAMETERS], np.inf)
+    lumped_cov = np.where(np.outer(ident, ident), cov[:N_PARAMETERS, :N_PARAMETERS], 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(ident, 100.0 * std / np.abs(est.theta), np.inf)
+    est = dataclasses.replace(est, std=std, covariance=lumped_cov, noise_std=scale,
+                              relative_std=np.where(np.isnan(rel), np.inf, rel))
+    if use_offsets:
+        offsets = offsets._replace(std=np.where(offsets.identifiable, std_all[N_PARAMETERS:],
+                                                np.inf))
+    found = outliers_of(res, scale, index)
+    validation_rms = np.full(6, np.nan)
+    if val_arrays is not None and np.shape(val_arrays[0])[0]:
+        vres, _, _, _ = _pass(chunk_fn, robot, val_arrays, theta, scale, chunk_size)
+        found += outliers_of(vres, scale, val_index)
+        good = np.abs(vres / scale) <= OUTLIER_THRESHOLD
+        validation_rms = np.sqrt(np.sum(np.where(good, vres, 0.0) ** 2, axis=0)
+                                 / np.maximum(good.sum(axis=0), 1))
+    found.sort(key=lambda o: (o.sample, o.channel))
+    return est, offsets, RobustFit("huber", iterations, scale, tuple(found)), validation_rms

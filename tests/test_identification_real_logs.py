@@ -1,0 +1,315 @@
+"""Identification from logs with the defects of real controllers (issue 18): jittered timestamps,
+gaps, constant force offsets. Synthetic logs of the project's own dynamics (1 kHz, 1 um encoders,
+force noise N(0, 0.2^2) N, 3 s) with and without each defect.
+
+Oracles: the truth behind the log; the clean log's standard deviations (equal to the
+Cramer-Rao bound, tests/test_identification.py) scaled by sqrt(samples), or the Cramer-Rao
+bound of the exact regressor with the offset columns; the exact joint states for the
+resampled derivatives.
+"""
+
+import jax
+import numpy as np
+import pytest
+
+import ttrs_jax as tj
+from identification import (
+    PARAMETER_NAMES,
+    exciting_trajectory,
+    identify,
+    parameter_vector,
+    regressor,
+    simulate_log,
+    true_test_robot,
+)
+from identification.filtering import differentiate, trim_samples
+from identification.log import MotionLog, validate_columns
+from identification.segments import segment_states
+from ttrs_jax.errors import InputError
+
+RATE = 1000.0
+NOISE = 0.2
+SECONDS = 3.0
+OFFSETS = np.array([0.3, -0.5, 0.7, 1.0, -0.8, 0.45])
+
+
+def _within(result, truth, sigmas=4.0):
+    est = result.estimate
+    z = (est.theta - np.asarray(parameter_vector(truth))) / est.std
+    ok = np.isfinite(est.std)
+    assert np.all(np.abs(z[ok]) < sigmas), dict(zip(PARAMETER_NAMES, np.round(z, 2), strict=True))
+
+
+def _std_bound(result, clean, factor=1.5):
+    """std at most factor x the clean log's, scaled by sqrt(fitted samples)."""
+    scale = np.sqrt(clean.samples_fit / result.samples_fit)
+    ratio = result.estimate.std / (clean.estimate.std * scale)
+    assert np.all(ratio < factor), dict(zip(PARAMETER_NAMES, np.round(ratio, 3), strict=True))
+
+
+@pytest.fixture(scope="module")
+def truth():
+    return true_test_robot()
+
+
+@pytest.fixture(scope="module")
+def clean(truth):
+    times = np.arange(int(SECONDS * RATE)) / RATE
+    log, exact = simulate_log(truth, times, force_noise=NOISE, seed=3, return_truth=True)
+    return log, exact, identify(log, tj.paper_robot())
+
+
+@pytest.fixture(scope="module")
+def jittered(truth):
+    rng = np.random.default_rng(7)
+    steps = (1.0 + 0.2 * rng.uniform(-1.0, 1.0, int(SECONDS * RATE) - 1)) / RATE  # 20 % jitter
+    times = np.r_[0.0, np.cumsum(steps)]
+    log, exact = simulate_log(truth, times, force_noise=NOISE, seed=4, return_truth=True)
+    return log, exact, identify(log, tj.paper_robot())
+
+
+GAPS = ((0.8, 0.05), (1.6, 0.12), (2.4, 0.2))  # (start [s], length [s])
+
+
+@pytest.fixture(scope="module")
+def gapped(truth):
+    times = np.arange(int((SECONDS + 0.37) * RATE)) / RATE
+    for start, length in GAPS:
+        times = times[~((times > start) & (times < start + length))]
+    log = simulate_log(truth, times, force_noise=NOISE, seed=5)
+    return log, identify(log, tj.paper_robot())
+
+
+def test_uniform_log_is_filtered_exactly_as_before(clean):
+    log, _, result = clean
+    states = segment_states(log.times, log.joints)
+    q_f, qd, qdd, cutoff = differentiate(log.times, log.joints)
+    trim = trim_samples(RATE, cutoff)
+    np.testing.assert_array_equal(states.index, np.arange(trim, len(log) - trim))
+    for a, b in ((states.positions, q_f), (states.velocities, qd), (states.accelerations, qdd)):
+        np.testing.assert_array_equal(a, b[trim:-trim])
+    assert len(result.segments) == 1 and not result.segments[0].jittered
+    assert result.segments[0].kept == len(log) - 2 * trim
+
+
+def test_resampled_derivatives_as_accurate_as_uniform_ones(clean, jittered):
+    errors = []
+    for log, exact, _ in (clean, jittered):
+        s = segment_states(log.times, log.joints)
+        errors.append([np.sqrt(np.mean((s.velocities - exact["qd"][s.index]) ** 2)),
+                       np.sqrt(np.mean((s.accelerations - exact["qdd"][s.index]) ** 2))])
+    (v0, a0), (v1, a1) = errors
+    assert jittered[2].segments[0].jittered
+    # the spline resampling adds at most 30 % to the filter's own (noise-dominated) error
+    assert v1 < 1.3 * v0 and a1 < 1.3 * a0, errors
+
+
+def test_jittered_log_identified_at_the_clean_bound(clean, jittered, truth):
+    result = jittered[2]
+    assert result.estimate.unidentifiable == ()
+    _within(result, truth)
+    _std_bound(result, clean[2])
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+
+
+def test_jitter_above_tolerance_is_refused_with_line(clean):
+    log = clean[0]
+    cols = {"t": log.times.copy()}
+    cols.update({f"q{j + 1}": log.joints[:, j] for j in range(6)})
+    cols.update({f"Q{j + 1}": log.forces[:, j] for j in range(6)})
+    cols["t"][500:] += 0.0006  # one step of 1.6 ms: 60 % off, not a gap (3 ms)
+    with pytest.raises(InputError, match=r"non-uniform sampling at line 502 .*--max-jitter"):
+        validate_columns(cols, "log.csv")
+    validate_columns(cols, "log.csv", max_jitter=0.7)  # raised tolerance: accepted
+    validate_columns(cols, "log.csv", max_gap=0.0015)  # or a gap there
+    with pytest.raises(InputError, match="gap threshold 0.0005 s must be above the median"):
+        validate_columns(cols, "log.csv", max_gap=0.0005)
+
+
+def test_gaps_split_the_log_into_segments_filtered_alone(clean, gapped, truth):
+    log, result = gapped
+    trim = trim_samples(RATE, result.cutoff)
+    assert len(result.segments) == 4
+    steps = np.diff(log.times)
+    for seg, (start, length) in zip(result.segments[1:], GAPS, strict=True):
+        assert abs(seg.t_start - (start + length)) < 2e-3
+        assert steps[seg.start - 1] > 0.04  # the gap is before the segment's first sample
+    assert [s.kept for s in result.segments] == [s.stop - s.start - 2 * trim for s in result.segments]
+    assert result.samples_fit + result.samples_validation == sum(s.kept for s in result.segments)
+    assert result.estimate.unidentifiable == ()
+    _within(result, truth)
+    _std_bound(result, clean[2])
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+
+
+def test_segment_too_short_for_the_filter_is_dropped_and_listed(truth):
+    times = np.arange(2500) / RATE
+    times = times[(times < 1.0) | ((times > 1.1) & (times < 1.15)) | (times > 1.25)]
+    log = simulate_log(truth, times, force_noise=NOISE, seed=6)
+    states = segment_states(log.times, log.joints)
+    kept = [s.kept for s in states.segments]
+    assert len(kept) == 3 and kept[1] == 0 and kept[0] > 0 and kept[2] > 0
+    assert "dropped" in states.segments[1].text()
+    assert not np.any((log.times[states.index] > 1.1) & (log.times[states.index] < 1.2))
+
+
+@pytest.fixture(scope="module")
+def offset_fit(clean):
+    log, exact, _ = clean
+    shifted = MotionLog(log.times, log.joints, log.forces + OFFSETS, None, "offsets")
+    return exact, identify(shifted, tj.paper_robot(), offsets=True), shifted
+
+
+def test_offsets_identified_at_the_cramer_rao_bound(offset_fit, truth):
+    exact, result, _ = offset_fit
+    est, off = result.estimate, result.offsets
+    assert est.unidentifiable == () and off.unidentifiable == ()
+    _within(result, truth)
+    z = (off.values - OFFSETS) / off.std
+    assert np.all(np.abs(z) < 4.0), z
+    # independent bound: the exact regressor with six constant columns, on the fitted samples
+    trim = trim_samples(RATE, result.cutoff)
+    s = slice(trim, trim + result.samples_fit)
+    y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(
+        truth, exact["joints"][s], exact["qd"][s], exact["qdd"][s])
+    assert np.all(np.asarray(valid))
+    y = np.asarray(y)
+    y = np.concatenate([y, np.broadcast_to(np.eye(6), (y.shape[0], 6, 6))], axis=-1)
+    bound = np.sqrt(np.diag(np.linalg.inv(np.einsum("njp,njq->pq", y, y) / NOISE**2)))
+    ratio = np.r_[est.std, off.std] / bound
+    assert np.all((ratio > 0.85) & (ratio < 1.15)), np.round(ratio, 3)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+
+
+def test_offsets_without_the_option_shift_the_friction(offset_fit, truth):
+    # the defect the option fixes: the offsets go into the Coulomb friction (> 4 sigma off)
+    _, _, shifted = offset_fit
+    plain = identify(shifted, tj.paper_robot())
+    z = (plain.estimate.theta - np.asarray(parameter_vector(truth))) / plain.estimate.std
+    assert np.max(np.abs(z)) > 4.0
+
+
+def _one_way(t):
+    """Horizontal translation both ways, the platform rising all the time: the vertical
+    actuators move up only."""
+    pose = exciting_trajectory(t, 1.3, 0.3)
+    return pose.at[2].set(0.38 + 0.05 * t)
+
+
+@pytest.mark.slow
+def test_one_way_motion_names_offsets_and_coulomb_unidentifiable(truth):
+    times = np.arange(int(SECONDS * RATE)) / RATE
+    log, exact = simulate_log(truth, times, trajectory=_one_way, force_noise=NOISE, seed=8,
+                              return_truth=True)
+    qd = exact["qd"]
+    assert np.all(qd[:, 3:] > 0) and np.all(qd[:, :3].min(axis=0) < 0)  # as the test intends
+    shifted = MotionLog(log.times, log.joints, log.forces + OFFSETS, None, "one-way")
+    result = identify(shifted, tj.paper_robot(), offsets=True)
+    off = result.offsets
+    assert off.unidentifiable == ("offset[Q4]", "offset[Q5]", "offset[Q6]")
+    assert {"coulomb[4]", "coulomb[5]", "coulomb[6]"} <= set(result.estimate.unidentifiable)
+    sums = {c.names: c for c in result.estimate.combinations if c.names[0].startswith("coulomb")}
+    for j in (3, 4, 5):
+        c = sums[(f"coulomb[{j + 1}]", f"offset[Q{j + 1}]")]
+        true_sum = float(truth.coulomb_friction[j]) + OFFSETS[j]  # tanh = +1: moving up
+        assert abs(c.value - true_sum) < 4 * c.std + 1e-3
+    z = (off.values[:3] - OFFSETS[:3]) / off.std[:3]
+    assert np.all(np.abs(z) < 4.0)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+
+
+@pytest.fixture(scope="module")
+def all_defects(truth):
+    """Jitter (20 %), three gaps and offsets in one log."""
+    rng = np.random.default_rng(9)
+    steps = (1.0 + 0.2 * rng.uniform(-1.0, 1.0, int((SECONDS + 0.37) * RATE) - 1)) / RATE
+    times = np.r_[0.0, np.cumsum(steps)]
+    for start, length in GAPS:
+        times = times[~((times > start) & (times < start + length))]
+    log = simulate_log(truth, times, force_noise=NOISE, seed=10)
+    return MotionLog(log.times, log.joints, log.forces + OFFSETS, None, "all")
+
+
+def test_all_defects_together(all_defects, offset_fit, truth):
+    result = identify(all_defects, tj.paper_robot(), offsets=True)
+    assert len(result.segments) == 4 and all(s.jittered for s in result.segments)
+    assert result.estimate.unidentifiable == () and result.offsets.unidentifiable == ()
+    _within(result, truth)
+    z = (result.offsets.values - OFFSETS) / result.offsets.std
+    assert np.all(np.abs(z) < 4.0), z
+    _std_bound(result, offset_fit[1])  # the clean log fitted with offsets: the same model
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+
+
+def test_cli_lists_segments_and_offsets(all_defects, tmp_path, capsys):
+    import argparse
+
+    from identification.cli import register
+    from ttrs_jax.io import write_csv
+
+    log = all_defects
+    cols = {"t": log.times}
+    cols.update({f"q{j + 1}": log.joints[:, j] for j in range(6)})
+    cols.update({f"Q{j + 1}": log.forces[:, j] for j in range(6)})
+    write_csv(tmp_path / "log.csv", cols, fmt="%.10g")
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+
+    def run(*extra):
+        parser = argparse.ArgumentParser(prog="ttrs")
+        register(parser.add_subparsers(dest="command", required=True))
+        args = parser.parse_args(["identify", str(tmp_path / "log.csv"), "--robot",
+                                  str(tmp_path / "robot.toml"), "--out", str(tmp_path / "id.toml"),
+                                  "--no-progress", *extra])
+        return args.func(args)
+
+    assert run("--offsets") == 0
+    out = capsys.readouterr().out
+    assert "4 segment(s) between gaps" in out and out.count("resampled (jittered timestamps)") == 4
+    line = next(s for s in out.splitlines() if s.startswith("force offsets:"))
+    values = [float(v.split("=")[1].split("+-")[0]) for v in line.split(":", 1)[1].split(";")]
+    np.testing.assert_allclose(values, OFFSETS, atol=0.3)
+    with pytest.raises(InputError, match="--max-jitter must be finite and in"):
+        run("--max-jitter", "1.5")
+    with pytest.raises(InputError, match="gap threshold 0.0001 s must be above the median"):
+        run("--max-gap", "1e-4")
+
+
+@pytest.fixture(scope="module")
+def spiked(clean):
+    """The clean log with 0.2 % of its samples carrying a 20 N spike on one channel."""
+    log = clean[0]
+    rng = np.random.default_rng(11)
+    samples = np.sort(rng.choice(len(log), size=int(0.002 * len(log)) + 1, replace=False))
+    channels = rng.integers(0, 6, samples.size)
+    forces = log.forces.copy()
+    forces[samples, channels] += 20.0 * rng.choice([-1.0, 1.0], samples.size)
+    spikes = {(int(s) + 2, f"Q{int(c) + 1}") for s, c in zip(samples, channels, strict=True)}
+    return MotionLog(log.times, log.joints, forces, None, "spikes"), spikes
+
+
+def test_huber_fit_lists_the_spikes_and_keeps_honest_std(clean, spiked, truth):
+    log, spikes = spiked
+    plain = identify(log, tj.paper_robot())
+    result = identify(log, tj.paper_robot(), robust="auto")  # detects the spikes
+    assert result.robust is not None and result.robust.method == "huber"
+    trim = trim_samples(RATE, result.cutoff)
+    inside = {(line, c) for line, c in spikes if trim + 2 <= line < len(log) - trim + 2}
+    assert inside and {(o.line, o.channel) for o in result.robust.outliers} == inside
+    _within(result, truth)
+    # honest: the sandwich std are those of the clean least squares (the Cramer-Rao bound) within
+    # Huber's efficiency, not the understated weighted-LS ones, nor the inflated plain ones
+    ratio = result.estimate.std / clean[2].estimate.std
+    assert np.all((ratio > 0.97) & (ratio < 1.15)), np.round(ratio, 3)
+    assert np.median(plain.estimate.std / clean[2].estimate.std) > 1.5  # spikes inflate plain LS
+    np.testing.assert_allclose(result.robust.scale, NOISE, rtol=0.1)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+    assert np.any(plain.validation_rms > 1.5 * NOISE)  # a held-out spike counts in plain RMS
+
+
+def test_auto_robust_leaves_a_clean_log_unchanged(clean):
+    log, _, result = clean
+    again = identify(log, tj.paper_robot(), robust="auto")
+    assert again.robust is None
+    np.testing.assert_array_equal(again.estimate.theta, result.estimate.theta)
+    with pytest.raises(InputError, match="robust method 'tukey' must be one of"):
+        identify(log, tj.paper_robot(), robust="tukey")
