@@ -55,21 +55,24 @@ def _identify(args) -> int:
     floor = DEFAULT_MASS_PRIOR_FLOOR if args.mass_prior_floor is None else args.mass_prior_floor
     if args.mass_prior is not None:
         mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
-    log = read_log(args.log, max_jitter=args.max_jitter, max_gap=args.max_gap)
-    progress = not args.no_progress and len(log) > 100_000
-    chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
-    if args.chunk_size is not None:  # a chunk larger than the data is the data
-        from ttrs_jax.limits import check_size
+    if len(args.log) > 1 or args.payload_added is not None or args.validate is not None:
+        result = _identify_several(args, robot)
+    else:
+        log = read_log(args.log[0], max_jitter=args.max_jitter, max_gap=args.max_gap)
+        progress = not args.no_progress and len(log) > 100_000
+        chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
+        if args.chunk_size is not None:  # a chunk larger than the data is the data
+            from ttrs_jax.limits import check_size
 
-        chunk_size = min(chunk_size, len(log))
-        check_size(f"--chunk-size {args.chunk_size}", chunk_size, CHUNK_BYTES_PER_SAMPLE)
-    result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
-                      decimate=args.decimate, chunk_size=chunk_size, progress=progress,
-                      mass_prior=args.mass_prior, mass_prior_floor=floor,
-                      check_pose_columns=not args.ignore_pose,
-                      payload_inertia=args.payload_inertia, payload_radius=args.payload_radius,
-                      max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
-                      robust=args.robust)
+            chunk_size = min(chunk_size, len(log))
+            check_size(f"--chunk-size {args.chunk_size}", chunk_size, CHUNK_BYTES_PER_SAMPLE)
+        result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
+                          decimate=args.decimate, chunk_size=chunk_size, progress=progress,
+                          mass_prior=args.mass_prior, mass_prior_floor=floor,
+                          check_pose_columns=not args.ignore_pose,
+                          payload_inertia=args.payload_inertia, payload_radius=args.payload_radius,
+                          max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
+                          robust=args.robust)
     # the report is made first, and moved into place only once the robot file is
     with staged_report(result, args.report) if args.report else contextlib.nullcontext() as commit:
         with atomic_output(args.out) as out:
@@ -118,6 +121,33 @@ def _identify(args) -> int:
     return 0
 
 
+def _identify_several(args, robot):
+    """Several logs in one fit (identification.multilog), or one with --payload-added/--validate."""
+    from ttrs_jax.io import InputError
+
+    from .log import read_log
+    from .multilog import identify_logs
+    from .regressor import DEFAULT_CHUNK_SIZE
+
+    for option, given in (("--report", args.report), ("--payload-inertia", args.payload_inertia),
+                          ("--mass-prior", args.mass_prior is not None),
+                          ("--decimate", args.decimate != 1), ("--robust huber", args.robust == "huber")):
+        if given:
+            raise InputError(f"{option} is not available with several logs, --payload-added or "
+                             "--validate (yet)")
+    validate = None
+    if args.validate is not None:
+        if args.validate not in args.log:
+            raise InputError(f"--validate {args.validate} is not one of the logs given "
+                             f"({', '.join(args.log)})")
+        validate = args.log.index(args.validate)
+    logs = [read_log(path, max_jitter=args.max_jitter, max_gap=args.max_gap) for path in args.log]
+    return identify_logs(logs, robot, payload_added=args.payload_added, validate=validate,
+                         cutoff=args.cutoff, holdout=args.holdout,
+                         chunk_size=DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size,
+                         max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets)
+
+
 CHUNK_BYTES_PER_SAMPLE = 4 * 8 * 6 * 21
 """Memory of one sample of a regressor chunk (6 x 21 float64 and its intermediates) [bytes]."""
 
@@ -135,7 +165,8 @@ def register(subparsers) -> None:
         "replaced by the identified ones, except unidentifiable ones, which keep their values "
         "(or, with --mass-prior, get the posterior of a Gaussian prior on the file's masses).",
     )
-    p.add_argument("log", help="log file (.csv, .npz or .parquet)")
+    p.add_argument("log", nargs="+", help="log file(s) (.csv, .npz or .parquet); several logs are "
+                   "fitted together (their normal equations summed)")
     add_robot_option(p, required=True)
     p.add_argument("--out", required=True, help="identified robot file to write (TOML)")
     p.add_argument("--report", help="folder for plots and summary.md")
@@ -180,6 +211,13 @@ def register(subparsers) -> None:
                    "outlier spikes, outliers listed by line, sandwich std; none: least squares; "
                    "auto (default): huber when the least-squares residuals show an outlier "
                    "(beyond 5 robust noise scales)")
+    p.add_argument("--payload-added", type=float, nargs="+", default=None, metavar="KG",
+                   help="known payload mass added in each log [kg], one value per log in their "
+                   "order (0: the robot file's payload); the fit identifies the robot file's "
+                   "configuration")
+    p.add_argument("--validate", default=None, metavar="LOG",
+                   help="with several logs: hold out this whole log for validation (default: "
+                   "the last --holdout of each log)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_identify)
 

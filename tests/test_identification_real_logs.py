@@ -313,3 +313,72 @@ def test_auto_robust_leaves_a_clean_log_unchanged(clean):
     np.testing.assert_array_equal(again.estimate.theta, result.estimate.theta)
     with pytest.raises(InputError, match="robust method 'tukey' must be one of"):
         identify(log, tj.paper_robot(), robust="tukey")
+
+
+@pytest.fixture(scope="module")
+def two_payloads(truth, clean):
+    """The clean log, and the same motion with 0.5 kg more payload (another noise draw)."""
+    heavier = truth.replace(payload_mass=float(truth.payload_mass) + 0.5)
+    log = simulate_log(heavier, clean[0].times, force_noise=NOISE, seed=12)
+    return clean[0], MotionLog(log.times, log.joints, log.forces, None, "heavier")
+
+
+def test_two_logs_with_known_added_payload(two_payloads, clean, truth):
+    from identification.multilog import identify_logs
+
+    light, heavy = two_payloads
+    result = identify_logs([light, heavy], tj.paper_robot(), payload_added=[0.0, 0.5])
+    assert result.estimate.unidentifiable == ()
+    _within(result, truth)
+    # twice the samples: std about 1/sqrt(2) of the single clean log's
+    assert result.samples_fit == 2 * clean[2].samples_fit
+    _std_bound(result, clean[2], factor=1.15)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+    # the known term matters: without it one payload cannot fit both logs (and is off by ~0.25 kg)
+    blind = identify_logs([light, heavy], tj.paper_robot())
+    k = PARAMETER_NAMES.index("payload")
+    assert abs(blind.estimate.theta[k] - float(truth.payload_mass)) > 0.15
+    assert np.max(blind.validation_rms) > 2 * NOISE
+    # a whole log held out: the light log predicts the heavy one once told of its payload
+    held = identify_logs([light, heavy], tj.paper_robot(), payload_added=[0.0, 0.5], validate=1)
+    assert held.samples_validation == len(heavy) - 2 * trim_samples(RATE, held.cutoff)
+    np.testing.assert_allclose(held.validation_rms, NOISE, rtol=0.15)
+    with pytest.raises(InputError, match=r"--payload-added has 1 value\(s\) for 2 log\(s\)"):
+        identify_logs([light, heavy], tj.paper_robot(), payload_added=[0.5])
+
+
+def test_cli_two_payload_experiment(two_payloads, truth, tmp_path, capsys):
+    import argparse
+
+    from identification.cli import register
+    from ttrs_jax.io import write_csv
+
+    paths = []
+    for name, log in zip(("light", "heavy"), two_payloads, strict=True):
+        cols = {"t": log.times}
+        cols.update({f"q{j + 1}": log.joints[:, j] for j in range(6)})
+        cols.update({f"Q{j + 1}": log.forces[:, j] for j in range(6)})
+        paths.append(str(tmp_path / f"{name}.csv"))
+        write_csv(paths[-1], cols, fmt="%.10g")
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+
+    def run(*extra):
+        parser = argparse.ArgumentParser(prog="ttrs")
+        register(parser.add_subparsers(dest="command", required=True))
+        args = parser.parse_args(["identify", *paths, "--robot", str(tmp_path / "robot.toml"),
+                                  "--out", str(tmp_path / "id.toml"), "--no-progress", *extra])
+        return args.func(args)
+
+    assert run("--payload-added", "0", "0.5", "--validate", paths[1]) == 0
+    assert "held out" in capsys.readouterr().out
+    robot = tj.load_robot(tmp_path / "id.toml")
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    std = tomllib.loads((tmp_path / "id.toml").read_text())["identification"]["std"]["masses"]
+    assert abs(float(robot.payload_mass) - float(truth.payload_mass)) < 4 * std["payload"]
+    with pytest.raises(InputError, match=r"--payload-added has 3 value\(s\) for 2 log\(s\)"):
+        run("--payload-added", "0", "0.5", "1")
+    with pytest.raises(InputError, match="--validate other.csv is not one of the logs"):
+        run("--validate", "other.csv")

@@ -1,0 +1,136 @@
+"""Several logs in one fit: several runs, or the same motion with different known payloads.
+
+Each log is checked, split into segments and filtered alone (:mod:`.segments`), and its normal
+equations are accumulated alone; the fit sums them (the force noise of each actuator is taken
+as the same in every log). A log with a known added payload mass dm_k [kg] (on top of the robot
+file's payload, at the same point) enters through the known term: its forces are
+Q = Y (theta + dm_k e_payload), so its normal equations are those of Q - y_payload dm_k,
+
+    b' = b - G e_p dm_k,  E' = E - 2 dm_k b_p + dm_k^2 G_pp   (p: the payload column),
+
+and the fit identifies the parameters of the robot file's configuration (payload included).
+Held-out validation: the last ``holdout`` of every log's kept samples, or, with ``validate``, one
+whole log (and the others entirely in the fit).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+import ttrs_jax as tj
+from ttrs_jax.errors import ExcitationError, InputError
+from ttrs_jax.parameters import PARAMETER_NAMES, parameter_vector, with_parameters
+
+from .regressor import DEFAULT_CHUNK_SIZE, NormalEquations
+
+PAYLOAD_COLUMN = PARAMETER_NAMES.index("payload")
+
+
+def shift_known(normal: NormalEquations, column: int, value: float) -> NormalEquations:
+    """Normal equations of Q - y_column value (a known parameter increment; module doc)."""
+    if value == 0:
+        return normal
+    g = normal.gram
+    moment = normal.moment - g[:, :, column] * value
+    energy = normal.energy - 2 * value * normal.moment[:, column] + value**2 * g[:, column, column]
+    return NormalEquations(g, moment, np.maximum(energy, 0.0), normal.count)
+
+
+def add(normals) -> NormalEquations:
+    """The sum of several segments' normal equations."""
+    normals = list(normals)
+    return NormalEquations(sum(n.gram for n in normals), sum(n.moment for n in normals),
+                           sum(n.energy for n in normals), sum(n.count for n in normals))
+
+
+def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | None = None,
+                  cutoff: float | None = None, holdout: float = 0.2,
+                  chunk_size: int = DEFAULT_CHUNK_SIZE, max_jitter: float | None = None,
+                  max_gap: float | None = None, offsets: bool = False):
+    """Identify masses and friction from several logs (sequence of :class:`.log.MotionLog`).
+
+    payload_added: None or one added payload mass [kg] per log (>= 0 or negative for a removed
+    one; 0 for the robot file's configuration). validate: None (hold out the last ``holdout`` of
+    each log) or the 0-based number of a log held out whole. Returns an
+    :class:`.pipeline.Identification` (``source`` names the logs, ``samples_*`` summed over
+    them, ``segments`` of all logs in order, ``plot`` empty). Raises :class:`InputError` for a
+    payload list whose length does not match the logs or a bad ``validate``.
+    """
+    from .log import check_joint_jumps
+    from .offsets import accumulate_kept, estimate_with_offsets
+    from .offsets import residual_sum_of_squares as offset_rss
+    from .pipeline import (
+        MIN_FIT_SAMPLES,
+        Identification,
+        check_cutoff,
+        check_joint_geometry,
+    )
+    from .segments import DEFAULT_MAX_JITTER, segment_states
+
+    logs = list(logs)
+    if not logs:
+        raise InputError("no log given")
+    added = np.zeros(len(logs)) if payload_added is None else np.asarray(payload_added, float)
+    if added.shape != (len(logs),):
+        raise InputError(f"--payload-added has {added.size} value(s) for {len(logs)} log(s): give "
+                         "one added payload mass [kg] per log, in the order of the logs (0 for none)")
+    if not np.all(np.isfinite(added)):
+        raise InputError(f"--payload-added values must be finite, got {added.tolist()}")
+    if validate is not None and not (isinstance(validate, int) and 0 <= validate < len(logs)):
+        raise InputError(f"--validate must name one of the {len(logs)} logs, got {validate}")
+    if validate is not None and len(logs) < 2:
+        raise InputError("--validate needs at least two logs (one to fit, one to validate)")
+    if not 0.0 <= holdout < 1.0:
+        raise InputError(f"holdout must be in [0, 1), got {holdout}")
+    prior = np.asarray(parameter_vector(robot), dtype=float)
+    jitter = DEFAULT_MAX_JITTER if max_jitter is None else max_jitter
+    fits, vals, segments, rates, cutoffs = [], [], [], [], []
+    for k, log in enumerate(logs):
+        check_joint_geometry(log, robot)
+        check_joint_jumps(log)
+        share = 0.0 if validate is not None else holdout
+        check_cutoff(log, cutoff, share)
+        states = segment_states(log.times, log.joints, cutoff, max_jitter=jitter, max_gap=max_gap,
+                                source=log.source)
+        segments += list(states.segments)
+        rates.append(log.sample_rate)
+        cutoffs.append(states.cutoff)
+        idx = states.index
+        arrays = (log.times[idx], states.positions, states.velocities, states.accelerations,
+                  log.forces[idx])
+        n = idx.size
+        n_fit = 0 if validate == k else (n if validate is not None else int(round((1 - share) * n)))
+        for part, lo, hi in ((fits, 0, n_fit), (vals, n_fit, n)):
+            if hi > lo:
+                normal, _ = accumulate_kept(robot, *(a[lo:hi] for a in arrays), index=idx[lo:hi],
+                                            offsets=offsets, chunk_size=chunk_size,
+                                            source=log.source)
+                part.append(shift_known(normal, PAYLOAD_COLUMN, float(added[k])))
+    fit = add(fits)
+    if fit.count < MIN_FIT_SAMPLES:
+        raise InputError(f"logs too short: {fit.count} samples to fit, at least {MIN_FIT_SAMPLES}")
+    source = ", ".join(log.source for log in logs)
+    try:
+        if offsets:
+            est, offset_est = estimate_with_offsets(fit, prior)
+        else:
+            from .estimate import estimate
+
+            est, offset_est = estimate(fit, prior), None
+    except ExcitationError as e:
+        raise ExcitationError(f"{source}: {e}") from None
+    validation_rms = np.full(6, np.nan)
+    n_val = 0
+    if vals:
+        val = add(vals)
+        n_val = val.count
+        rss = (est.residual_sum_of_squares(val) if offset_est is None
+               else offset_rss(val, est.theta, offset_est))
+        validation_rms = np.sqrt(np.maximum(rss, 0.0) / n_val)
+    identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
+        robot.gravity.dtype)
+    return Identification(
+        estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
+        sample_rate=float(np.median(rates)), cutoff=float(np.median(cutoffs)),
+        samples_fit=fit.count, samples_validation=n_val, decimate=1, plot={}, source=source,
+        segments=tuple(segments), offsets=offset_est)
