@@ -207,6 +207,7 @@ def test_velocity_limits_and_end_speeds(robot):
         to.minimize_time(robot, HELIX, LIMITS, nodes=60, velocity_limits=1.0, method="ipopt")
 
 
+@pytest.mark.slow
 def test_friction_matches_the_ipopt_local_solution(robot):
     """Friction by iteration on the speed profile; IPOPT's local optimum of the non-convex NLP is
     up to 0.15 % faster at N = 200 (the greedy pass is not optimal where friction's switching
@@ -237,6 +238,7 @@ def _duration(mcg):
     return reach.time_optimal_scaling(*mcg, -lim, lim).duration
 
 
+@pytest.mark.slow
 def test_gradients_match_finite_differences(robot):
     """d(minimum time) / d(robot mass, path radius): reverse mode through both scans to the
     coefficients m, c, g, chained with their forward-mode derivatives, against central finite

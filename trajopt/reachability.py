@@ -14,8 +14,11 @@ a 2-variable polygon, computed exactly by Fourier-Motzkin elimination of a: ever
 a from above combined with every row that bounds it from below gives one bound on b (O(rows^2)
 per stage, inside ``lax.scan``).
 Forward pass: from b_0, the largest a_k that meets stage k's rows and keeps b_{k+1} in K_{k+1}
-(a 1-D LP, closed form). This greedy profile is the time-optimal one (Pham & Pham 2018, Thm. 2),
-i.e. the optimum of :func:`trajopt.timing.minimize_time`'s convex problem on the same constraints.
+(a 1-D LP, closed form). This is TOPP-RA's greedy profile. It is the optimum of
+:func:`trajopt.timing.minimize_time`'s convex problem on the same constraints wherever every
+stage's feasible set in (b_k, b_k+1) is closed under the componentwise maximum, which holds for
+small ds except near zero-inertia points (|c_j| > |m_j| / (2 ds)); there it is slower by O(ds^3)
+relative (benchmarks/results.md, time scaling).
 
 Nothing here raises or makes NaN inside jit: an empty controllable set is reported by
 ``feasible = False`` and ``failed_stage`` (the largest k with K_k empty; 0 when only the start
@@ -281,11 +284,14 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
                                        tolerance: float = 1e-12) -> Reachability:
     """:func:`time_optimal_scaling` with friction, by fixed-point iteration on the speed profile.
 
-    Friction is not affine in (a, b), so it is evaluated at the speeds of the previous profile
-    (starting from the frictionless one) and moved into the bounds, and the profile solved again,
-    until b changes by at most ``tolerance`` times its maximum. The fixed point meets the force
-    limits with the friction of its own speeds. Gradients flow through the last solve only (the
-    friction held at the converged speeds).
+    Friction is not affine in (a, b): at every check it is linearised in b at the previous
+    profile's speed (:func:`friction_tangent`; starting from the frictionless profile), its
+    slope added to c and its offset moved into the bounds, and the profile solved again, at most
+    ``max_iterations`` times, until b changes by at most ``tolerance`` times its maximum
+    (``converged``). At the fixed point the linearisation is exact at the profile's own speeds,
+    so it meets the force limits with its own friction. Where dq_j/ds changes sign on an
+    interval the Coulomb term is the bound +-spread. Gradients flow through the last solve only
+    (the friction held at the converged speeds).
     """
     ds = 1.0 / ((m.shape[0] - 1) // 2)
     lower = lower + friction.spread

@@ -1,4 +1,4 @@
-"""Time-optimal and peak-optimal time scaling of a fixed path (convex; CasADi + IPOPT).
+"""Time-optimal and peak-optimal time scaling of a fixed path (reachability analysis or IPOPT).
 
 Discretisation (TOPP-RA style): nodes s_k = k / N, k = 0..N; b_k = sdot^2 at the nodes and a
 constant a_k = sddot on interval k, so b_{k+1} - b_k = 2 a_k ds exactly and the interval lasts
@@ -27,6 +27,18 @@ With friction the force is no longer affine in (a, b): e_k^2 = b_k becomes an eq
 viscous and tanh Coulomb terms enter at speed e_k, so the problem is solved locally (``convex``
 is False). On an interval where dq_j/ds changes sign the Coulomb force switches between the
 checks, so there it enters as +-|coulomb_j| (a conservative bound) instead.
+
+Two solvers of the same discretised problem (``method``):
+
+- "reachability" (default): TOPP-RA's backward/forward passes in JAX
+  (:mod:`trajopt.reachability`). Minimum time directly; minimum peak by its dual, the smallest z
+  whose minimum time at limits z w_j is <= T. The greedy forward pass is the optimum wherever
+  every stage's feasible set in (b_k, b_k+1) is closed under the componentwise maximum; near
+  zero-inertia points (|c_j| > |m_j| / (2 ds)) it is not, and the duration exceeds the convex
+  optimum by O(ds^3) relative (benchmarks/results.md). Friction: fixed-point iteration on the
+  speed profile (friction linearised in b at the previous profile's speeds, the same Coulomb and
+  viscous model as above); the fixed point meets the limits with the friction of its own speeds.
+- "ipopt": the convex NLP above (global optimum; a local one with friction).
 """
 
 from __future__ import annotations
@@ -654,7 +666,7 @@ PEAK_CANDIDATES = 8
 
 
 def _minimize_peak_reachability(robot, path, duration, actuators, weights, limits, nodes,
-                                velocity_limits, rtol=1e-11, max_rounds=60):
+                                velocity_limits, rtol=1e-10, max_rounds=60):
     coef = path_coefficients(robot, path, nodes)
     data = reachability_data(robot, coef, actuators)
     cap = _speed_cap(coef, velocity_limits)
@@ -677,33 +689,14 @@ def _minimize_peak_reachability(robot, path, duration, actuators, weights, limit
             raise DurationTooShort(f"duration {duration:g} s is too short for the force limits", hint)
     b0, a0, _ = _sine_profile(nodes)
     sine = _scaled_forces(coef, b0, a0, duration)[:, np.asarray(actuators) - 1]
-    z_hi = float(np.max(np.abs(sine) / weights)) * 1.01 + 1e-12
-    t_hi, out = solve(np.array([z_hi]))
-    for _ in range(60):  # friction or a force limit: the sine profile's peak may not suffice
-        if t_hi[0] <= duration:
-            break
-        z_hi *= 2.0
-        t_hi, out = solve(np.array([z_hi]))
-    else:
-        raise TimingError("minimum-peak time scaling failed: no peak admits this duration")
-    t_hi, best = float(t_hi[0]), _entry(out, 0)
-    z_lo, t_lo = 0.0, np.inf
-    estimate_before, rounds = None, 0
-    while z_hi - z_lo > rtol * z_hi and rounds < max_rounds:
-        rounds += 1
-        if np.isfinite(t_lo):  # 1 / T^2 is close to linear in z (exactly so without gravity)
-            f_lo, f_hi = 1 / t_lo**2 - 1 / duration**2, 1 / t_hi**2 - 1 / duration**2
-            estimate = z_lo + (z_hi - z_lo) * (-f_lo) / (f_hi - f_lo)
-        else:
-            estimate = z_hi * (t_hi / duration) ** 2
-        width = z_hi - z_lo
-        half = 0.1 * estimate if estimate_before is None else min(
-            0.5 * width, max(4 * abs(estimate - estimate_before), 1e-3 * width))
-        estimate_before = estimate
-        z = np.concatenate([estimate + half * np.linspace(-1, 1, PEAK_CANDIDATES - 1),
-                            [0.5 * (z_lo + z_hi)]])
-        z = np.unique(np.clip(z, z_lo + 1e-3 * rtol * width, z_hi - 1e-3 * rtol * width))
-        t, out = solve(z)
+    z_sine = float(np.max(np.abs(sine) / weights)) * 1.01 + 1e-12  # T fits at this peak
+    seen_z, seen_t = [], []
+    z_lo, t_lo, z_hi, t_hi, best = 0.0, np.inf, np.inf, np.inf, None
+
+    def record(z, t, out):
+        nonlocal z_lo, t_lo, z_hi, t_hi, best
+        seen_z.extend(z.tolist())
+        seen_t.extend(t.tolist())
         ok = t <= duration
         if ok.any():
             i = int(np.flatnonzero(ok)[0])
@@ -714,12 +707,40 @@ def _minimize_peak_reachability(robot, path, duration, actuators, weights, limit
             i = int(np.flatnonzero(below)[-1])
             if z[i] > z_lo:
                 z_lo, t_lo = float(z[i]), float(t[i])
+
+    z = z_sine * np.geomspace(0.25, 1.0, PEAK_CANDIDATES)  # first bracket, one call
+    record(z, *solve(z))
+    for _ in range(60):  # friction or a force limit: the sine profile's peak may not suffice
+        if best is not None:
+            break
+        z = z * 4.0
+        record(z, *solve(z))
+    else:
+        raise TimingError("minimum-peak time scaling failed: no peak admits this duration")
+    estimate_before, rounds = None, 1
+    while z_hi - z_lo > rtol * z_hi and rounds < max_rounds:
+        rounds += 1
+        if np.isfinite(t_lo):  # 1 / T^2 is close to linear in z (exactly so without gravity)
+            f_lo, f_hi = 1 / t_lo**2 - 1 / duration**2, 1 / t_hi**2 - 1 / duration**2
+            estimate = z_lo + (z_hi - z_lo) * (-f_lo) / (f_hi - f_lo)
+        else:
+            estimate = z_hi * (t_hi / duration) ** 2
+        width = z_hi - z_lo
+        half = 0.02 * width if estimate_before is None else min(
+            0.5 * width, max(4 * abs(estimate - estimate_before), 1e-3 * width))
+        estimate_before = estimate
+        z = np.concatenate([estimate + half * np.linspace(-1, 1, PEAK_CANDIDATES - 1),
+                            [0.5 * (z_lo + z_hi)]])
+        z = np.unique(np.clip(z, z_lo + 1e-3 * rtol * width, z_hi - 1e-3 * rtol * width))
+        record(z, *solve(z))
     multiplier = 0.0
-    if t_hi > duration * (1 - 1e-7):  # the duration is active: -dz/dT by a central difference
-        h = 1e-4
-        t_pm, _ = solve(np.array([z_hi * (1 - h), z_hi * (1 + h)]))
-        if np.all(np.isfinite(t_pm)) and t_pm[0] != t_pm[1]:
-            multiplier = float(2 * h * z_hi / (t_pm[0] - t_pm[1]))
+    if t_hi > duration * (1 - 1e-7):  # the duration is active: -dz/dT from the evaluated points
+        zs, ts = np.asarray(seen_z), np.asarray(seen_t)
+        far = np.isfinite(ts) & (np.abs(zs - z_hi) > 1e-5 * z_hi)
+        if far.any():
+            i = int(np.flatnonzero(far)[np.argmin(np.abs(zs[far] - z_hi))])
+            if ts[i] != t_hi:
+                multiplier = float((z_hi - zs[i]) / (ts[i] - t_hi))
     elapsed = time.perf_counter() - start
     scale = (t_hi / duration) ** 2  # slow the fastest motion at z down to exactly T
     b, a = np.asarray(best.b, dtype=float) * scale, np.asarray(best.a, dtype=float) * scale
