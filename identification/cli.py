@@ -18,7 +18,6 @@ def _identify(args) -> int:
     from ttrs_jax.io import InputError, atomic_output, check_output_folder
     from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
-    from .log import read_log
     from .pipeline import DEFAULT_MASS_PRIOR_FLOOR, identify, mass_prior_std
     from .regressor import DEFAULT_CHUNK_SIZE
     from .report import (
@@ -58,7 +57,7 @@ def _identify(args) -> int:
     if len(args.log) > 1 or args.payload_added is not None or args.validate is not None:
         result = _identify_several(args, robot)
     else:
-        log = read_log(args.log[0], max_jitter=args.max_jitter, max_gap=args.max_gap)
+        log = _read(args, args.log[0])
         progress = not args.no_progress and len(log) > 100_000
         chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
         if args.chunk_size is not None:  # a chunk larger than the data is the data
@@ -121,11 +120,26 @@ def _identify(args) -> int:
     return 0
 
 
+def _read(args, path):
+    """One log: forces, or with --currents motor currents times --torque-constants."""
+    from ttrs_jax.io import InputError
+
+    if args.torque_constants is not None and not args.currents:
+        raise InputError("--torque-constants needs --currents")
+    if args.currents:
+        from .currents import read_current_log
+
+        return read_current_log(path, args.torque_constants, max_jitter=args.max_jitter,
+                                max_gap=args.max_gap)
+    from .log import read_log
+
+    return read_log(path, max_jitter=args.max_jitter, max_gap=args.max_gap)
+
+
 def _identify_several(args, robot):
     """Several logs in one fit (identification.multilog), or one with --payload-added/--validate."""
     from ttrs_jax.io import InputError
 
-    from .log import read_log
     from .multilog import identify_logs
     from .regressor import DEFAULT_CHUNK_SIZE
 
@@ -141,7 +155,7 @@ def _identify_several(args, robot):
             raise InputError(f"--validate {args.validate} is not one of the logs given "
                              f"({', '.join(args.log)})")
         validate = args.log.index(args.validate)
-    logs = [read_log(path, max_jitter=args.max_jitter, max_gap=args.max_gap) for path in args.log]
+    logs = [_read(args, path) for path in args.log]
     return identify_logs(logs, robot, payload_added=args.payload_added, validate=validate,
                          cutoff=args.cutoff, holdout=args.holdout,
                          chunk_size=DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size,
@@ -211,6 +225,11 @@ def register(subparsers) -> None:
                    "outlier spikes, outliers listed by line, sandwich std; none: least squares; "
                    "auto (default): huber when the least-squares residuals show an outlier "
                    "(beyond 5 robust noise scales)")
+    p.add_argument("--currents", action="store_true",
+                   help="the log has motor currents i1..i6 [A] instead of forces Q1..Q6; needs "
+                   "--torque-constants")
+    p.add_argument("--torque-constants", type=float, nargs=6, default=None, metavar="K",
+                   help="force constants of the six actuators [N/A]: Q_j = K_j i_j (with --currents)")
     p.add_argument("--payload-added", type=float, nargs="+", default=None, metavar="KG",
                    help="known payload mass added in each log [kg], one value per log in their "
                    "order (0: the robot file's payload); the fit identifies the robot file's "

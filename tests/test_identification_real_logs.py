@@ -382,3 +382,62 @@ def test_cli_two_payload_experiment(two_payloads, truth, tmp_path, capsys):
         run("--payload-added", "0", "0.5", "1")
     with pytest.raises(InputError, match="--validate other.csv is not one of the logs"):
         run("--validate", "other.csv")
+
+
+def _current_columns(log, k):
+    cols = {"t": log.times}
+    cols.update({f"q{j + 1}": log.joints[:, j] for j in range(6)})
+    cols.update({f"i{j + 1}": log.forces[:, j] / k[j] for j in range(6)})
+    return cols
+
+
+def test_current_log_gives_the_forces(clean, tmp_path):
+    from identification.currents import read_current_log
+    from ttrs_jax.io import write_csv
+
+    log = clean[0]
+    k = 10.0 * (1.0 + 0.1 * np.random.default_rng(13).uniform(-1.0, 1.0, 6))  # 10 % off nominal
+    cols = _current_columns(log, k)
+    np.savez(tmp_path / "currents.npz", **cols)
+    write_csv(tmp_path / "currents.csv", cols, fmt="%.12g")
+    exact = read_current_log(tmp_path / "currents.npz", k)
+    np.testing.assert_allclose(exact.forces, log.forces, rtol=1e-13, atol=1e-12)
+    text = read_current_log(tmp_path / "currents.csv", k)
+    np.testing.assert_allclose(text.forces, log.forces, rtol=1e-10, atol=1e-9)
+    nominal = read_current_log(tmp_path / "currents.npz", np.full(6, 10.0))
+    assert not np.allclose(nominal.forces, log.forces, rtol=1e-3)  # the constants matter
+    with pytest.raises(InputError, match="current columns i1..i6 need the force constants"):
+        read_current_log(tmp_path / "currents.npz", None)
+    with pytest.raises(InputError, match="torque constants must be six finite values > 0"):
+        read_current_log(tmp_path / "currents.npz", [10.0] * 5)
+    with pytest.raises(InputError, match="torque constants must be six finite values > 0"):
+        read_current_log(tmp_path / "currents.npz", [10.0] * 5 + [-1.0])
+    del cols["i4"]
+    np.savez(tmp_path / "partial.npz", **cols)
+    with pytest.raises(InputError, match="missing current column"):
+        read_current_log(tmp_path / "partial.npz", k)
+
+
+def test_cli_currents_need_torque_constants(clean, tmp_path):
+    import argparse
+
+    from identification.cli import register
+
+    np.savez(tmp_path / "c.npz", **_current_columns(clean[0], np.full(6, 10.0)))
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+
+    def run(*extra):
+        parser = argparse.ArgumentParser(prog="ttrs")
+        register(parser.add_subparsers(dest="command", required=True))
+        args = parser.parse_args(["identify", str(tmp_path / "c.npz"), "--robot",
+                                  str(tmp_path / "robot.toml"), "--out", str(tmp_path / "o.toml"),
+                                  "--no-progress", *extra])
+        return args.func(args)
+
+    with pytest.raises(InputError, match="need the force constants") as e:
+        run("--currents")
+    assert "\n" not in str(e.value)
+    with pytest.raises(InputError, match="--torque-constants needs --currents"):
+        run("--torque-constants", *["10"] * 6)
+    with pytest.raises(InputError, match="missing column.*Q1"):  # currents read as forces
+        run()
