@@ -755,7 +755,8 @@ def _minimize_peak_reachability(robot, path, duration, actuators, weights, limit
 
 
 def _entry(tree, i):
-    """Entry ``i`` of every leaf of a batched pytree."""
+    """Entry ``i`` of every leaf of a batched pytree, as NumPy (host copies: indexing the device
+    arrays with a new static index compiles a new slice each time)."""
     import jax
 
-    return jax.tree_util.tree_map(lambda v: v[i], tree)
+    return jax.tree_util.tree_map(lambda v: np.asarray(v)[i], tree)
