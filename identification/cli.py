@@ -112,6 +112,10 @@ def _identify(args) -> int:
         print(f"force offsets: {result.offsets.text()}")
     if result.robust is not None:
         print(result.robust.text())
+    if result.torque_constants is not None:
+        k = result.torque_constants
+        print("force constants [N/A]: " + "; ".join(
+            f"K{j + 1} = {v:.5g} +- {s:.2g}" for j, (v, s) in enumerate(zip(k.values, k.std, strict=True))))
     if result.payload_inertia is not None:
         print(payload_inertia_text(result))
     for path in (args.report, args.out):
@@ -120,8 +124,9 @@ def _identify(args) -> int:
     return 0
 
 
-def _read(args, path):
-    """One log: forces, or with --currents motor currents times --torque-constants."""
+def _read(args, path, unknown=False):
+    """One log: forces, or with --currents motor currents times --torque-constants (``unknown``:
+    the currents themselves, the constants to be identified)."""
     from ttrs_jax.io import InputError
 
     if args.torque_constants is not None and not args.currents:
@@ -130,7 +135,7 @@ def _read(args, path):
         from .currents import read_current_log
 
         return read_current_log(path, args.torque_constants, max_jitter=args.max_jitter,
-                                max_gap=args.max_gap)
+                                max_gap=args.max_gap, unknown=unknown)
     from .log import read_log
 
     return read_log(path, max_jitter=args.max_jitter, max_gap=args.max_gap)
@@ -155,11 +160,13 @@ def _identify_several(args, robot):
             raise InputError(f"--validate {args.validate} is not one of the logs given "
                              f"({', '.join(args.log)})")
         validate = args.log.index(args.validate)
-    logs = [_read(args, path) for path in args.log]
+    unknown = args.currents and args.torque_constants is None
+    logs = [_read(args, path, unknown) for path in args.log]
     return identify_logs(logs, robot, payload_added=args.payload_added, validate=validate,
                          cutoff=args.cutoff, holdout=args.holdout,
                          chunk_size=DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size,
-                         max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets)
+                         max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
+                         currents=unknown)
 
 
 CHUNK_BYTES_PER_SAMPLE = 4 * 8 * 6 * 21
@@ -227,7 +234,8 @@ def register(subparsers) -> None:
                    "(beyond 5 robust noise scales)")
     p.add_argument("--currents", action="store_true",
                    help="the log has motor currents i1..i6 [A] instead of forces Q1..Q6; needs "
-                   "--torque-constants")
+                   "--torque-constants, or several logs with --payload-added (one with a known "
+                   "added mass), which identifies the constants with the masses")
     p.add_argument("--torque-constants", type=float, nargs=6, default=None, metavar="K",
                    help="force constants of the six actuators [N/A]: Q_j = K_j i_j (with --currents)")
     p.add_argument("--payload-added", type=float, nargs="+", default=None, metavar="KG",

@@ -31,8 +31,9 @@ def check_torque_constants(torque_constants, source: str = "log") -> np.ndarray:
     > 0 are given (None: the constants are missing)."""
     if torque_constants is None:
         raise InputError(
-            f"{source}: current columns i1..i6 need the force constants of the six actuators "
-            "(--torque-constants K1 .. K6 in N/A); identifying them from the log is not available")
+            f"{source}: current columns i1..i6 without torque constants and no known payload: give "
+            "the force constants (--torque-constants K1 .. K6 in N/A), or a second log with a "
+            "known added payload (--payload-added) to identify them")
     k = np.asarray(torque_constants, dtype=float).reshape(-1)
     if k.size != 6 or not np.all(np.isfinite(k) & (k > 0)):
         raise InputError(f"{source}: torque constants must be six finite values > 0 in N/A "
@@ -54,11 +55,12 @@ def forces_from_currents(columns: dict, torque_constants, source: str = "log") -
 
 
 def read_current_log(path: str | os.PathLike, torque_constants, *, max_jitter=None,
-                     max_gap=None) -> MotionLog:
+                     max_gap=None, unknown: bool = False) -> MotionLog:
     """Read a current log (.csv with a header row, or .npz with one array per column), convert
-    the currents to forces and validate it as :func:`.log.validate_columns` does."""
+    the currents to forces and validate it as :func:`.log.validate_columns` does. ``unknown``:
+    the constants are to be identified; the log's ``forces`` are then the currents [A]."""
     source = str(path)
-    k = check_torque_constants(torque_constants, source)
+    k = check_torque_constants(np.ones(6) if unknown else torque_constants, source)
     path = Path(path)
     wanted = ("t",) + JOINT_COLUMNS + CURRENT_COLUMNS
     if path.suffix.lower() == ".npz":
@@ -75,3 +77,134 @@ def read_current_log(path: str | os.PathLike, torque_constants, *, max_jitter=No
         columns = read_csv_columns(path, ("t",) + JOINT_COLUMNS)
     columns = forces_from_currents(columns, k, source)
     return validate_columns(columns, source, max_jitter=max_jitter, max_gap=max_gap)
+
+
+# Force constants identified jointly with the masses (several logs, some with a known added
+# payload): k_j i_j = Y_j (theta + dm e_payload), i.e. Y_j theta - k_j i_j = -dm y_payload,j.
+# Linear start: the six constants as six more linear parameters (column 21 + j is -i_j in row
+# j), profiled out per actuator like the offsets (:func:`.offsets.estimate_with_offsets`). The
+# scale of theta and k is fixed only by the known added mass (with no dm != 0 the equations are
+# homogeneous), and the current noise in the column -i_j biases that scale towards 0, so the
+# start is refined by maximum likelihood in current space (:func:`fit_force_constants`).
+
+
+def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_size: int,
+                        source: str = "log"):
+    """27-column normal equations (21 lumped parameters, 6 force constants) of one log's kept
+    samples: arrays = (positions, velocities, accelerations, currents) [N, 6] (currents in the
+    forces slot, A), raw sample numbers index [N]; target -payload_added y_payload [N]."""
+    from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES
+
+    from .offsets import chunk_regressor, padded_chunks
+    from .regressor import NormalEquations
+
+    k_p = PARAMETER_NAMES.index("payload")
+    p = N_PARAMETERS + 6
+    gram, moment, energy = np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6)
+    n = int(np.shape(arrays[0])[0])
+    for start, _, chunk, mask in padded_chunks(arrays, chunk_size, robot.gravity.dtype):
+        y, _, bad, w = chunk_regressor(robot, *chunk, mask)
+        bad = np.asarray(bad)
+        if bad.any():
+            from ttrs_jax.errors import WorkspaceError
+
+            i = start + int(np.argmax(bad))
+            raise WorkspaceError(f"{source}: sample {index[i]}: forward kinematics did not converge "
+                                 "or the configuration is invalid")
+        y = np.asarray(y, dtype=float).copy()
+        currents = np.asarray(chunk[3], dtype=float)
+        y[:, :, N_PARAMETERS:] *= -currents[:, :, None]  # the ones of the offsets become -i_j
+        target = -payload_added * y[:, :, k_p]
+        w = np.asarray(w, dtype=float)
+        gram += np.einsum("c,cjp,cjq->jpq", w, y, y)
+        moment += np.einsum("c,cjp,cj->jp", w, y, target)
+        energy += np.einsum("c,cj,cj->j", w, target, target)
+    return NormalEquations(gram, moment, energy, n)
+
+
+def check_scale_fixed(payload_added, source: str = "logs") -> None:
+    """:class:`InputError` unless some log has a known added payload (else the force constants
+    and the masses are determined only up to one common scale)."""
+    if payload_added is None or not np.any(np.asarray(payload_added, dtype=float) != 0):
+        raise InputError(
+            f"{source}: current columns without torque constants and no known payload: the force "
+            "constants and the masses are determined only up to one common scale; give "
+            "--torque-constants, or a second log with a known added payload (--payload-added)")
+
+
+def fit_force_constants(normals, payload_added, est, k_start, *, iterations: int = 30):
+    """Maximum-likelihood force constants and parameters from per-log 27-column current normal
+    equations (:func:`accumulate_currents`; one per log, ``payload_added`` [kg] each), started
+    from the linear estimate (``est``, ``k_start``: biased towards a smaller common scale, the
+    current noise being in the column -i_j).
+
+    Residuals in current space, r_j = i_j - phi_j Y_j (theta + dm e_p), phi_j = 1 / k_j, so the
+    noise is in the data only; Gauss-Newton on the identifiable parameters of ``est`` and the
+    six phi_j, with the sums G_j, b_j = sum Y_j i_j, E_j = sum i_j^2 of every log. Returns
+    (theta [21], covariance [21, 21] (zero where not identifiable), k [6], k_std [6],
+    noise_std [6] in N (k_j sigma_i,j), rss_of(normal, dm) -> [6] N^2 for held-out normal
+    equations)."""
+    from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES
+
+    p = N_PARAMETERS
+    k_p = PARAMETER_NAMES.index("payload")
+    free = np.flatnonzero(est.identifiable)
+    nf = free.size
+
+    def parts(normal):
+        g = normal.gram[:, :p, :p]
+        b = -np.stack([normal.gram[j, :p, p + j] for j in range(6)])
+        e = np.array([normal.gram[j, p + j, p + j] for j in range(6)])
+        return g, b, e
+
+    logs = [(parts(n), float(dm), n.count) for n, dm in zip(normals, payload_added, strict=True)]
+    theta = np.asarray(est.theta, dtype=float).copy()
+    phi = 1.0 / np.asarray(k_start, dtype=float)
+    count = sum(c for _, _, c in logs)
+
+    def rss(theta, phi):
+        out = np.zeros(6)
+        for (g, b, e), dm, _ in logs:
+            t = theta.copy()
+            t[k_p] += dm
+            out += e - 2 * phi * (b @ t) + phi**2 * np.einsum("jp,p->j", g @ t, t)
+        return np.maximum(out, 0.0)
+
+    sigma2 = rss(theta, phi) / count
+    for _ in range(iterations):
+        h = np.zeros((nf + 6, nf + 6))
+        grad = np.zeros(nf + 6)
+        for (g, b, _), dm, _ in logs:
+            t = theta.copy()
+            t[k_p] += dm
+            for j in range(6):
+                w = 1.0 / sigma2[j]
+                gt = g[j] @ t
+                h[:nf, :nf] += 2 * w * phi[j] ** 2 * g[j][np.ix_(free, free)]
+                h[:nf, nf + j] += 2 * w * phi[j] * gt[free]
+                h[nf + j, nf + j] += 2 * w * (t @ gt)
+                grad[:nf] += w * (-2 * phi[j] * b[j][free] + 2 * phi[j] ** 2 * gt[free])
+                grad[nf + j] += w * (-2 * (b[j] @ t) + 2 * phi[j] * (t @ gt))
+        h[nf:, :nf] = h[:nf, nf:].T
+        s = 1.0 / np.sqrt(np.diag(h))
+        step = -s * np.linalg.solve(h * np.outer(s, s), s * grad)
+        theta[free] += step[:nf]
+        phi += step[nf:]
+        sigma2 = rss(theta, phi) / max(count - (nf + 6) / 6.0, 1.0)
+        if np.all(np.abs(step) * np.sqrt(np.diag(h)) < 1e-6):
+            break
+    s = 1.0 / np.sqrt(np.diag(h))
+    cov_all = 2.0 * np.linalg.inv(h * np.outer(s, s)) * np.outer(s, s)
+    cov = np.zeros((p, p))
+    cov[np.ix_(free, free)] = cov_all[:nf, :nf]
+    k = 1.0 / phi
+    k_std = np.sqrt(np.diag(cov_all)[nf:]) / phi**2
+    sigma_i = np.sqrt(sigma2)
+
+    def rss_of(normal, dm):
+        (g, b, e) = parts(normal)
+        t = theta.copy()
+        t[k_p] += dm
+        return k**2 * np.maximum(e - 2 * phi * (b @ t) + phi**2 * np.einsum("jp,p->j", g @ t, t), 0)
+
+    return theta, cov, k, k_std, k * sigma_i, rss_of

@@ -43,10 +43,30 @@ def add(normals) -> NormalEquations:
                            sum(n.energy for n in normals), sum(n.count for n in normals))
 
 
+def _current_estimate(normals, payload_added, total, prior):
+    """(Estimate, force constants as an OffsetEstimate, rss_of) of current logs: the linear
+    estimate of the summed normal equations as the start, then the maximum-likelihood fit in
+    current space (:func:`.currents.fit_force_constants`)."""
+    import dataclasses
+
+    from .currents import fit_force_constants
+    from .offsets import OffsetEstimate, estimate_with_offsets
+
+    est, k = estimate_with_offsets(total, prior, coulomb=False)
+    theta, cov, k, k_std, noise, rss_of = fit_force_constants(normals, payload_added, est, k.values)
+    std = np.where(est.identifiable, np.sqrt(np.maximum(np.diag(cov), 0.0)), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = np.where(est.identifiable, 100.0 * std / np.abs(theta), np.inf)
+    est = dataclasses.replace(est, theta=theta, theta_linear=theta, std=std, covariance=cov,
+                              noise_std=noise, relative_std=np.where(np.isnan(rel), np.inf, rel))
+    return est, OffsetEstimate(k, k_std, np.ones(6, dtype=bool)), rss_of
+
+
 def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | None = None,
                   cutoff: float | None = None, holdout: float = 0.2,
                   chunk_size: int = DEFAULT_CHUNK_SIZE, max_jitter: float | None = None,
-                  max_gap: float | None = None, offsets: bool = False):
+                  max_gap: float | None = None, offsets: bool = False,
+                  currents: bool = False):
     """Identify masses and friction from several logs (sequence of :class:`.log.MotionLog`).
 
     payload_added: None or one added payload mass [kg] per log (>= 0 or negative for a removed
@@ -55,6 +75,11 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     :class:`.pipeline.Identification` (``source`` names the logs, ``samples_*`` summed over
     them, ``segments`` of all logs in order, ``plot`` empty). Raises :class:`InputError` for a
     payload list whose length does not match the logs or a bad ``validate``.
+
+    currents: the logs' ``forces`` are motor currents [A] and the six force constants [N/A] are
+    identified jointly (:mod:`.currents`; needs a log with a known added payload, else
+    :class:`InputError`); they are returned in ``torque_constants`` (an
+    :class:`.offsets.OffsetEstimate`: values, std). Not combined with ``offsets``.
     """
     from .log import check_joint_jumps
     from .offsets import accumulate_kept, estimate_with_offsets
@@ -82,9 +107,16 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         raise InputError("--validate needs at least two logs (one to fit, one to validate)")
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
+    if currents:
+        from .currents import accumulate_currents, check_scale_fixed
+
+        check_scale_fixed(payload_added, ", ".join(log.source for log in logs))
+        if offsets:
+            raise InputError("force offsets with identified torque constants are not available")
     prior = np.asarray(parameter_vector(robot), dtype=float)
     jitter = DEFAULT_MAX_JITTER if max_jitter is None else max_jitter
     fits, vals, segments, rates, cutoffs = [], [], [], [], []
+    fit_dm, val_dm = [], []
     for k, log in enumerate(logs):
         check_joint_geometry(log, robot)
         check_joint_jumps(log)
@@ -101,7 +133,12 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         n = idx.size
         n_fit = 0 if validate == k else (n if validate is not None else int(round((1 - share) * n)))
         for part, lo, hi in ((fits, 0, n_fit), (vals, n_fit, n)):
-            if hi > lo:
+            if hi > lo and currents:
+                (fit_dm if part is fits else val_dm).append(float(added[k]))
+                part.append(accumulate_currents(
+                    robot, tuple(a[lo:hi] for a in arrays[1:]), idx[lo:hi], float(added[k]),
+                    chunk_size=chunk_size, source=log.source))
+            elif hi > lo:
                 normal, _ = accumulate_kept(robot, *(a[lo:hi] for a in arrays), index=idx[lo:hi],
                                             offsets=offsets, chunk_size=chunk_size,
                                             source=log.source)
@@ -111,7 +148,9 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         raise InputError(f"logs too short: {fit.count} samples to fit, at least {MIN_FIT_SAMPLES}")
     source = ", ".join(log.source for log in logs)
     try:
-        if offsets:
+        if currents:
+            est, offset_est, est_rss = _current_estimate(fits, fit_dm, fit, prior)
+        elif offsets:
             est, offset_est = estimate_with_offsets(fit, prior)
         else:
             from .estimate import estimate
@@ -124,8 +163,11 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     if vals:
         val = add(vals)
         n_val = val.count
-        rss = (est.residual_sum_of_squares(val) if offset_est is None
-               else offset_rss(val, est.theta, offset_est))
+        if currents:
+            rss = sum(est_rss(v, dm) for v, dm in zip(vals, val_dm, strict=True))
+        else:
+            rss = (est.residual_sum_of_squares(val) if offset_est is None
+                   else offset_rss(val, est.theta, offset_est))
         validation_rms = np.sqrt(np.maximum(rss, 0.0) / n_val)
     identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
         robot.gravity.dtype)
@@ -133,4 +175,5 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
         sample_rate=float(np.median(rates)), cutoff=float(np.median(cutoffs)),
         samples_fit=fit.count, samples_validation=n_val, decimate=1, plot={}, source=source,
-        segments=tuple(segments), offsets=offset_est)
+        segments=tuple(segments), offsets=None if currents else offset_est,
+        torque_constants=offset_est if currents else None)

@@ -148,10 +148,13 @@ class OffsetEstimate(NamedTuple):
         return "; ".join(parts)
 
 
-def estimate_with_offsets(normal: NormalEquations, prior_theta, prior_std=None):
+def estimate_with_offsets(normal: NormalEquations, prior_theta, prior_std=None, *,
+                          coulomb: bool = True):
     """(:class:`.estimate.Estimate` of the 21 lumped parameters, :class:`OffsetEstimate`) from the
     27-column normal equations (module doc). prior_theta, prior_std: as in
-    :func:`.estimate.estimate`."""
+    :func:`.estimate.estimate`. The profiling works for any extra column per actuator (column
+    21 + j nonzero in row j only, e.g. the currents of :mod:`.currents`); ``coulomb=False``
+    skips the offset-specific naming of confounded Coulomb coefficients."""
     import dataclasses
 
     from ttrs_jax.parameters import PARAMETER_NAMES
@@ -172,7 +175,7 @@ def estimate_with_offsets(normal: NormalEquations, prior_theta, prior_std=None):
             values[j] = (normal.moment[j, p + j] - s @ theta) / n_j
             std[j] = np.sqrt(est.noise_std[j] ** 2 / n_j + s @ cov @ s / n_j**2)
     bad = np.flatnonzero(involved)
-    if bad.size:  # Coulomb coefficient k = 9 + j carries the sum: name it, keep the file value
+    if bad.size and coulomb:  # Coulomb coefficient k = 9 + j carries the sum: name it, keep the file value
         theta, theta_linear = theta.copy(), np.asarray(est.theta_linear, dtype=float).copy()
         fc_std, cov = est.std.copy(), cov.copy()
         identifiable = est.identifiable.copy()

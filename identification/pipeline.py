@@ -222,6 +222,9 @@ class Identification:
     """:class:`identification.offsets.OffsetEstimate` with ``offsets=True``."""
     robust: object | None = None
     """:class:`identification.robust.RobustFit` when a robust fit was made."""
+    torque_constants: object | None = None
+    """Identified force constants [N/A] (values, std) of a current log
+    (:func:`identification.multilog.identify_logs` with ``currents=True``)."""
 
 
 def identify(

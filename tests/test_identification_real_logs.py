@@ -406,7 +406,7 @@ def test_current_log_gives_the_forces(clean, tmp_path):
     np.testing.assert_allclose(text.forces, log.forces, rtol=1e-10, atol=1e-9)
     nominal = read_current_log(tmp_path / "currents.npz", np.full(6, 10.0))
     assert not np.allclose(nominal.forces, log.forces, rtol=1e-3)  # the constants matter
-    with pytest.raises(InputError, match="current columns i1..i6 need the force constants"):
+    with pytest.raises(InputError, match="current columns i1..i6 without torque constants and no known payload"):
         read_current_log(tmp_path / "currents.npz", None)
     with pytest.raises(InputError, match="torque constants must be six finite values > 0"):
         read_current_log(tmp_path / "currents.npz", [10.0] * 5)
@@ -434,10 +434,28 @@ def test_cli_currents_need_torque_constants(clean, tmp_path):
                                   "--no-progress", *extra])
         return args.func(args)
 
-    with pytest.raises(InputError, match="need the force constants") as e:
+    with pytest.raises(InputError, match="without torque constants and no known payload") as e:
         run("--currents")
     assert "\n" not in str(e.value)
     with pytest.raises(InputError, match="--torque-constants needs --currents"):
         run("--torque-constants", *["10"] * 6)
     with pytest.raises(InputError, match="missing column.*Q1"):  # currents read as forces
         run()
+
+
+def test_force_constants_identified_with_a_known_added_payload(two_payloads, truth):
+    from identification.multilog import identify_logs
+
+    k_true = 10.0 * (1.0 + 0.1 * np.random.default_rng(14).uniform(-1.0, 1.0, 6))
+    logs = [MotionLog(log.times, log.joints, log.forces / k_true, None, log.source)
+            for log in two_payloads]  # currents [A]; the force noise 0.2 N is 0.02 A
+    result = identify_logs(logs, tj.paper_robot(), payload_added=[0.0, 0.5], currents=True)
+    k = result.torque_constants
+    z = (k.values - k_true) / k.std
+    assert np.all(np.abs(z) < 4.0), z
+    assert np.all(k.std / k_true < 0.01)  # the 0.5 kg fixes the scale to better than 1 %
+    assert result.estimate.unidentifiable == ()
+    _within(result, truth)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)  # in N
+    with pytest.raises(InputError, match="without torque constants and no known payload"):
+        identify_logs(logs, tj.paper_robot(), payload_added=[0.0, 0.0], currents=True)
