@@ -69,6 +69,12 @@ nav:
           - Errors: api/ttrs_jax.errors.md
           - Shared names and checks: api/ttrs_jax.checks.md
           - Plotting: api/ttrs_jax.plotting.md
+          - C code export: api/ttrs_jax.export.md
+          - Distributed batches and sweeps (Dask): api/ttrs_jax.distributed.md
+          - Drawings of the robot: api/ttrs_jax.drawing.md
+          - Interrupts: api/ttrs_jax.interrupts.md
+          - Sane-range limits: api/ttrs_jax.limits.md
+          - Compilation cache: api/ttrs_jax.compile_cache.md
       - identification:
           - Motion logs: api/identification.log.md
           - Filtering: api/identification.filtering.md
@@ -86,3 +92,5 @@ nav:
           - Free trajectories: api/trajopt.free.md
           - Exciting trajectories: api/trajopt.excitation.md
           - Plotting: api/trajopt.plotting.md
+          - Time scaling by reachability (TOPP-RA): api/trajopt.reachability.md
+          - Spline NLP: api/trajopt.spline_nlp.md

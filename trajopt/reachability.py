@@ -82,7 +82,7 @@ class Reachability(NamedTuple):
 class Friction(NamedTuple):
     """Actuator friction at the checks, as :func:`trajopt.timing.minimize_time` models it.
 
-    rates: [N, 3, n] dq_j/ds at the checks [m]. coulomb, viscous: [n] [N], [N s/m]. smoothing: []
+    rates: [N, 3, n] dq_j/ds at the checks [m]. coulomb, viscous: [n] (N, N s/m). smoothing: []
     v_s [m/s] of coulomb tanh(qdot / v_s). spread: [N, 3, n] |coulomb_j| on intervals where
     dq_j/ds changes sign (there the Coulomb force enters as +-|coulomb_j| instead of its tanh), else 0.
     """
@@ -329,7 +329,7 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
 
 def velocity_cap(rates, max_velocity):
     """[P] bound on b = sdot^2 from |dq_j/ds| sdot <= v_j: min_j v_j^2 / (dq_j/ds)^2 (B_CAP where
-    no joint moves). rates: [P, 6] dq_j/ds [m]; max_velocity: [6] [m/s] (inf: no limit)."""
+    no joint moves). rates: [P, 6] dq_j/ds [m]; max_velocity: [6] (m/s) (inf: no limit)."""
     r2 = rates**2
     v = jnp.broadcast_to(jnp.asarray(max_velocity, dtype=rates.dtype), r2.shape)
     limited = v < B_CAP
