@@ -54,10 +54,10 @@ def _identify(args) -> int:
     floor = DEFAULT_MASS_PRIOR_FLOOR if args.mass_prior_floor is None else args.mass_prior_floor
     if args.mass_prior is not None:
         mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
-    if len(args.log) > 1 or args.payload_added is not None or args.validate is not None:
+    if args.more_logs or args.payload_added is not None or args.validate is not None:
         result = _identify_several(args, robot)
     else:
-        log = _read(args, args.log[0])
+        log = _read(args, args.log)
         progress = not args.no_progress and len(log) > 100_000
         chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
         if args.chunk_size is not None:  # a chunk larger than the data is the data
@@ -154,14 +154,20 @@ def _identify_several(args, robot):
         if given:
             raise InputError(f"{option} is not available with several logs, --payload-added or "
                              "--validate (yet)")
+    from pathlib import Path
+
+    paths = [args.log, *args.more_logs]
+    for path in paths[1:]:  # the first is checked with the other inputs by ttrs_jax.cli
+        if Path(path).resolve() == Path(args.out).resolve():
+            raise InputError(f"--out {args.out} is an input file (a log); write elsewhere")
     validate = None
     if args.validate is not None:
-        if args.validate not in args.log:
+        if args.validate not in paths:
             raise InputError(f"--validate {args.validate} is not one of the logs given "
-                             f"({', '.join(args.log)})")
-        validate = args.log.index(args.validate)
+                             f"({', '.join(paths)})")
+        validate = paths.index(args.validate)
     unknown = args.currents and args.torque_constants is None
-    logs = [_read(args, path, unknown) for path in args.log]
+    logs = [_read(args, path, unknown) for path in paths]
     return identify_logs(logs, robot, payload_added=args.payload_added, validate=validate,
                          cutoff=args.cutoff, holdout=args.holdout,
                          chunk_size=DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size,
@@ -186,8 +192,9 @@ def register(subparsers) -> None:
         "replaced by the identified ones, except unidentifiable ones, which keep their values "
         "(or, with --mass-prior, get the posterior of a Gaussian prior on the file's masses).",
     )
-    p.add_argument("log", nargs="+", help="log file(s) (.csv, .npz or .parquet); several logs are "
-                   "fitted together (their normal equations summed)")
+    p.add_argument("log", help="log file (.csv, .npz or .parquet)")
+    p.add_argument("more_logs", nargs="*", metavar="LOG",
+                   help="more log files, fitted together with the first (normal equations summed)")
     add_robot_option(p, required=True)
     p.add_argument("--out", required=True, help="identified robot file to write (TOML)")
     p.add_argument("--report", help="folder for plots and summary.md")
