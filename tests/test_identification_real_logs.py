@@ -382,6 +382,18 @@ def test_cli_two_payload_experiment(two_payloads, truth, tmp_path, capsys):
         run("--payload-added", "0", "0.5", "1")
     with pytest.raises(InputError, match="--validate other.csv is not one of the logs"):
         run("--validate", "other.csv")
+    # the same two logs as motor currents, force constants unknown: identified with the masses
+    k_true = np.array([9.5, 10.4, 10.0, 9.2, 10.8, 9.9])
+    for path, log in zip(paths, two_payloads, strict=True):
+        np.savez(path.replace(".csv", ".npz"), **_current_columns(log, k_true))
+    paths[:] = [path.replace(".csv", ".npz") for path in paths]
+    assert run("--currents", "--payload-added", "0", "0.5") == 0
+    line = next(s for s in capsys.readouterr().out.splitlines() if s.startswith("force constants"))
+    pairs = [v.split("=")[1].split("+-") for v in line.split(":", 1)[1].split(";")]
+    values, std = np.array(pairs, dtype=float).T
+    assert np.all(np.abs(values - k_true) < 4 * std), (values, std)
+    with pytest.raises(InputError, match="without torque constants and no known payload"):
+        run("--currents", "--payload-added", "0", "0")
 
 
 def _current_columns(log, k):
