@@ -241,6 +241,7 @@ def test_all_defects_together(all_defects, offset_fit, truth):
     np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
 
 
+@pytest.mark.slow
 def test_cli_lists_segments_and_offsets(all_defects, tmp_path, capsys):
     import argparse
 
@@ -287,6 +288,7 @@ def spiked(clean):
     return MotionLog(log.times, log.joints, forces, None, "spikes"), spikes
 
 
+@pytest.mark.slow
 def test_huber_fit_lists_the_spikes_and_keeps_honest_std(clean, spiked, truth):
     log, spikes = spiked
     plain = identify(log, tj.paper_robot())
