@@ -102,6 +102,26 @@ def _robust_chunk(chunk_fn, robot, theta, scale, positions, velocities, accelera
             g(psi**2) / scale[:, None, None] ** 2)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _residual_chunk(chunk_fn, robot, theta, positions, velocities, accelerations, forces, mask):
+    """Residuals [C, 6] of one chunk."""
+    out = chunk_fn(robot, positions, velocities, accelerations, forces, mask)
+    return forces - jnp.einsum("cjp,p->cj", out[0], theta)
+
+
+def _residuals(chunk_fn, robot, arrays, theta, chunk_size):
+    """Residuals [N, 6] of a segment for theta (one pass, no sums)."""
+    from .offsets import padded_chunks
+
+    n = int(np.shape(arrays[0])[0])
+    res = np.empty((n, 6))
+    th = jnp.asarray(theta, robot.gravity.dtype)
+    for start, stop, chunk, mask in padded_chunks(arrays, chunk_size, robot.gravity.dtype):
+        res[start:stop] = np.asarray(_residual_chunk(chunk_fn, robot, th, *chunk, mask),
+                                     dtype=float)[: stop - start]
+    return res
+
+
 def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
     """One pass over a segment: (residuals [N, 6], weighted NormalEquations, A, B)."""
     from .offsets import padded_chunks
@@ -150,7 +170,7 @@ def detect(fit_arrays, robot, est, offsets, *, chunk_size, index) -> bool:
 
     chunk_fn = chunk_regressor if offsets is None else offsets_chunk
     theta = _full_theta(est, offsets)
-    res, _, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, np.ones(6), chunk_size)
+    res = _residuals(chunk_fn, robot, fit_arrays, theta, chunk_size)
     return bool(outliers_of(res, robust_scale(res), index))
 
 
@@ -167,7 +187,7 @@ def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, c
     use_offsets = offsets is not None
     chunk_fn = offsets_chunk if use_offsets else chunk_regressor
     theta = _full_theta(est, offsets)
-    res, _, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, np.ones(6), chunk_size)
+    res = _residuals(chunk_fn, robot, fit_arrays, theta, chunk_size)
     iterations = 0
     for iterations in range(1, MAX_ITERATIONS + 1):  # noqa: B007
         scale = robust_scale(res)
@@ -182,7 +202,7 @@ def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, c
         std = np.r_[est.std, offsets.std] if use_offsets else est.std
         moved = np.abs(new - theta) / np.where(np.isfinite(std) & (std > 0), std, np.inf)
         theta = new
-        res, _, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, scale, chunk_size)
+        res = _residuals(chunk_fn, robot, fit_arrays, theta, chunk_size)
         if np.max(moved) < TOLERANCE:
             break
     scale = robust_scale(res)
