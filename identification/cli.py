@@ -33,7 +33,7 @@ def _identify(args) -> int:
             ("--cutoff", args.cutoff, 0.0, math.inf, True), ("--holdout", args.holdout, 0.0, 0.99, False),
             ("--decimate", args.decimate, 1, math.inf, False),
             ("--chunk-size", args.chunk_size, 1, math.inf, False),
-            ("--mass-prior", args.mass_prior, 0.0, math.inf, True),
+            ("--mass-prior (relative std of the mass prior)", args.mass_prior, 0.0, math.inf, True),
             ("--mass-prior-floor", args.mass_prior_floor, 0.0, math.inf, True),
             ("--payload-radius", args.payload_radius, 0.0, math.inf, True),
             ("--max-jitter", args.max_jitter, 0.0, 0.99, True),
