@@ -50,7 +50,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ttrs_jax.checks import check_range
+from ttrs_jax.checks import check_actuators, check_range
 from ttrs_jax.errors import DurationTooShort, InputError, TimingError
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
 
@@ -245,18 +245,6 @@ def timing_nlp(nodes: int, actuators: tuple[int, ...], limit_actuators: tuple[in
                                                          ca.horzcat(*[0 * q + w for q, w in all_forces])])
     return TimingNLP(n, tuple(actuators), tuple(limit_actuators), objective, friction, nlp,
                      solver, rows, n_pts, check_forces)
-
-
-def _check_actuators(actuators, values, name):
-    actuators = tuple(int(j) for j in actuators)
-    if not actuators or any(j < 1 or j > 6 for j in actuators) or len(set(actuators)) != len(actuators):
-        raise InputError(f"actuators must be distinct numbers 1..6, got {list(actuators)}")
-    if values is None:
-        return actuators, None
-    values = np.asarray(values, dtype=float).reshape(-1)
-    if values.size != len(actuators):
-        raise InputError(f"{name}: {values.size} value(s) for {len(actuators)} actuator(s)")
-    return actuators, check_range(name, values, 0.0, above=True)
 
 
 def path_coefficients(robot, path, nodes: int):
@@ -521,9 +509,9 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
     """
     duration = float(check_range("duration", duration, 0.0, above=True))
     velocity_limits, _ = _common_checks(nodes, method, velocity_limits, (0.0, 0.0))
-    actuators, weights = _check_actuators(actuators, weights, "weights")
+    actuators, weights = check_actuators(actuators, weights, "weights")
     weights = np.ones(len(actuators)) if weights is None else weights
-    _, limits = _check_actuators(actuators, force_limits, "force limits")
+    _, limits = check_actuators(actuators, force_limits, "force limits")
     if method == "ipopt":
         return _minimize_peak_ipopt(robot, path, duration, actuators, weights, limits, nodes,
                                     hessian, max_iter)
@@ -545,7 +533,7 @@ def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3
     admit no motion (naming the node whose controllable set is empty) or the solver fails.
     """
     velocity_limits, speeds = _common_checks(nodes, method, velocity_limits, path_speeds)
-    actuators, limits = _check_actuators(actuators, force_limits, "force limits")
+    actuators, limits = check_actuators(actuators, force_limits, "force limits")
     if limits is None:
         raise InputError("minimum-time needs force limits")
     if method == "ipopt":

@@ -450,11 +450,6 @@ def _all(values):
     return out
 
 
-def _rod_cosine(chain):
-    """The geometry's cos u_i of a chain state of :func:`ttrs_jax.fast_dynamics.chain_kinematics_soa`."""
-    return chain["cos_u"] if isinstance(chain, dict) else chain.cos_u
-
-
 def _pose_model(robot: Robot):
     """(pose, pose_dot, pose_ddot: 6 scalars each) -> (Q1..Q6, code)."""
 
@@ -463,7 +458,7 @@ def _pose_model(robot: Robot):
         res = dynamics_from_chains_soa(robot, chains)
         sines = res.rod_sines
         code = _code(_all(jnp.isfinite(v) for v in x), True,
-                     _all(_rod_cosine(ch) ** 2 < 1.0 for ch in chains),
+                     _all(ch.cos_u ** 2 < 1.0 for ch in chains),
                      jnp.minimum(jnp.minimum(sines[0], sines[1]), sines[2]), res.conditioning)
         return tuple(res.actuator_forces) + (code.astype(jnp.result_type(x[0])),)
 
