@@ -43,6 +43,9 @@ nav:
       - Identification: guide/identification.md
       - Batch evaluation: guide/batch.md
       - Trajectory optimisation: guide/trajopt.md
+      - Use the model in a controller: guide/export.md
+      - Past one machine (Dask): guide/distributed.md
+      - Bad input: guide/bad_input.md
   - How it is verified: verification.md
   - The model: model.md
   - Section 4 reproduced: section4_results.md
@@ -84,6 +87,11 @@ nav:
           - Payload inertia: api/identification.payload_inertia.md
           - Report: api/identification.report.md
           - Synthetic logs: api/identification.synthetic.md
+          - Jitter, gaps and segments: api/identification.segments.md
+          - Force-sensor offsets: api/identification.offsets.md
+          - Robust fit: api/identification.robust.md
+          - Several logs: api/identification.multilog.md
+          - Motor currents: api/identification.currents.md
       - trajopt:
           - Paths: api/trajopt.paths.md
           - Path dynamics: api/trajopt.path_dynamics.md
