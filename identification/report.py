@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 import ttrs_jax as tj
-from ttrs_jax.io import check_output_folder
+from ttrs_jax.io import TEMP_PREFIX, check_output_folder
 from ttrs_jax.parameters import PARAMETER_GROUPS, PARAMETER_NAMES, PARAMETER_UNITS, parameter_vector
 
 from .estimate import HIGH_CONDITION_NUMBER
@@ -344,7 +344,7 @@ def staged_report(result: Identification, folder: str | os.PathLike,
     (created, with its parents, only then). Without that call, and on an error, nothing is left
     behind. ``ttrs identify`` calls it once the robot file is in place."""
     folder = Path(folder)
-    tmp = Path(tempfile.mkdtemp(dir=check_output_folder(folder), prefix=f".{folder.name}."))
+    tmp = Path(tempfile.mkdtemp(dir=check_output_folder(folder), prefix=TEMP_PREFIX))  # short: long names fit
     try:
         names = _plots(result, tmp, truth)
         (tmp / "summary.md").write_text(summary_markdown(result, truth))
