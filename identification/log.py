@@ -22,7 +22,7 @@ import numpy as np
 
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
 from ttrs_jax.errors import InputError
-from ttrs_jax.io import check_header, check_times, read_csv_columns
+from ttrs_jax.io import check_header, check_times, npz_member, read_csv_columns
 from ttrs_jax.limits import MAX_FORCE, MAX_POSITION
 
 REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
@@ -157,18 +157,7 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
         for k in data.files:
             if k not in _USED_COLUMNS:
                 continue
-            try:
-                values = data[k]
-            except MemoryError:
-                raise InputError(f"{path}: array {k} is larger than the memory available") from None
-            except ValueError as e:
-                why = " ".join(str(e).split())
-                if "pickle" in why or "Object arrays" in why:
-                    why = "an object array or pickle: refused, only numeric arrays are read"
-                raise InputError(f"{path}: cannot read array {k} ({why})") from None
-            except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-                raise InputError(f"{path}: array {k} is corrupt ({type(e).__name__}: "
-                                 f"{' '.join(str(e).split())})") from None
+            values = npz_member(path, data, k, "array")
             columns[k] = _npz_column(path, k, values)
     return columns
 

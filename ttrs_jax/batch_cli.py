@@ -25,7 +25,7 @@ import numpy as np
 
 from .checks import add_robot_option, robot_from_args
 from .errors import InputError
-from .io import check_times
+from .io import check_times, npz_member
 from .limits import MAX_ACCELERATION, MAX_POSITION, MAX_SPEED
 
 _KEYS = ("t", "poses", "pose_dots", "pose_ddots")
@@ -99,18 +99,7 @@ def load_trajectories(path):
             raise InputError(f"{path}: missing key 'poses'")
         data = {}
         for k in archive.files:
-            try:
-                data[k] = np.asarray(archive[k])
-            except MemoryError:
-                raise InputError(f"{path}: key {k} is larger than the memory available") from None
-            except ValueError as e:
-                why = " ".join(str(e).split())
-                if "pickle" in why or "Object arrays" in why:
-                    why = "an object array or pickle: refused, only numeric arrays are read"
-                raise InputError(f"{path}: cannot read key {k} ({why})") from None
-            except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
-                raise InputError(f"{path}: key {k} is corrupt ({type(e).__name__}: "
-                                 f"{' '.join(str(e).split())})") from None
+            data[k] = npz_member(path, archive, k, "key")
     for key, a in data.items():
         if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
             raise InputError(f"{path}: {key} must be a real numeric array, got dtype {a.dtype}")

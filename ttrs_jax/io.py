@@ -12,6 +12,8 @@ import contextlib
 import csv
 import os
 import tempfile
+import zipfile
+import zlib
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
@@ -272,3 +274,21 @@ def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str 
     lines = [",".join(names)]
     lines += [",".join(fmt % v for v in row) for row in table]
     atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def npz_member(path, archive, key: str, word: str = "array") -> np.ndarray:
+    """Member ``key`` of the open .npz ``archive`` (read from ``path``) as an array. Raises
+    :class:`InputError` naming the file and the member (``word`` and ``key``) for a member larger
+    than the memory available, an object array or pickle (refused, never loaded) or a corrupt one."""
+    try:
+        return np.asarray(archive[key])
+    except MemoryError:
+        raise InputError(f"{path}: {word} {key} is larger than the memory available") from None
+    except ValueError as e:
+        why = " ".join(str(e).split())
+        if "pickle" in why or "Object arrays" in why:
+            why = "an object array or pickle: refused, only numeric arrays are read"
+        raise InputError(f"{path}: cannot read {word} {key} ({why})") from None
+    except (OSError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        raise InputError(f"{path}: {word} {key} is corrupt ({type(e).__name__}: "
+                         f"{' '.join(str(e).split())})") from None
