@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ttrs_jax.io import atomic_output
+from ttrs_jax.plotting import save_figure
 
 
 def plot_timing(path, traj, baseline, actuators, title: str = "", baseline_label="paper's profile",
@@ -44,6 +44,4 @@ def plot_timing(path, traj, baseline, actuators, title: str = "", baseline_label
     if title:
         axes[0].set_title(title)
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)

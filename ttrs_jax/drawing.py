@@ -15,6 +15,7 @@ from typing import NamedTuple
 import numpy as np
 
 from .io import atomic_output
+from .plotting import save_figure
 
 HORIZONTAL_COLOURS = ("#1f77b4", "#4a98d3", "#8cc2ee")
 VERTICAL_COLOURS = ("#d62728", "#e8684f", "#f4a582")
@@ -208,6 +209,4 @@ def plot_workspace(path: str | os.PathLike, x, y, conditioning, rod_margin_deg, 
         bar.ax.tick_params(labelsize=7)
     if title:
         fig.suptitle(title, fontsize=10)
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=dpi)
-    plt.close(fig)
+    save_figure(fig, path, dpi)

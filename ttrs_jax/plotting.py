@@ -9,6 +9,16 @@ import numpy as np
 from .io import atomic_output
 
 
+def save_figure(fig, path: str | os.PathLike, dpi: int = 120) -> None:
+    """Write the matplotlib figure ``fig`` atomically to ``path`` (format from its suffix) and
+    close it: the one place where the ``ttrs`` figures are saved."""
+    import matplotlib.pyplot as plt
+
+    with atomic_output(path) as tmp:
+        fig.savefig(tmp, dpi=dpi)
+    plt.close(fig)
+
+
 def plot_actuator_forces(path: str | os.PathLike, times, forces, title: str = "", extra=None) -> None:
     """Figure of Q1..Q3 (horizontal joints) and Q4..Q6 (vertical joints) versus time, written
     atomically to ``path`` (format from its suffix). ``extra``: optional {label: forces [N, 6]}
@@ -33,6 +43,4 @@ def plot_actuator_forces(path: str | os.PathLike, times, forces, title: str = ""
     if title:
         axes[0].set_title(title)
     fig.tight_layout()
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
