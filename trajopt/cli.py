@@ -469,6 +469,23 @@ def _excite(args) -> int:
     return 0
 
 
+def _add_limit_options(p) -> None:
+    """The joint and workspace limits shared by ``optimize free`` and ``optimize excite``."""
+    p.add_argument("--stroke-min", help="lower joint limits q1..q6 [m] (1 or 6 values)")
+    p.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
+    p.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
+    p.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+
+
+def _add_output_options(p, plot: str | None = None) -> None:
+    """--robot, --rate, --out and (with ``plot``, the figure's content) --plot of a subcommand."""
+    add_robot_option(p)
+    p.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
+    p.add_argument("--out", help="output CSV")
+    if plot:
+        p.add_argument("--plot", help=f"output figure (PNG): {plot}")
+
+
 def register(subparsers) -> None:
     """Add ``ttrs optimize`` (entry point of the ``ttrs.commands`` group)."""
     p = subparsers.add_parser("optimize", help="trajectory optimisation (CasADi/IPOPT)",
@@ -502,10 +519,7 @@ def register(subparsers) -> None:
                    "feasible path (path_00000.csv, ...)")
     t.add_argument("--hessian", choices=("exact", "limited-memory"), default="exact",
                    help="IPOPT Hessian (default exact)")
-    add_robot_option(t)
-    t.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
-    t.add_argument("--out", help="output CSV")
-    t.add_argument("--plot", help="output figure (PNG): optimised forces against the paper's profile")
+    _add_output_options(t, plot="optimised forces against the paper's profile")
     t.set_defaults(func=_timing)
 
     f = sub.add_parser(
@@ -523,20 +537,14 @@ def register(subparsers) -> None:
     f.add_argument("--duration", type=float, required=True, help="duration T [s]")
     f.add_argument("--actuators", default="1,2,3", help="actuators, e.g. 1,2,3 (default 1,2,3)")
     f.add_argument("--weights", help="weights w_j for the actuators (default 1)")
-    f.add_argument("--stroke-min", help="lower joint limits q1..q6 [m] (1 or 6 values)")
-    f.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
-    f.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
-    f.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+    _add_limit_options(f)
     f.add_argument("--max-tilt", type=float, default=None,
                    help="largest platform tilt from horizontal [rad] (default: no limit)")
     f.add_argument("--min-conditioning", type=float, default=0.05,
                    help="singularity margin of the multiplier system (default 0.05)")
     f.add_argument("--control-points", type=int, default=12, help="B-spline control points (default 12)")
     f.add_argument("--samples", type=int, default=80, help="collocation times (default 80)")
-    add_robot_option(f)
-    f.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
-    f.add_argument("--out", help="output CSV")
-    f.add_argument("--plot", help="output figure (PNG): optimised forces against the baseline")
+    _add_output_options(f, plot="optimised forces against the baseline")
     f.set_defaults(func=_free)
 
     x = sub.add_parser(
@@ -550,10 +558,7 @@ def register(subparsers) -> None:
     x.add_argument("--pose", default="0,0,0.5,0,0,0", help="pose X,Y,Z,psi,theta,phi (default home)")
     x.add_argument("--duration", type=float, required=True, help="duration T [s]")
     x.add_argument("--max-force", help="force limits |Q1..Q6| [N] (1 or 6 values)")
-    x.add_argument("--stroke-min", help="lower joint limits q1..q6 [m] (1 or 6 values)")
-    x.add_argument("--stroke-max", help="upper joint limits q1..q6 [m] (1 or 6 values)")
-    x.add_argument("--max-velocity", help="joint speed limits |qdot1..6| [m/s] (1 or 6 values)")
-    x.add_argument("--min-rod-sine", type=float, default=0.1, help="workspace margin (default 0.1)")
+    _add_limit_options(x)
     x.add_argument("--max-tilt", type=float, default=0.5,
                    help="largest platform tilt from horizontal [rad] (default 0.5; the regressor's "
                         "conditioning otherwise pulls the platform towards 90 deg)")
@@ -562,7 +567,5 @@ def register(subparsers) -> None:
     x.add_argument("--control-points", type=int, default=14, help="B-spline control points (default 14)")
     x.add_argument("--samples", type=int, default=60, help="collocation times (default 60)")
     x.add_argument("--max-iter", type=int, default=80, help="IPOPT iterations per round (default 80)")
-    add_robot_option(x)
-    x.add_argument("--rate", type=float, default=1000.0, help="output sample rate [Hz] (default 1000)")
-    x.add_argument("--out", help="output CSV")
+    _add_output_options(x)
     x.set_defaults(func=_excite)
