@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ttrs_jax.batch import host_chunks
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS
 from ttrs_jax.errors import InputError
 
@@ -95,14 +96,15 @@ def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_siz
     forces slot, A), raw sample numbers index [N]; target -payload_added y_payload [N]."""
     from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES
 
-    from .offsets import chunk_regressor, padded_chunks
+    from .offsets import chunk_regressor
     from .regressor import NormalEquations
 
     k_p = PARAMETER_NAMES.index("payload")
     p = N_PARAMETERS + 6
     gram, moment, energy = np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6)
     n = int(np.shape(arrays[0])[0])
-    for start, _, chunk, mask in padded_chunks(arrays, chunk_size, robot.gravity.dtype):
+    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.gravity.dtype):
+        mask = np.arange(chunk_size) < stop - start
         y, _, bad, w = chunk_regressor(robot, *chunk, mask)
         bad = np.asarray(bad)
         if bad.any():

@@ -34,29 +34,12 @@ from ttrs_jax.checks import FORCE_COLUMNS
 from ttrs_jax.parameters import N_PARAMETERS
 
 from .estimate import base_parameters
-from .regressor import NormalEquations
+from .regressor import ChunkEquations, NormalEquations, accumulate_normal_equations
 from .regressor import chunk_regressor as lumped_chunk_regressor
 
 N_OFFSETS = 6
 OFFSET_NAMES = tuple(f"offset[{c}]" for c in FORCE_COLUMNS)
 """Names of the six offsets (unit N), in actuator order."""
-
-
-def padded_chunks(arrays, chunk_size: int, dtype):
-    """Yield (start, stop, chunk, mask) over [N, ...] arrays: ``chunk`` their rows start..stop-1
-    as [chunk_size, ...] arrays of ``dtype``, the last chunk padded by repeating its last row (one
-    compilation; padded rows stay valid samples), mask [chunk_size] the real rows."""
-    n = int(np.shape(arrays[0])[0])
-    for start in range(0, n, chunk_size):
-        stop = min(start + chunk_size, n)
-        pad = chunk_size - (stop - start)
-        chunk = []
-        for a in arrays:
-            a = np.asarray(a[start:stop])
-            if pad:
-                a = np.concatenate([a, np.repeat(a[-1:], pad, axis=0)])
-            chunk.append(jnp.asarray(a, dtype=dtype))
-        yield start, stop, chunk, jnp.asarray(np.arange(chunk_size) < stop - start)
 
 
 @jax.jit
@@ -73,38 +56,29 @@ def chunk_regressor(robot, positions, velocities, accelerations, forces, mask):
     return jnp.concatenate([y, ones], axis=-1), joints, bad, w
 
 
+@jax.jit
+def chunk_equations(robot, positions, velocities, accelerations, forces, mask) -> ChunkEquations:
+    """:class:`.regressor.ChunkEquations` of one chunk with the 27 columns of :func:`chunk_regressor`."""
+    y, joints, bad, w = chunk_regressor(robot, positions, velocities, accelerations, forces, mask)
+    return ChunkEquations(y, joints, bad, jnp.einsum("c,cjp,cjq->jpq", w, y, y),
+                          jnp.einsum("c,cjp,cj->jp", w, y, forces),
+                          jnp.einsum("c,cj,cj->j", w, forces, forces))
+
+
 def accumulate(robot, times, positions, velocities, accelerations, forces, *, chunk_size: int,
                progress: bool = False, failure=None, keep=None) -> tuple[NormalEquations, dict]:
     """Normal equations with 27 columns (21 lumped parameters, 6 offsets) of a segment ([N, 6]
     arrays; times [N] unused, for the signature of :func:`.regressor.accumulate`), summed in
-    float64 on the host. failure(i): the exception raised for the first bad sample i. keep:
-    optional (start, stop) range of samples whose regressor [K, 6, 27] and joints are returned
-    in the dict. progress: unused (no bar)."""
+    float64 on the host (:func:`.regressor.accumulate_normal_equations`). failure(i): the
+    exception raised for the first bad sample i. keep: optional (start, stop) range of samples
+    whose regressor [K, 6, 27] and joints are returned in the dict. progress: unused (no bar)."""
     del times, progress
-    p = N_PARAMETERS + N_OFFSETS
-    gram, moment, energy = np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6)
-    kept_y, kept_joints = [], []
-    n = int(np.shape(positions)[0])
-    arrays = (positions, velocities, accelerations, forces)
-    for start, stop, chunk, mask in padded_chunks(arrays, chunk_size, robot.gravity.dtype):
-        y, joints, bad, w = chunk_regressor(robot, *chunk, mask)
-        bad = np.asarray(bad)
-        if bad.any():
-            i = start + int(np.argmax(bad))
-            raise failure(i) if failure is not None else RuntimeError(f"bad sample {i}")
-        y64 = np.asarray(y, dtype=float)  # float64 sums on the host also for a float32 regressor
-        w64, f64 = np.asarray(w, dtype=float), np.asarray(chunk[3], dtype=float)
-        gram += np.einsum("c,cjp,cjq->jpq", w64, y64, y64)
-        moment += np.einsum("c,cjp,cj->jp", w64, y64, f64)
-        energy += np.einsum("c,cj,cj->j", w64, f64, f64)
-        if keep is not None and start < keep[1] and stop > keep[0]:
-            lo, hi = max(start, keep[0]), min(stop, keep[1])
-            kept_y.append(y64[lo - start : hi - start])
-            kept_joints.append(np.asarray(joints[lo - start : hi - start], dtype=float))
-    extra = {}
-    if kept_y:
-        extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
-    return NormalEquations(gram, moment, energy, n), extra
+    if failure is None:
+        def failure(i):
+            return RuntimeError(f"bad sample {i}")
+    return accumulate_normal_equations(chunk_equations, robot, (positions, velocities, accelerations, forces),
+                                       N_PARAMETERS + N_OFFSETS, chunk_size=chunk_size, failure=failure,
+                                       keep=keep)
 
 
 def profile_offsets(normal: NormalEquations, which=None) -> NormalEquations:

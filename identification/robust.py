@@ -33,6 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ttrs_jax.batch import host_chunks
 from ttrs_jax.checks import FORCE_COLUMNS
 from ttrs_jax.errors import InputError
 from ttrs_jax.parameters import N_PARAMETERS
@@ -111,12 +112,12 @@ def _residual_chunk(chunk_fn, robot, theta, positions, velocities, accelerations
 
 def _residuals(chunk_fn, robot, arrays, theta, chunk_size):
     """Residuals [N, 6] of a segment for theta (one pass, no sums)."""
-    from .offsets import padded_chunks
 
     n = int(np.shape(arrays[0])[0])
     res = np.empty((n, 6))
     th = jnp.asarray(theta, robot.gravity.dtype)
-    for start, stop, chunk, mask in padded_chunks(arrays, chunk_size, robot.gravity.dtype):
+    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.gravity.dtype):
+        mask = np.arange(chunk_size) < stop - start
         res[start:stop] = np.asarray(_residual_chunk(chunk_fn, robot, th, *chunk, mask),
                                      dtype=float)[: stop - start]
     return res
@@ -124,7 +125,7 @@ def _residuals(chunk_fn, robot, arrays, theta, chunk_size):
 
 def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
     """One pass over a segment: (residuals [N, 6], weighted NormalEquations, A, B)."""
-    from .offsets import padded_chunks
+
     from .regressor import NormalEquations
 
     n = int(np.shape(arrays[0])[0])
@@ -134,7 +135,8 @@ def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
     sums = [np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6), np.zeros((6, p, p)),
             np.zeros((6, p, p))]
     th, sc = jnp.asarray(theta, dtype), jnp.asarray(scale, dtype)
-    for start, stop, chunk, mask in padded_chunks(arrays, chunk_size, dtype):
+    for start, stop, chunk in host_chunks(arrays, chunk_size, dtype):
+        mask = np.arange(chunk_size) < stop - start
         r, bad, *parts = _robust_chunk(chunk_fn, robot, th, sc, *chunk, mask)
         res[start:stop] = np.asarray(r, dtype=float)[: stop - start]
         for total, part in zip(sums, parts, strict=True):
