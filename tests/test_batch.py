@@ -67,6 +67,7 @@ def test_fast_dynamics_equals_reference_float64():
                                ref.actuator_forces[3], atol=1e-10)
 
 
+@pytest.mark.slow  # exhaustive; CI runs it with -m slow
 def test_float32_values_and_gradients_finite_at_and_beyond_the_workspace_edge():
     """float32: just out of reach the rows of A_u are ~1e-7; their products underflowed and made
     the multiplier gradients NaN before the solve used unit rows. Far out of reach with velocity,
@@ -100,6 +101,7 @@ def test_float32_values_and_gradients_finite_at_and_beyond_the_workspace_edge():
                                abs(np.linalg.det(a_u)) / np.prod(np.linalg.norm(a_u, axis=1)), rtol=1e-13)
 
 
+@pytest.mark.slow  # exhaustive; CI runs it with -m slow
 def test_fast_dynamics_nan_free_outside_workspace_and_gradients():
     robot = _robot()
     rng = np.random.default_rng(3)
@@ -323,6 +325,7 @@ def _run(script, **env):
     return out.stdout
 
 
+@pytest.mark.slow  # exhaustive; CI runs it with -m slow
 def test_sharding_over_four_host_devices_equals_single_device():
     out = _run(_SHARDING_SCRIPT, XLA_FLAGS="--xla_force_host_platform_device_count=4")
     line = next(x for x in out.splitlines() if x.startswith("max_diff")).split()
@@ -377,6 +380,7 @@ _BLOCKS_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # exhaustive; CI runs it with -m slow
 @pytest.mark.parametrize("devices", [1, 4])
 def test_multi_output_fusion_blocks_equal_the_reference(devices):
     """use_multi_output_fusion takes effect once, before the backend starts; the blocked batch

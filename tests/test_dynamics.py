@@ -210,6 +210,7 @@ def test_rigid_body_energy_balance_with_offset_payload():
         assert abs(float(forces @ qd) - rate) < 1e-10 * max(1.0, abs(rate))
 
 
+@pytest.mark.slow  # exhaustive; CI runs it with -m slow
 def test_transformations_compose_jit_vmap_grad():
     robot = tj.paper_robot()
     times = jnp.linspace(0.0, float(tj.HELIX_DURATION), 7)

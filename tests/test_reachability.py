@@ -123,7 +123,7 @@ def _rows_constraint(m, c, g, lower, upper):
 
 def test_same_rows_give_toppras_profile(robot):
     """TOPP-RA 0.6 (seidel) fed the same stage rows returns the same profile."""
-    toppra = pytest.importorskip("toppra")
+    import toppra  # the test extra installs it
     n = 100
     m, c, g, _ = to.path_coefficients(robot, HELIX, n)
     m, c, g = m[:, :3], c[:, :3], g[:, :3]

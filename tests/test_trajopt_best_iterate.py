@@ -125,6 +125,7 @@ def larger_budget():
                                       **SMALL)
 
 
+@pytest.mark.slow  # exhaustive; CI runs it with -m slow
 def test_larger_budget_is_feasible_on_an_independent_resampling(larger_budget):
     robot, (sol, cond, cond_start) = larger_budget
     poses, dots, ddots, res = _resample(robot, sol.control_points)
