@@ -40,33 +40,9 @@ def random_waypoints(rng, n_paths: int, n_waypoints: int = 5) -> np.ndarray:
 
 def toppra_solver(m, c, g, limits):
     """A TOPP-RA instance (seidel) whose constraint is exactly the reachability stage rows."""
-    import jax.numpy as jnp
-    import toppra
-    from toppra.constraint import LinearConstraint
-
     from trajopt import reachability as reach
 
-    n = (m.shape[0] - 1) // 2
-    rows = reach.stage_rows(*(jnp.asarray(v) for v in (m, c, g)), -limits, limits,
-                            jnp.full(m.shape[0], reach.B_CAP), 1.0 / n)
-    p = np.concatenate([rows.upper_p, rows.lower_p], axis=1)
-    q = np.concatenate([rows.upper_q, rows.lower_q], axis=1)
-    h = np.concatenate([rows.upper_h, rows.lower_h], axis=1)
-    zero = np.zeros((1, p.shape[1]))
-    p, q, h = (np.concatenate([v, zero]) for v in (p, q, h))
-    h[-1] = 1.0
-
-    class Rows(LinearConstraint):
-        def __init__(self):
-            super().__init__()
-            self.identical = True
-
-        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
-            return p, q, -h, np.eye(p.shape[1]), np.zeros(p.shape[1]), None, None
-
-    grid = np.linspace(0, 1, n + 1)
-    dummy = toppra.SplineInterpolator(grid, np.zeros((n + 1, 1)))
-    return toppra.algorithm.TOPPRA([Rows()], dummy, gridpoints=grid, solver_wrapper="seidel")
+    return reach.toppra_instance(m, c, g, -limits, limits)
 
 
 def best(fn, repeat):

@@ -95,44 +95,14 @@ def test_minimum_peak_matches_ipopt(robot, name, path):
     assert out.peak((1, 2, 3)) < fast.peak * (1 + 1e-3)
 
 
-def _rows_constraint(m, c, g, lower, upper):
-    """A toppra LinearConstraint with exactly the reachability rows p u + q x <= h of every
-    stage (collocation: stage i's constraint on (u_i, x_i)), so toppra solves the same problem."""
-    from toppra.constraint import LinearConstraint
-
-    n = (m.shape[0] - 1) // 2
-    rows = reach.stage_rows(*(jnp.asarray(v) for v in (m, c, g)), lower, upper,
-                            jnp.full(m.shape[0], reach.B_CAP), 1.0 / n)
-    p = np.concatenate([rows.upper_p, rows.lower_p], axis=1)
-    q = np.concatenate([rows.upper_q, rows.lower_q], axis=1)
-    h = np.concatenate([rows.upper_h, rows.lower_h], axis=1)
-    zero = np.zeros((1, p.shape[1]))
-    p, q, h = (np.concatenate([v, zero]) for v in (p, q, h))
-    h[-1] = 1.0
-
-    class Rows(LinearConstraint):
-        def __init__(self):
-            super().__init__()
-            self.identical = True
-
-        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
-            return p, q, -h, np.eye(p.shape[1]), np.zeros(p.shape[1]), None, None
-
-    return Rows()
-
-
 def test_same_rows_give_toppras_profile(robot):
     """TOPP-RA 0.6 (seidel) fed the same stage rows returns the same profile."""
-    import toppra  # the test extra installs it
     n = 100
     m, c, g, _ = to.path_coefficients(robot, HELIX, n)
     m, c, g = m[:, :3], c[:, :3], g[:, :3]
     lim = np.asarray(LIMITS)
     ours = jax.jit(reach.time_optimal_scaling)(*(jnp.asarray(v) for v in (m, c, g)), -lim, lim)
-    grid = np.linspace(0, 1, n + 1)
-    dummy = toppra.SplineInterpolator(grid, np.zeros((n + 1, 1)))
-    algo = toppra.algorithm.TOPPRA([_rows_constraint(m, c, g, -lim, lim)], dummy, gridpoints=grid,
-                                   solver_wrapper="seidel")
+    algo = reach.toppra_instance(m, c, g, -lim, lim)  # toppra: in the test extra
     _, sd, _ = algo.compute_parameterization(0, 0)  # (sddot [N], sdot [N + 1], extra)
     np.testing.assert_allclose(np.asarray(ours.b), sd**2, rtol=1e-6, atol=1e-9)
 

@@ -527,3 +527,36 @@ def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: 
     dtype = robot_dtype(robot)
     batched = [np.asarray(v) for v in leaves] + [limits, np.minimum(vel, 1e300)]
     return map_chunked(fn, batched, (robot,), chunk_size=chunk_size, devices=devices, dtype=dtype)
+
+
+def toppra_instance(m, c, g, lower, upper):
+    """A TOPP-RA 0.6 instance (``toppra.algorithm.TOPPRA``, seidel solver) whose constraint is
+    exactly this module's stage rows p a + q b <= h (:func:`stage_rows` of m, c, g [2N + 1, n]
+    and force bounds lower, upper [n]), stage i's rows on its own (u_i, x_i) (collocation), so
+    that TOPP-RA solves the same discretised problem: ``compute_parameterization(0, 0)`` then
+    returns sdot [N + 1] with sdot^2 = :func:`time_optimal_scaling`'s b. Needs the ``toppra``
+    package (imported here only)."""
+    import toppra
+    from toppra.constraint import LinearConstraint
+
+    n = (np.shape(m)[0] - 1) // 2
+    rows = stage_rows(*(jnp.asarray(v) for v in (m, c, g)), jnp.asarray(lower), jnp.asarray(upper),
+                      jnp.full(np.shape(m)[0], B_CAP), 1.0 / n)
+    p = np.concatenate([rows.upper_p, rows.lower_p], axis=1)
+    q = np.concatenate([rows.upper_q, rows.lower_q], axis=1)
+    h = np.concatenate([rows.upper_h, rows.lower_h], axis=1)
+    zero = np.zeros((1, p.shape[1]))  # TOPP-RA wants N + 1 stages: the last one unconstrained
+    p, q, h = (np.concatenate([v, zero]) for v in (p, q, h))
+    h[-1] = 1.0
+
+    class StageRows(LinearConstraint):
+        def __init__(self):
+            super().__init__()
+            self.identical = True
+
+        def compute_constraint_params(self, path, gridpoints, *args, **kwargs):
+            return p, q, -h, np.eye(p.shape[1]), np.zeros(p.shape[1]), None, None
+
+    grid = np.linspace(0, 1, n + 1)
+    dummy = toppra.SplineInterpolator(grid, np.zeros((n + 1, 1)))
+    return toppra.algorithm.TOPPRA([StageRows()], dummy, gridpoints=grid, solver_wrapper="seidel")
