@@ -103,7 +103,7 @@ def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_siz
     p = N_PARAMETERS + 6
     gram, moment, energy = np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6)
     n = int(np.shape(arrays[0])[0])
-    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.gravity.dtype):
+    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.dtype):
         mask = np.arange(chunk_size) < stop - start
         y, _, bad, w = chunk_regressor(robot, *chunk, mask)
         bad = np.asarray(bad)

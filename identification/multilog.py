@@ -170,7 +170,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
                    else offset_rss(val, est.theta, offset_est))
         validation_rms = np.sqrt(np.maximum(rss, 0.0) / n_val)
     identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
-        robot.gravity.dtype)
+        robot.dtype)
     return Identification(
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
         sample_rate=float(np.median(rates)), cutoff=float(np.median(cutoffs)),

@@ -142,7 +142,7 @@ def _derived_vector(pi):
 
 
 def _massless(robot: tj.Robot) -> tj.Robot:
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     z3, z6 = jnp.zeros(3, dtype), jnp.zeros(6, dtype)
     z = jnp.zeros((), dtype)
     return robot.replace(horizontal_slider_masses=z3, vertical_slider_masses=z3, rod_mass=z,
@@ -150,7 +150,7 @@ def _massless(robot: tj.Robot) -> tj.Robot:
 
 
 def _payload_bodies(robot: tj.Robot, pi) -> RigidBodyInertias:
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     z33 = jnp.zeros((3, 3), dtype)
     mass, com, inertia = body_from_pi(pi)
     return RigidBodyInertias(
@@ -164,7 +164,7 @@ def payload_regressor(robot: tj.Robot, pose, pose_dot, pose_ddot) -> jax.Array:
     the continuous-mass model with only the payload (Q is linear in pi, so the Jacobian, taken at
     a unit point mass at o, is exact everywhere)."""
     bare = _massless(robot)
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     ref = jnp.asarray([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0], dtype)
     return jax.jacfwd(lambda p: rigid_body_inverse_dynamics(
         bare, _payload_bodies(bare, p), pose, pose_dot, pose_ddot))(ref)

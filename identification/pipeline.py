@@ -84,7 +84,7 @@ def check_pose(log: MotionLog, robot: tj.Robot, max_samples: int = POSE_CHECK_SA
         return None
     n = len(log)
     index = np.round(np.linspace(0, n - 1, max_samples)).astype(int)  # fixed size: one compile
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     pose, converged = _fk_poses(robot, jnp.asarray(log.joints[index], dtype),
                                 jnp.asarray(log.poses[index], dtype))
     _, first = np.unique(index, return_index=True)
@@ -372,7 +372,7 @@ def identify(
             (q_f[n_fit:], qd[n_fit:], qdd[n_fit:], forces[n_fit:]) if n_val else None,
             source=log.source, payload_radius=payload_radius, progress=progress)
     identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
-        robot.gravity.dtype)
+        robot.dtype)
     return Identification(
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
         sample_rate=rate, cutoff=cutoff, samples_fit=n_fit, samples_validation=n_val,

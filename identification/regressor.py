@@ -224,7 +224,7 @@ def _diagnose(robot, positions, velocities, accelerations):
 
 def _failure(robot, times, positions, velocities, accelerations, i, source):
     """One-line :class:`WorkspaceError` for sample i (recomputed alone for the reason)."""
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     fk, result = _diagnose(robot, *(jnp.asarray(a[i], dtype) for a in (positions, velocities,
                                                                          accelerations)))
     when = f" (t = {times[i]:.6g} s)"
@@ -266,7 +266,7 @@ def accumulate_normal_equations(
     of samples whose regressor and joints are returned in the dict (float64).
     """
     n = int(np.shape(arrays[0])[0])
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     gram = np.zeros((6, n_parameters, n_parameters))
     moment = np.zeros((6, n_parameters))
     energy = np.zeros(6)

@@ -115,8 +115,8 @@ def _residuals(chunk_fn, robot, arrays, theta, chunk_size):
 
     n = int(np.shape(arrays[0])[0])
     res = np.empty((n, 6))
-    th = jnp.asarray(theta, robot.gravity.dtype)
-    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.gravity.dtype):
+    th = jnp.asarray(theta, robot.dtype)
+    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.dtype):
         mask = np.arange(chunk_size) < stop - start
         res[start:stop] = np.asarray(_residual_chunk(chunk_fn, robot, th, *chunk, mask),
                                      dtype=float)[: stop - start]
@@ -130,7 +130,7 @@ def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
 
     n = int(np.shape(arrays[0])[0])
     p = theta.size
-    dtype = robot.gravity.dtype
+    dtype = robot.dtype
     res = np.empty((n, 6))
     sums = [np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6), np.zeros((6, p, p)),
             np.zeros((6, p, p))]

@@ -125,7 +125,7 @@ def _check_via(robot, via, k: int, limits) -> None:
 
     import ttrs_jax as tj
 
-    dtype = jnp.asarray(robot.gravity).dtype
+    dtype = robot.dtype
     pose = jnp.asarray(via, dtype=dtype)
     res = jax.jit(tj.inverse_dynamics_detailed)(robot, pose, jnp.zeros_like(pose), jnp.zeros_like(pose))
     sines = np.asarray(res.joint_state.rod_sines, dtype=float)

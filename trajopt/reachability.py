@@ -493,7 +493,7 @@ def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: 
     coefficients m, c, g computed on the device). Nothing raises for an infeasible or invalid
     path: see ``feasible``, ``valid`` and :meth:`BatchTiming.reasons`.
     """
-    from ttrs_jax.batch import map_chunked, robot_dtype
+    from ttrs_jax.batch import map_chunked
     from ttrs_jax.errors import InputError
 
     actuators = tuple(int(j) for j in actuators)
@@ -524,7 +524,7 @@ def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: 
     fn = _batch_chunk(treedef, int(nodes), actuators, friction)
     if chunk_size is None:
         chunk_size = max(16, (1 << 16) // int(nodes))
-    dtype = robot_dtype(robot)
+    dtype = robot.dtype
     batched = [np.asarray(v) for v in leaves] + [limits, np.minimum(vel, 1e300)]
     return map_chunked(fn, batched, (robot,), chunk_size=chunk_size, devices=devices, dtype=dtype)
 

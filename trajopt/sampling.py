@@ -78,7 +78,7 @@ def sample_path_motion(robot, path, t, s, sdot, sddot, source="trajectory") -> S
 
     Raises :class:`ttrs_jax.workspace.WorkspaceError` naming the first invalid sample.
     """
-    dtype = jnp.asarray(robot.gravity).dtype
+    dtype = robot.dtype
     pose, pose_dot, pose_ddot, result = _batched_motion(
         robot, path, *(jnp.asarray(v, dtype=dtype) for v in (s, sdot, sddot)))
     check_results(result, t, source)

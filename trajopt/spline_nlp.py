@@ -523,7 +523,7 @@ def solve_spline_nlp(problem: SplineProblem, objective: PeakObjective | SmoothOb
         raise InputError(f"control points must be >= {7 + len(vias)}, got {k}")
     check_range("samples", samples, k)  # fewer leave the spline free between them
     lo, hi, vmax = limit_vectors(limits)
-    dtype = jnp.asarray(robot.gravity).dtype
+    dtype = robot.dtype
 
     tau = np.linspace(0.0, 1.0, samples)  # the ends too: the end pose holds a static load
     basis = tuple(jnp.asarray(v, dtype=dtype) for v in bspline_basis(k, tau))

@@ -254,7 +254,7 @@ def path_coefficients(robot, path, nodes: int):
     import jax.numpy as jnp
 
     s = np.linspace(0.0, 1.0, 2 * nodes + 1)
-    dyn = batched_path_dynamics(robot, path, jnp.asarray(s, dtype=jnp.asarray(robot.gravity).dtype))
+    dyn = batched_path_dynamics(robot, path, jnp.asarray(s, dtype=robot.dtype))
     valid = np.asarray(dyn.valid)
     if not valid.all():
         i = int(np.flatnonzero(~valid)[0])

@@ -35,7 +35,7 @@ On GPUs nothing is needed either: every local GPU is used.
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
 with float64 to about 3e-7 of the largest force (``tests/test_batch.py`` checks 1e-6). The inputs
-are cast to the robot's dtype (:func:`robot_dtype`).
+are cast to the robot's dtype (:attr:`ttrs_jax.Robot.dtype`).
 """
 
 from __future__ import annotations
@@ -729,12 +729,7 @@ def _run_method(runner, chunk_fns, robot, poses, pose_dots, pose_ddots, method, 
     if method not in _METHODS:
         raise InputError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
     return runner(chunk_fns[method], (poses, pose_dots, pose_ddots), (robot,),
-                  dtype=robot_dtype(robot), block_size=_BLOCK_SIZES[method], **options)
-
-
-def robot_dtype(robot) -> np.dtype:
-    """The dtype ``robot`` computes in (that of its leaves, e.g. float64 or float32)."""
-    return np.asarray(robot.rod_length).dtype
+                  dtype=robot.dtype, block_size=_BLOCK_SIZES[method], **options)
 
 
 def batch_inverse_dynamics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int | None = None,

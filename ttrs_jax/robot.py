@@ -62,6 +62,12 @@ class Robot:
         """A copy with some fields replaced (values are converted to arrays)."""
         return dataclasses.replace(self, **{k: jnp.asarray(v) for k, v in changes.items()})
 
+    @property
+    def dtype(self) -> np.dtype:
+        """The dtype the robot computes in (that of its leaves, e.g. float64 or float32; also
+        under ``jit``)."""
+        return np.dtype(jnp.result_type(self.rod_length))
+
     def astype(self, dtype: Any) -> Robot:
         """A copy with every leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""
         return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), self)

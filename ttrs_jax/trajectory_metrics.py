@@ -22,7 +22,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked, robot_dtype
+from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked
 from .errors import InputError
 
 
@@ -139,7 +139,7 @@ def trajectory_metrics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int |
     return map_chunked(
         _reduce, (poses, pose_dots, pose_ddots), (robot,),
         chunk_size=_trajectories_per_chunk(chunk_size, *np.shape(poses)[:2], devices), devices=devices,
-        dtype=robot_dtype(robot), progress=progress,
+        dtype=robot.dtype, progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, np.shape(poses)[1]),
     )
 
@@ -181,7 +181,7 @@ def parametric_trajectory_metrics(robot, trajectory: Callable, times, params, *,
         raise InputError(f"times must have shape (n_samples,), got {times.shape}")
     if params.ndim != 2:
         raise InputError(f"params must have shape (n_traj, P), got {params.shape}")
-    dtype = robot_dtype(robot)
+    dtype = robot.dtype
     return map_chunked(
         _parametric_chunk(trajectory), (params.astype(dtype),), (robot, times.astype(dtype)),
         chunk_size=_trajectories_per_chunk(chunk_size, params.shape[0], times.size, devices), devices=devices,
