@@ -343,8 +343,12 @@ def staged_report(result: Identification, folder: str | os.PathLike,
     existing folder above ``folder``, and yield a function that moves them into ``folder``
     (created, with its parents, only then). Without that call, and on an error, nothing is left
     behind. ``ttrs identify`` calls it once the robot file is in place."""
+    from ttrs_jax.interrupts import deferred
+
     folder = Path(folder)
-    tmp = Path(tempfile.mkdtemp(dir=check_output_folder(folder), prefix=TEMP_PREFIX))  # short: long names fit
+    base = check_output_folder(folder)
+    with deferred():  # a signal waits until the folder exists and the cleanup below owns it
+        tmp = Path(tempfile.mkdtemp(dir=base, prefix=TEMP_PREFIX))  # short: long names fit
     try:
         names = _plots(result, tmp, truth)
         (tmp / "summary.md").write_text(summary_markdown(result, truth))
@@ -358,7 +362,8 @@ def staged_report(result: Identification, folder: str | os.PathLike,
 
         yield commit
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with deferred():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def write_report(result: Identification, folder: str | os.PathLike, truth=None) -> list[Path]:

@@ -46,11 +46,15 @@ def temp_suffix(path: Path) -> str:
 
 def _writable_error(folder: Path, name: str = "") -> str | None:
     """None if a temporary folder can be made (and removed) in ``folder``, else the reason.
-    A real probe: ``os.access`` says yes to root on read-only and virtual file systems."""
-    try:
-        os.rmdir(tempfile.mkdtemp(dir=folder, prefix=TEMP_PREFIX))
-    except OSError as e:
-        return e.strerror or str(e)
+    A real probe: ``os.access`` says yes to root on read-only and virtual file systems. A signal
+    waits until the probe folder is gone (:func:`ttrs_jax.interrupts.deferred`)."""
+    from .interrupts import deferred
+
+    with deferred():
+        try:
+            os.rmdir(tempfile.mkdtemp(dir=folder, prefix=TEMP_PREFIX))
+        except OSError as e:
+            return e.strerror or str(e)
     return None
 
 
