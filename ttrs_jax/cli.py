@@ -279,6 +279,15 @@ def run_command(args) -> int:
     ``ttrs: interrupted`` and give 130 and 143 (no partial file: the atomic writers clean up).
     Warnings (NumPy, SciPy) are held back: dropped before an error line, one line each after a
     success."""
+    try:
+        return _run_guarded(args)
+    except Interrupted as e:  # a signal while the handlers themselves were set up or taken down
+        print("ttrs: interrupted", file=sys.stderr)
+        return e.exit_status
+
+
+def _run_guarded(args) -> int:
+    """:func:`run_command` inside the signal handlers and the warning filter."""
     import warnings
 
     from .compile_cache import enable_compilation_cache
@@ -327,13 +336,11 @@ def main(argv=None) -> int:
     interrupted run ends at once with its status, without the interpreter's shutdown (XLA
     threads still running there could crash it)."""
     try:
-        with handle_signals():
-            args = build_parser().parse_args(argv)
+        with handle_signals():  # held from parsing to the end: no moment without the handlers
+            status = run_command(build_parser().parse_args(argv))
     except Interrupted as e:
         print("ttrs: interrupted", file=sys.stderr)
         status = e.exit_status
-    else:
-        status = run_command(args)
     if argv is None and status in (130, 143):
         import os
 
