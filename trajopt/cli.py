@@ -237,6 +237,17 @@ def _read_paths(name: str) -> np.ndarray:
     return waypoints
 
 
+def _timing_options(args):
+    """(actuators, weights or None, force limits or None) of ``optimize timing``, checked."""
+    actuators = _numbers(args.actuators, "--actuators", int)
+    weights = _weights(args)
+    limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
+                       "--max-force")
+    if weights is not None and args.duration is None:
+        raise InputError("--weights applies to the minimum-peak mode (--duration) only")
+    return actuators, weights, limits
+
+
 def _timing_paths(args) -> int:
     """``--paths FILE.npz``: every path time-scaled (minimum time in one batched call, or
     minimum peak path by path), one row per path in ``--out``; with ``--out-dir`` the 1 kHz
@@ -265,12 +276,7 @@ def _timing_paths(args) -> int:
         check_output_folder(args.out_dir)
     robot = robot_from_args(args)
     waypoints = _read_paths(args.paths)
-    actuators = _numbers(args.actuators, "--actuators", int)
-    weights = _weights(args)
-    limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
-                       "--max-force")
-    if weights is not None and args.duration is None:
-        raise InputError("--weights applies to the minimum-peak mode (--duration) only")
+    actuators, weights, limits = _timing_options(args)
     paths = [spline_path(w) for w in waypoints]
     n = len(paths)
     solutions: list = [None] * n
@@ -336,12 +342,7 @@ def _timing(args) -> int:
         raise InputError("--out-dir applies to --paths only")
     robot = robot_from_args(args)
     path, source = _load_path(args.path)
-    actuators = _numbers(args.actuators, "--actuators", int)
-    weights = _weights(args)
-    limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
-                       "--max-force")
-    if weights is not None and args.duration is None:
-        raise InputError("--weights applies to the minimum-peak mode (--duration) only")
+    actuators, weights, limits = _timing_options(args)
     names = ",".join(f"Q{j}" for j in actuators)
     used = limits
 
