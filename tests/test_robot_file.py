@@ -67,3 +67,44 @@ def test_bad_files_are_rejected_naming_the_key(tmp_path, edit, message):
 def test_missing_file():
     with pytest.raises(tj.RobotFileError, match="no such robot file"):
         tj.load_robot("/nonexistent/robot.toml")
+
+
+def test_actuators_table_gives_the_torque_constants(tmp_path):
+    from ttrs_jax.robot import load_torque_constants, torque_constants_table
+
+    k = [9.5, 10.25, 10.0, 9.2, 10.8, 1e-3]
+    path = tmp_path / "r.toml"
+    tj.save_robot(tj.paper_robot(), path, extra_tables=torque_constants_table(k)
+                  + "[identification]\nnote = 'x'\n")
+    np.testing.assert_array_equal(load_torque_constants(path), k)
+    leaves_equal(tj.load_robot(path), tj.paper_robot())  # the Robot pytree is unchanged
+    assert load_torque_constants(PAPER_FILE) is None  # the table is optional
+    empty = tmp_path / "empty.toml"
+    empty.write_text(PAPER_FILE.read_text() + "\n[actuators]\n")
+    assert load_torque_constants(empty) is None
+
+
+@pytest.mark.parametrize(
+    "table, message",
+    [
+        ("torque_constants = [10, 10, 10, 10, 10]", "actuators.torque_constants must be a list of 6"),
+        ("torque_constants = [10, 10, 10, 10, 10, 0]", "actuators.torque_constants must be > 0"),
+        ("torque_constants = [10, 10, 10, 10, 10, -2]", "actuators.torque_constants must be > 0"),
+        ("torque_constants = [10, 10, 10, 10, 10, nan]", "actuators.torque_constants must be finite"),
+        ("torque_constants = [10, 10, 10, 10, 10, inf]", "actuators.torque_constants must be finite"),
+        ("torque_constants = [10, 10, 10, 10, 10, 'x']", "actuators.torque_constants must be numeric"),
+        ("torque_constants = 10", "actuators.torque_constants must be a list of 6"),
+        ("torque_constants = [10, 10, 10, 10, 10, 1e9]", "actuators.torque_constants = 1e+09 is beyond"),
+        ("torque_constant = [10, 10, 10, 10, 10, 10]", "unknown key actuators.torque_constant"),
+    ],
+)
+def test_bad_actuators_table_is_rejected_naming_the_key(tmp_path, table, message):
+    from ttrs_jax.robot import load_torque_constants
+
+    path = tmp_path / "bad.toml"
+    path.write_text(PAPER_FILE.read_text() + f"\n[actuators]\n{table}\n")
+    for load in (tj.load_robot, load_torque_constants):  # every reader of the file refuses it
+        with pytest.raises(tj.RobotFileError) as err:
+            load(path)
+        assert message in str(err.value) and str(path) in str(err.value)
+        assert "\n" not in str(err.value)

@@ -20,6 +20,9 @@ from .errors import RobotFileError
 from .io import atomic_write_text
 from .limits import MAX_FRICTION, MAX_GRAVITY, MAX_LENGTH, MAX_MASS
 
+MAX_FORCE_CONSTANT = 1e6
+"""Largest actuator force constant [N/A] in a robot file's ``[actuators]`` table."""
+
 
 @dataclasses.dataclass(frozen=True)
 class Robot:
@@ -166,7 +169,10 @@ _SANE_LIMITS = {  # key -> (largest |value|, unit), see ttrs_jax.limits
        for k in ("horizontal_sliders", "vertical_sliders", "rod", "platform", "payload")},
     "friction.coulomb": (MAX_FRICTION, "N"),
     "friction.viscous": (MAX_FRICTION, "N s/m"),
+    "actuators.torque_constants": (MAX_FORCE_CONSTANT, "N/A"),
 }
+# [actuators]: not part of the Robot pytree (no dynamics uses them), read by load_torque_constants
+_ACTUATOR_SCHEMA: dict[str, tuple[int, str]] = {"torque_constants": (6, "positive")}
 
 
 def _short(v: Any) -> str:
@@ -178,7 +184,7 @@ def _short(v: Any) -> str:
 
 
 _REQUIRED_TABLES = ("geometry", "masses")
-_OPTIONAL_TABLES = ("friction", "identification")
+_OPTIONAL_TABLES = ("friction", "actuators", "identification")
 
 
 def _load_toml(path: Path) -> dict:
@@ -230,14 +236,9 @@ def _check_value(path: Path, name: str, value: Any, length: int | None, kind: st
     return tuple(out) if length is not None else out[0]
 
 
-def load_robot(path: str | os.PathLike) -> Robot:
-    """Load a robot file (TOML; schema in the README and ``paper_robot.toml``).
-
-    Unknown keys, missing keys, non-numeric, non-finite or negative masses raise
-    :class:`RobotFileError` with a message naming the key. ``[friction]`` is optional (zero
-    friction when absent); an ``[identification]`` table is allowed and ignored.
-    """
-    path = Path(path)
+def _parse(path: Path) -> tuple[dict, tuple[float, ...] | None]:
+    """Validate a robot file: (keyword arguments of :func:`make_robot`, the ``[actuators]``
+    torque constants or None when absent)."""
     data = _load_toml(path)
     for key, value in data.items():
         if isinstance(value, dict):
@@ -250,6 +251,10 @@ def load_robot(path: str | os.PathLike) -> Robot:
             for key in data[table]:
                 if (table, key) not in _SCHEMA:
                     raise RobotFileError(f"{path}: unknown key {table}.{key}")
+    for key in data.get("actuators", {}):
+        if key not in _ACTUATOR_SCHEMA:
+            raise RobotFileError(f"{path}: unknown key actuators.{key} (the [actuators] table has "
+                                 "torque_constants = [k1, ..., k6] in N/A)")
     kwargs = {}
     for (table, key), (field, length, kind) in _SCHEMA.items():
         name = key if table is None else f"{table}.{key}"
@@ -263,7 +268,39 @@ def load_robot(path: str | os.PathLike) -> Robot:
                 continue
             raise RobotFileError(f"{path}: missing key {name}")
         kwargs[field] = _check_value(path, name, value, length, kind)
-    return make_robot(**kwargs)
+    constants = None
+    if "torque_constants" in data.get("actuators", {}):
+        length, kind = _ACTUATOR_SCHEMA["torque_constants"]
+        constants = _check_value(path, "actuators.torque_constants",
+                                 data["actuators"]["torque_constants"], length, kind)
+    return kwargs, constants
+
+
+def load_robot(path: str | os.PathLike) -> Robot:
+    """Load a robot file (TOML; schema in the README and ``paper_robot.toml``).
+
+    Unknown keys, missing keys, non-numeric, non-finite or negative masses raise
+    :class:`RobotFileError` with a message naming the key. ``[friction]`` is optional (zero
+    friction when absent); an ``[identification]`` table is allowed and ignored; an optional
+    ``[actuators]`` table (``torque_constants``, see :func:`load_torque_constants`) is checked
+    here and read by :func:`load_torque_constants`.
+    """
+    return make_robot(**_parse(Path(path))[0])
+
+
+def load_torque_constants(path: str | os.PathLike) -> np.ndarray | None:
+    """The ``[actuators] torque_constants = [k1, ..., k6]`` of a robot file: the force constants
+    [6] (N/A) of actuators 1..6 (Q_j = k_j i_j with the motor current i_j in A), or None when the
+    file has none. The whole file is checked as :func:`load_robot` checks it; the constants must
+    be six finite numbers > 0 (else :class:`RobotFileError` naming the key)."""
+    constants = _parse(Path(path))[1]
+    return None if constants is None else np.asarray(constants, dtype=float)
+
+
+def torque_constants_table(constants) -> str:
+    """The ``[actuators]`` table text for force constants [6] (N/A) (for ``save_robot``'s
+    ``extra_tables``; read back by :func:`load_torque_constants`)."""
+    return f"[actuators]\ntorque_constants = {_toml_value(constants)}\n"
 
 
 def _toml_value(x) -> str:
