@@ -54,10 +54,11 @@ def _identify(args) -> int:
     floor = DEFAULT_MASS_PRIOR_FLOOR if args.mass_prior_floor is None else args.mass_prior_floor
     if args.mass_prior is not None:
         mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
+    constants = _torque_constants(args)
     if args.more_logs or args.payload_added is not None or args.validate is not None:
-        result = _identify_several(args, robot)
+        result = _identify_several(args, robot, constants)
     else:
-        log = _read(args, args.log)
+        log = _read(args, args.log, constants)
         progress = not args.no_progress and len(log) > 100_000
         chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
         if args.chunk_size is not None:  # a chunk larger than the data is the data
@@ -72,10 +73,14 @@ def _identify(args) -> int:
                           payload_inertia=args.payload_inertia, payload_radius=args.payload_radius,
                           max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
                           robust=args.robust)
+    if constants is not None and constants.values is not None:  # given, not identified
+        import dataclasses
+
+        result = dataclasses.replace(result, torque_constants=constants)
     # the report is made first, and moved into place only once the robot file is
     with staged_report(result, args.report) if args.report else contextlib.nullcontext() as commit:
         with atomic_output(args.out) as out:
-            write_robot_file(result, out)
+            write_robot_file(result, out, torque_constants=_file_constants(args))
         if commit:
             commit()
     est = result.estimate
@@ -113,9 +118,7 @@ def _identify(args) -> int:
     if result.robust is not None:
         print(result.robust.text())
     if result.torque_constants is not None:
-        k = result.torque_constants
-        print("force constants [N/A]: " + "; ".join(
-            f"K{j + 1} = {v:.5g} +- {s:.2g}" for j, (v, s) in enumerate(zip(k.values, k.std, strict=True))))
+        print(result.torque_constants.text())
     if result.payload_inertia is not None:
         print(payload_inertia_text(result))
     for path in (args.report, args.out):
@@ -124,33 +127,63 @@ def _identify(args) -> int:
     return 0
 
 
-def _read(args, path, unknown=False):
-    """One log: forces, or with --currents motor currents times --torque-constants (``unknown``:
-    the currents themselves, the constants to be identified)."""
+def _file_constants(args):
+    """The robot file's ``[actuators] torque_constants`` [6] N/A, or None."""
+    from ttrs_jax.robot import load_torque_constants
+
+    return load_torque_constants(args.robot)
+
+
+def _torque_constants(args):
+    """None without --currents; else a :class:`.currents.ForceConstants` with the constants the
+    currents are converted with (``values``) or, to identify them with the masses (a log with a
+    known added payload and no --torque-constants), ``values`` None; ``nominal``: the robot
+    file's constants (None without an ``[actuators]`` table). One-line :class:`InputError`
+    when the constants are neither given nor identifiable."""
+    import numpy as np
+
     from ttrs_jax.io import InputError
+
+    from .currents import MISSING_CONSTANTS, ForceConstants, check_torque_constants, scale_fixed
 
     if args.torque_constants is not None and not args.currents:
         raise InputError("--torque-constants needs --currents")
-    if args.currents:
+    if not args.currents:
+        return None
+    nominal = _file_constants(args)
+    if args.torque_constants is not None:
+        return ForceConstants(check_torque_constants(args.torque_constants, "--torque-constants"),
+                              np.zeros(6), "given by --torque-constants", nominal)
+    if scale_fixed(args.payload_added):
+        return ForceConstants(None, None, "identified", nominal)
+    if nominal is not None:
+        return ForceConstants(nominal, np.zeros(6), f"[actuators] of {args.robot}")
+    raise InputError(f"{args.log}: {MISSING_CONSTANTS}")
+
+
+def _read(args, path, constants):
+    """One log: forces, or with --currents (``constants``: :func:`_torque_constants`) motor
+    currents times the constants (``constants.values`` None: the currents themselves, the
+    constants to be identified)."""
+    if constants is not None:
         from .currents import read_current_log
 
-        return read_current_log(path, args.torque_constants, max_jitter=args.max_jitter,
-                                max_gap=args.max_gap, unknown=unknown)
+        return read_current_log(path, constants.values, max_jitter=args.max_jitter,
+                                max_gap=args.max_gap, unknown=constants.values is None)
     from .log import read_log
 
     return read_log(path, max_jitter=args.max_jitter, max_gap=args.max_gap)
 
 
-def _identify_several(args, robot):
+def _identify_several(args, robot, constants):
     """Several logs in one fit (identification.multilog), or one with --payload-added/--validate."""
     from ttrs_jax.io import InputError
 
     from .multilog import identify_logs
     from .regressor import DEFAULT_CHUNK_SIZE
 
-    for option, given in (("--report", args.report), ("--payload-inertia", args.payload_inertia),
-                          ("--mass-prior", args.mass_prior is not None),
-                          ("--decimate", args.decimate != 1), ("--robust huber", args.robust == "huber")):
+    for option, given in (("--payload-inertia", args.payload_inertia),
+                          ("--decimate", args.decimate != 1)):
         if given:
             raise InputError(f"{option} is not available with several logs, --payload-added or "
                              "--validate (yet)")
@@ -166,13 +199,15 @@ def _identify_several(args, robot):
             raise InputError(f"--validate {args.validate} is not one of the logs given "
                              f"({', '.join(paths)})")
         validate = paths.index(args.validate)
-    unknown = args.currents and args.torque_constants is None
-    logs = [_read(args, path, unknown) for path in paths]
+    unknown = constants is not None and constants.values is None
+    logs = [_read(args, path, constants) for path in paths]
     return identify_logs(logs, robot, payload_added=args.payload_added, validate=validate,
                          cutoff=args.cutoff, holdout=args.holdout,
                          chunk_size=DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size,
                          max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
-                         currents=unknown)
+                         currents=unknown, nominal_constants=None if constants is None
+                         else constants.nominal, mass_prior=args.mass_prior,
+                         mass_prior_floor=args.mass_prior_floor, robust=args.robust)
 
 
 CHUNK_BYTES_PER_SAMPLE = 4 * 8 * 6 * 21
@@ -240,9 +275,10 @@ def register(subparsers) -> None:
                    "auto (default): huber when the least-squares residuals show an outlier "
                    "(beyond 5 robust noise scales)")
     p.add_argument("--currents", action="store_true",
-                   help="the log has motor currents i1..i6 [A] instead of forces Q1..Q6; needs "
-                   "--torque-constants, or several logs with --payload-added (one with a known "
-                   "added mass), which identifies the constants with the masses")
+                   help="the log has motor currents i1..i6 [A] instead of forces Q1..Q6, converted "
+                   "with --torque-constants, else identified with the masses when a log has a "
+                   "known added payload (--payload-added), else converted with the robot file's "
+                   "[actuators] torque_constants")
     p.add_argument("--torque-constants", type=float, nargs=6, default=None, metavar="K",
                    help="force constants of the six actuators [N/A]: Q_j = K_j i_j (with --currents)")
     p.add_argument("--payload-added", type=float, nargs="+", default=None, metavar="KG",

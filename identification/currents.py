@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -26,15 +27,64 @@ from .log import MotionLog, validate_columns
 CURRENT_COLUMNS = tuple(f"i{j}" for j in range(1, 7))
 """Motor current columns [A], in actuator order."""
 
+MISSING_CONSTANTS = (
+    "current columns i1..i6 without torque constants and no known payload: give the force "
+    "constants (--torque-constants K1 .. K6 in N/A, or [actuators] torque_constants = [k1, ..., "
+    "k6] in the robot file), or a second log with a known added payload (--payload-added) to "
+    "identify them with the masses")
+"""The one-line error (after the log's name) for current logs the constants are unknown for."""
+
+
+class ForceConstants(NamedTuple):
+    """The force constants Q_j = k_j i_j of a current log: values [6] N/A, std [6] N/A (0 where
+    they were given, not identified), origin (a few words: where they came from), nominal [6]
+    N/A or None (the robot file's constants, when the values were identified instead)."""
+
+    values: np.ndarray
+    std: np.ndarray
+    origin: str
+    nominal: np.ndarray | None = None
+
+    @property
+    def identified(self) -> bool:
+        return bool(np.any(self.std > 0))
+
+    @property
+    def ratio(self) -> np.ndarray | None:
+        """values / nominal [6] (None without nominal constants)."""
+        return None if self.nominal is None else self.values / self.nominal
+
+    @property
+    def scale(self) -> float:
+        """Geometric mean of ``ratio`` (the common scale of the identified constants relative to
+        the nominal ones; nan without nominal constants)."""
+        r = self.ratio
+        return float("nan") if r is None else float(np.exp(np.mean(np.log(r))))
+
+    def text(self) -> str:
+        if self.identified:
+            parts = [f"K{j + 1} = {v:.5g} +- {s:.2g}"
+                     for j, (v, s) in enumerate(zip(self.values, self.std, strict=True))]
+        else:
+            parts = [f"K{j + 1} = {v:.5g}" for j, v in enumerate(self.values)]
+        out = f"force constants [N/A] ({self.origin}): " + "; ".join(parts)
+        if self.nominal is not None:
+            out += (f"; ratio to the robot file's {' '.join(f'{r:.4g}' for r in self.ratio)} "
+                    f"(common scale {self.scale:.4g})")
+        return out
+
+
+def known_constants(values, origin: str) -> ForceConstants:
+    """A :class:`ForceConstants` record of given (not identified) constants [6] N/A."""
+    values = check_torque_constants(values)
+    return ForceConstants(values, np.zeros(6), origin)
+
 
 def check_torque_constants(torque_constants, source: str = "log") -> np.ndarray:
     """The six force constants [N/A] as an array; :class:`InputError` unless six finite values
     > 0 are given (None: the constants are missing)."""
     if torque_constants is None:
-        raise InputError(
-            f"{source}: current columns i1..i6 without torque constants and no known payload: give "
-            "the force constants (--torque-constants K1 .. K6 in N/A), or a second log with a "
-            "known added payload (--payload-added) to identify them")
+        raise InputError(f"{source}: {MISSING_CONSTANTS}")
     k = np.asarray(torque_constants, dtype=float).reshape(-1)
     if k.size != 6 or not np.all(np.isfinite(k) & (k > 0)):
         raise InputError(f"{source}: torque constants must be six finite values > 0 in N/A "
@@ -127,11 +177,15 @@ def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_siz
 def check_scale_fixed(payload_added, source: str = "logs") -> None:
     """:class:`InputError` unless some log has a known added payload (else the force constants
     and the masses are determined only up to one common scale)."""
-    if payload_added is None or not np.any(np.asarray(payload_added, dtype=float) != 0):
-        raise InputError(
-            f"{source}: current columns without torque constants and no known payload: the force "
-            "constants and the masses are determined only up to one common scale; give "
-            "--torque-constants, or a second log with a known added payload (--payload-added)")
+    if not scale_fixed(payload_added):
+        raise InputError(f"{source}: {MISSING_CONSTANTS} (without them the constants and the "
+                         "masses are determined only up to one common scale)")
+
+
+def scale_fixed(payload_added) -> bool:
+    """Whether some log has a known added payload (nonzero), which fixes the common scale of
+    jointly identified force constants and masses."""
+    return payload_added is not None and bool(np.any(np.asarray(payload_added, dtype=float) != 0))
 
 
 def fit_force_constants(normals, payload_added, est, k_start, *, iterations: int = 30):

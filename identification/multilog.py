@@ -43,14 +43,15 @@ def add(normals) -> NormalEquations:
                            sum(n.energy for n in normals), sum(n.count for n in normals))
 
 
-def _current_estimate(normals, payload_added, total, prior):
-    """(Estimate, force constants as an OffsetEstimate, rss_of) of current logs: the linear
-    estimate of the summed normal equations as the start, then the maximum-likelihood fit in
-    current space (:func:`.currents.fit_force_constants`)."""
+def _current_estimate(normals, payload_added, total, prior, nominal=None):
+    """(Estimate, :class:`.currents.ForceConstants`, rss_of) of current logs: the linear estimate
+    of the summed normal equations as the start, then the maximum-likelihood fit in current
+    space (:func:`.currents.fit_force_constants`). nominal: the robot file's constants [6] N/A
+    (recorded for comparison) or None."""
     import dataclasses
 
-    from .currents import fit_force_constants
-    from .offsets import OffsetEstimate, estimate_with_offsets
+    from .currents import ForceConstants, fit_force_constants
+    from .offsets import estimate_with_offsets
 
     est, k = estimate_with_offsets(total, prior, coulomb=False)
     theta, cov, k, k_std, noise, rss_of = fit_force_constants(normals, payload_added, est, k.values)
@@ -59,14 +60,17 @@ def _current_estimate(normals, payload_added, total, prior):
         rel = np.where(est.identifiable, 100.0 * std / np.abs(theta), np.inf)
     est = dataclasses.replace(est, theta=theta, theta_linear=theta, std=std, covariance=cov,
                               noise_std=noise, relative_std=np.where(np.isnan(rel), np.inf, rel))
-    return est, OffsetEstimate(k, k_std, np.ones(6, dtype=bool)), rss_of
+    origin = "identified with the masses, scale fixed by the known added payload"
+    return est, ForceConstants(k, k_std, origin, None if nominal is None
+                               else np.asarray(nominal, dtype=float)), rss_of
 
 
 def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | None = None,
                   cutoff: float | None = None, holdout: float = 0.2,
                   chunk_size: int = DEFAULT_CHUNK_SIZE, max_jitter: float | None = None,
                   max_gap: float | None = None, offsets: bool = False,
-                  currents: bool = False):
+                  currents: bool = False, nominal_constants=None, mass_prior: float | None = None,
+                  mass_prior_floor: float | None = None, robust: str = "none"):
     """Identify masses and friction from several logs (sequence of :class:`.log.MotionLog`).
 
     payload_added: None or one added payload mass [kg] per log (>= 0 or negative for a removed
@@ -76,22 +80,33 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     them, ``segments`` of all logs in order, ``plot`` empty). Raises :class:`InputError` for a
     payload list whose length does not match the logs or a bad ``validate``.
 
+    mass_prior, mass_prior_floor: the Gaussian mass prior of :func:`.pipeline.identify`, on the
+    summed normal equations. robust: "none", "huber" or "auto" as in :func:`.pipeline.identify`:
+    IRLS over all logs at once (:func:`.robust.huber_fit_parts`, one robust scale per actuator,
+    outliers listed with their log's name).
+
     currents: the logs' ``forces`` are motor currents [A] and the six force constants [N/A] are
     identified jointly (:mod:`.currents`; needs a log with a known added payload, else
-    :class:`InputError`); they are returned in ``torque_constants`` (an
-    :class:`.offsets.OffsetEstimate`: values, std). Not combined with ``offsets``.
+    :class:`InputError`); they are returned in ``torque_constants`` (a
+    :class:`.currents.ForceConstants`: values, std; ``nominal_constants`` [6] N/A, e.g. the
+    robot file's, recorded with them for comparison). Not combined with ``offsets``, a mass
+    prior or robust="huber" (one-line :class:`InputError`; "auto" fits least squares).
     """
     from .log import check_joint_jumps
     from .offsets import accumulate_kept, estimate_with_offsets
     from .offsets import residual_sum_of_squares as offset_rss
     from .pipeline import (
+        DEFAULT_MASS_PRIOR_FLOOR,
         MIN_FIT_SAMPLES,
         Identification,
         check_cutoff,
         check_joint_geometry,
+        mass_prior_std,
     )
+    from .robust import check_method
     from .segments import DEFAULT_MAX_JITTER, segment_states
 
+    check_method(robust)
     logs = list(logs)
     if not logs:
         raise InputError("no log given")
@@ -107,16 +122,23 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         raise InputError("--validate needs at least two logs (one to fit, one to validate)")
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
+    floor = DEFAULT_MASS_PRIOR_FLOOR if mass_prior_floor is None else mass_prior_floor
+    prior_std = None if mass_prior is None else mass_prior_std(robot, mass_prior, floor)
     if currents:
         from .currents import accumulate_currents, check_scale_fixed
 
         check_scale_fixed(payload_added, ", ".join(log.source for log in logs))
-        if offsets:
-            raise InputError("force offsets with identified torque constants are not available")
+        for what, given in (("force offsets (--offsets)", offsets),
+                            ("a mass prior (--mass-prior)", mass_prior is not None),
+                            ("--robust huber", robust == "huber")):
+            if given:
+                raise InputError(f"{what} with identified torque constants (current logs, no "
+                                 "--torque-constants) is not available")
     prior = np.asarray(parameter_vector(robot), dtype=float)
     jitter = DEFAULT_MAX_JITTER if max_jitter is None else max_jitter
     fits, vals, segments, rates, cutoffs = [], [], [], [], []
     fit_dm, val_dm = [], []
+    fit_parts, val_parts = [], []  # the samples themselves, for the robust fit
     for k, log in enumerate(logs):
         check_joint_geometry(log, robot)
         check_joint_jumps(log)
@@ -143,19 +165,27 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
                                             offsets=offsets, chunk_size=chunk_size,
                                             source=log.source)
                 part.append(shift_known(normal, PAYLOAD_COLUMN, float(added[k])))
+                if robust != "none":
+                    from .robust import Part
+
+                    (fit_parts if part is fits else val_parts).append(Part(
+                        tuple(a[lo:hi] for a in arrays[1:]), idx[lo:hi], float(added[k]),
+                        log.source))
     fit = add(fits)
     if fit.count < MIN_FIT_SAMPLES:
         raise InputError(f"logs too short: {fit.count} samples to fit, at least {MIN_FIT_SAMPLES}")
     source = ", ".join(log.source for log in logs)
+    constants = None
     try:
         if currents:
-            est, offset_est, est_rss = _current_estimate(fits, fit_dm, fit, prior)
+            est, constants, est_rss = _current_estimate(fits, fit_dm, fit, prior, nominal_constants)
+            offset_est = None
         elif offsets:
-            est, offset_est = estimate_with_offsets(fit, prior)
+            est, offset_est = estimate_with_offsets(fit, prior, prior_std)
         else:
             from .estimate import estimate
 
-            est, offset_est = estimate(fit, prior), None
+            est, offset_est = estimate(fit, prior, prior_std=prior_std), None
     except ExcitationError as e:
         raise ExcitationError(f"{source}: {e}") from None
     validation_rms = np.full(6, np.nan)
@@ -169,11 +199,23 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
             rss = (est.residual_sum_of_squares(val) if offset_est is None
                    else offset_rss(val, est.theta, offset_est))
         validation_rms = np.sqrt(np.maximum(rss, 0.0) / n_val)
+    robust_fit = None
+    if fit_parts:
+        from .robust import detect_parts, huber_fit_parts
+
+        if robust == "huber" or detect_parts(fit_parts, robot, est, offset_est,
+                                             chunk_size=chunk_size):
+            est, offset_est, robust_fit, rms = huber_fit_parts(
+                fit_parts, robot, prior, est, offset_est, prior_std=prior_std,
+                chunk_size=chunk_size, val_parts=val_parts)
+            if n_val:
+                validation_rms = rms
     identified = with_parameters(robot, np.asarray(est.theta, dtype=float)).astype(
         robot.dtype)
     return Identification(
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
         sample_rate=float(np.median(rates)), cutoff=float(np.median(cutoffs)),
         samples_fit=fit.count, samples_validation=n_val, decimate=1, plot={}, source=source,
-        segments=tuple(segments), offsets=None if currents else offset_est,
-        torque_constants=offset_est if currents else None)
+        mass_prior=mass_prior, mass_prior_floor=None if mass_prior is None else floor,
+        segments=tuple(segments), offsets=offset_est, robust=robust_fit,
+        torque_constants=constants)

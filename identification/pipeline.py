@@ -223,8 +223,9 @@ class Identification:
     robust: object | None = None
     """:class:`identification.robust.RobustFit` when a robust fit was made."""
     torque_constants: object | None = None
-    """Identified force constants [N/A] (values, std) of a current log
-    (:func:`identification.multilog.identify_logs` with ``currents=True``)."""
+    """:class:`identification.currents.ForceConstants` of a current log: identified
+    (:func:`identification.multilog.identify_logs` with ``currents=True``) or given (set by
+    ``ttrs identify --currents``)."""
 
 
 def identify(
@@ -353,7 +354,7 @@ def identify(
                 fit_arrays, robot, prior, est, offset_est, prior_std=prior_std,
                 chunk_size=chunk_size, index=index[:n_fit],
                 val_arrays=(q_f[n_fit:], qd[n_fit:], qdd[n_fit:], forces[n_fit:]),
-                val_index=index[n_fit:])
+                val_index=index[n_fit:], source=log.source)
             if n_val:
                 validation_rms = rms
     plot = {}

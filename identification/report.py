@@ -113,9 +113,123 @@ def identification_table(result: Identification) -> str:
             lines.append(f"[identification.{name}.{table}]")
             lines += [f"{key} = {_value(v)}" for key, v in entries.items()]
             lines.append("")
+    lines += real_log_tables(result)
     if result.payload_inertia is not None:
         lines.append(payload_inertia_table(result))
     return "\n".join(lines)
+
+
+def _bools(items) -> str:
+    return "[" + ", ".join("true" if b else "false" for b in items) + "]"
+
+
+def real_log_tables(result: Identification) -> list[str]:
+    """Lines of the ``[identification.segments]``, ``.offsets``, ``.robust`` and
+    ``.torque_constants`` TOML tables: what the handling of a real log did (segments between
+    gaps and the samples each kept, force offsets with their std and the unidentifiable ones,
+    the outliers of a robust fit by log, line and channel, the force constants of a current
+    log). Tables without content are left out (segments are always listed)."""
+    lines = []
+    seg = result.segments
+    if seg:
+        lines += [
+            "[identification.segments]",
+            "note = \"stretches of each log between gaps (steps above the gap threshold), each "
+            "filtered and trimmed alone; kept: samples left after trimming the filter transients "
+            "(0: dropped, too short for the filter); resampled: jittered timestamps, filtered on "
+            "a uniform grid; lines are CSV lines (sample + 2)\"",
+            f"count = {len(seg)}",
+            f"dropped = {sum(1 for s in seg if not s.kept)}",
+            f"log = {_strings(s.source for s in seg)}",
+            f"first_line = [{', '.join(str(s.start + 2) for s in seg)}]",
+            f"last_line = [{', '.join(str(s.stop + 1) for s in seg)}]",
+            f"t_start = {_value([s.t_start for s in seg])}",
+            f"t_stop = {_value([s.t_stop for s in seg])}",
+            f"samples = [{', '.join(str(s.stop - s.start) for s in seg)}]",
+            f"kept = [{', '.join(str(s.kept) for s in seg)}]",
+            f"resampled = {_bools(s.jittered for s in seg)}",
+            "",
+        ]
+    off = result.offsets
+    if off is not None:
+        from .offsets import OFFSET_NAMES
+
+        lines += [
+            "[identification.offsets]",
+            "note = \"constant force offset per channel [N], fitted with the masses and friction; "
+            "told apart from the Coulomb friction only where the actuator moves both ways: an "
+            "unidentifiable offset (std inf) is confounded with its actuator's Coulomb "
+            "coefficient, which keeps the input file's value (their sum is in "
+            "identified_combinations)\"",
+            f"names = {_strings(OFFSET_NAMES)}",
+            f"values = {_value(off.values)}",
+            f"std = {_value(off.std)}",
+            f"identifiable = {_bools(off.identifiable)}",
+            f"unidentifiable = {_strings(off.unidentifiable)}",
+            "",
+        ]
+    rob = result.robust
+    if rob is not None:
+        from .robust import HUBER_K, OUTLIER_THRESHOLD
+
+        out = rob.outliers
+        lines += [
+            "[identification.robust]",
+            f"note = \"Huber M-estimate (k = {HUBER_K:g}) by iteratively reweighted least squares, "
+            "sandwich covariance; an outlier is a sample channel whose residual exceeds "
+            f"{OUTLIER_THRESHOLD:g} robust noise scales (1.4826 MAD); lines are CSV lines "
+            "(sample + 2)\"",
+            f"method = {json.dumps(rob.method)}",
+            f"iterations = {rob.iterations}",
+            f"noise_scale = {_value(rob.scale)}",
+            f"outliers = {len(out)}",
+            f"outlier_log = {_strings(o.source for o in out)}",
+            f"outlier_lines = [{', '.join(str(o.line) for o in out)}]",
+            f"outlier_channels = {_strings(o.channel for o in out)}",
+            f"outlier_residuals = {_value([o.residual for o in out])}",
+            "",
+        ]
+    k = result.torque_constants
+    if k is not None:
+        lines += [
+            "[identification.torque_constants]",
+            "note = \"force constants Q_j = k_j i_j [N/A] the logged motor currents were converted "
+            "with (std 0: given) or identified with (std > 0); also written to [actuators]\"",
+            f"origin = {json.dumps(k.origin)}",
+            f"values = {_value(k.values)}",
+            f"std = {_value(k.std)}",
+        ]
+        if k.nominal is not None:
+            lines += [f"nominal = {_value(k.nominal)}", f"ratio_to_nominal = {_value(k.ratio)}",
+                      f"scale = {_value(k.scale)}"]
+        lines.append("")
+    return lines
+
+
+def real_log_markdown(result: Identification) -> list[str]:
+    """Markdown lines on segments, offsets, outliers and force constants (see
+    :func:`real_log_tables`)."""
+    out = []
+    seg = result.segments
+    if seg:
+        several = len({s.source for s in seg}) > 1
+        out += [f"Segments between gaps ({len(seg)}, each filtered and trimmed alone):", "",
+                "| " + ("log | " if several else "") + "lines | t [s] | samples | kept | resampled |",
+                "|---|" + ("---|" if several else "") + "---|---|---|---|"]
+        for s in seg:
+            out.append("| " + (f"{s.source} | " if several else "")
+                       + f"{s.start + 2}-{s.stop + 1} | {s.t_start:.6g}-{s.t_stop:.6g} | "
+                       f"{s.stop - s.start} | {s.kept or 'dropped'} | {'yes' if s.jittered else 'no'} |")
+        out.append("")
+    if result.offsets is not None:
+        out += [f"Force offsets: {result.offsets.text()}.", ""]
+    if result.robust is not None:
+        out += [result.robust.text(limit=200)[0].upper() + result.robust.text(limit=200)[1:] + ".",
+                ""]
+    if result.torque_constants is not None:
+        text = result.torque_constants.text()
+        out += [text[0].upper() + text[1:] + ".", ""]
+    return out
 
 
 def _matrix(x) -> str:
@@ -192,9 +306,17 @@ def condition_caution(est) -> str:
             "number, can put estimates several std off when the force noise is small")
 
 
-def write_robot_file(result: Identification, path: str | os.PathLike) -> None:
-    """The identified robot file (complete schema + ``[identification]``), atomically."""
-    tj.save_robot(result.robot, path, extra_tables=identification_table(result))
+def write_robot_file(result: Identification, path: str | os.PathLike,
+                     torque_constants=None) -> None:
+    """The identified robot file (complete schema + ``[identification]``), atomically, with an
+    ``[actuators]`` table of the force constants [6] (N/A) of a current log (those of
+    ``result.torque_constants``) or else of ``torque_constants`` (e.g. the input file's)."""
+    from ttrs_jax.robot import torque_constants_table
+
+    if result.torque_constants is not None:
+        torque_constants = result.torque_constants.values
+    actuators = "" if torque_constants is None else torque_constants_table(torque_constants) + "\n"
+    tj.save_robot(result.robot, path, extra_tables=actuators + identification_table(result))
 
 
 def status(est, i) -> str:
@@ -267,6 +389,7 @@ def summary_markdown(result: Identification, truth=None) -> str:
         out.append(f"| Q{j + 1} | {est.noise_std[j]:.4g} | {est.residual_rms[j]:.4g} | "
                    f"{result.validation_rms[j]:.4g} |")
     out += ["", f"Refinement: {est.refinement}.", ""]
+    out += real_log_markdown(result)
     if result.payload_inertia is not None:
         text = payload_inertia_text(result)
         out += [text[0].upper() + text[1:] + ".", ""]

@@ -50,13 +50,26 @@ METHODS = ("huber", "none", "auto")
 
 class Outlier(NamedTuple):
     """One outlying force sample: line (CSV line, sample + 2), sample (raw 0-based), channel
-    (Q1..Q6), residual [N], scaled (residual / robust scale)."""
+    (Q1..Q6), residual [N], scaled (residual / robust scale), source (the log's name)."""
 
     line: int
     sample: int
     channel: str
     residual: float
     scaled: float
+    source: str = ""
+
+
+class Part(NamedTuple):
+    """The samples of one log in a robust fit: arrays = (positions, velocities, accelerations,
+    forces) [N, 6] (m, m/s, m/s^2, N), index [N] their raw sample numbers, added: a known added
+    payload mass [kg] (its forces are those of theta + added e_payload, :mod:`.multilog`),
+    source: the log's name."""
+
+    arrays: tuple
+    index: np.ndarray
+    added: float = 0.0
+    source: str = ""
 
 
 class RobustFit(NamedTuple):
@@ -69,8 +82,9 @@ class RobustFit(NamedTuple):
     outliers: tuple
 
     def text(self, limit: int = 20) -> str:
-        shown = ", ".join(f"line {o.line} {o.channel} ({o.residual:+.3g} N)"
-                          for o in self.outliers[:limit])
+        several = len({o.source for o in self.outliers}) > 1
+        shown = ", ".join(f"{o.source + ' ' if several else ''}line {o.line} {o.channel} "
+                          f"({o.residual:+.3g} N)" for o in self.outliers[:limit])
         more = f", ... {len(self.outliers) - limit} more" if len(self.outliers) > limit else ""
         return (f"robust fit ({self.method}, {self.iterations} passes, noise scale "
                 f"{' '.join(f'{s:.3g}' for s in self.scale)} N): {len(self.outliers)} outlier(s)"
@@ -156,44 +170,92 @@ def _full_theta(est, offsets):
     return np.asarray(est.theta, dtype=float) if offsets is None else np.r_[est.theta, offsets.values]
 
 
-def outliers_of(residuals, scale, index) -> list:
+def _shifted(theta, added):
+    """theta with the known added payload mass [kg] on the payload column."""
+    if added == 0:
+        return theta
+    from .multilog import PAYLOAD_COLUMN
+
+    out = np.array(theta, dtype=float)
+    out[PAYLOAD_COLUMN] += added
+    return out
+
+
+def outliers_of(residuals, scale, index, source: str = "") -> list:
     """:class:`Outlier` for each |residual| > OUTLIER_THRESHOLD scale (residuals [N, 6] of the
     samples whose raw numbers are index [N])."""
     u = residuals / scale
     rows, cols = np.nonzero(np.abs(u) > OUTLIER_THRESHOLD)
     return [Outlier(int(index[i]) + 2, int(index[i]), FORCE_COLUMNS[j], float(residuals[i, j]),
-                    float(u[i, j])) for i, j in zip(rows, cols, strict=True)]
+                    float(u[i, j]), source) for i, j in zip(rows, cols, strict=True)]
+
+
+def _chunk_fn(offsets):
+    from .offsets import chunk_regressor as offsets_chunk
+    from .regressor import chunk_regressor
+
+    return chunk_regressor if offsets is None else offsets_chunk
+
+
+def _all_residuals(chunk_fn, robot, parts, theta, chunk_size):
+    """Residuals [N, 6] of every part (theta shifted by each part's added payload), stacked."""
+    return [_residuals(chunk_fn, robot, p.arrays, _shifted(theta, p.added), chunk_size)
+            for p in parts]
+
+
+def detect_parts(parts, robot, est, offsets, *, chunk_size) -> bool:
+    """Whether the ordinary estimate leaves an outlier (|r| > OUTLIER_THRESHOLD robust scales)
+    in some part (:class:`Part`; one robust scale per actuator over all of them)."""
+    res = _all_residuals(_chunk_fn(offsets), robot, parts, _full_theta(est, offsets), chunk_size)
+    scale = robust_scale(np.concatenate(res))
+    return any(outliers_of(r, scale, p.index) for r, p in zip(res, parts, strict=True))
 
 
 def detect(fit_arrays, robot, est, offsets, *, chunk_size, index) -> bool:
     """Whether the ordinary estimate leaves an outlier (|r| > OUTLIER_THRESHOLD robust scales)."""
-    from .offsets import chunk_regressor as offsets_chunk
-    from .regressor import chunk_regressor
-
-    chunk_fn = chunk_regressor if offsets is None else offsets_chunk
-    theta = _full_theta(est, offsets)
-    res = _residuals(chunk_fn, robot, fit_arrays, theta, chunk_size)
-    return bool(outliers_of(res, robust_scale(res), index))
+    return detect_parts([Part(fit_arrays, index)], robot, est, offsets, chunk_size=chunk_size)
 
 
 def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, chunk_size,
-              index, val_arrays=None, val_index=None):
+              index, val_arrays=None, val_index=None, source: str = ""):
     """IRLS from the ordinary estimate ``est`` (and ``offsets``, an OffsetEstimate or None) on
     the fit samples ``fit_arrays`` (positions, velocities, accelerations, forces [N, 6]; raw
     sample numbers ``index`` [N]). Returns (estimate, offsets, :class:`RobustFit`,
     validation_rms [6]: RMS on ``val_arrays`` without its outliers, nan without them)."""
-    from .offsets import chunk_regressor as offsets_chunk
+    val = ([Part(val_arrays, val_index, 0.0, source)]
+           if val_arrays is not None and np.shape(val_arrays[0])[0] else [])
+    return huber_fit_parts([Part(fit_arrays, index, 0.0, source)], robot, prior_theta, est,
+                           offsets, prior_std=prior_std, chunk_size=chunk_size, val_parts=val)
+
+
+def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, chunk_size,
+                    val_parts=()):
+    """:func:`huber_fit` on several logs' samples (:class:`Part` each; the fit of
+    :mod:`.multilog`): the residuals of each part are those of theta shifted by its known added
+    payload, the weighted normal equations are shifted the same way
+    (:func:`.multilog.shift_known`, exact for any weights) and summed; one robust scale per
+    actuator over all parts (the same noise in every log); A and B of the sandwich are sums over
+    the parts. Outliers are listed with their log's name; validation_rms [6] over all
+    ``val_parts`` without their outliers (nan without them)."""
+    from .multilog import PAYLOAD_COLUMN, add, shift_known
     from .offsets import estimate_with_offsets
-    from .regressor import chunk_regressor
 
     use_offsets = offsets is not None
-    chunk_fn = offsets_chunk if use_offsets else chunk_regressor
+    chunk_fn = _chunk_fn(offsets)
     theta = _full_theta(est, offsets)
-    res = _residuals(chunk_fn, robot, fit_arrays, theta, chunk_size)
+    res = _all_residuals(chunk_fn, robot, parts, theta, chunk_size)
+
+    def passes(theta, scale):
+        out = [_pass(chunk_fn, robot, p.arrays, _shifted(theta, p.added), scale, chunk_size)
+               for p in parts]
+        normal = add(shift_known(o[1], PAYLOAD_COLUMN, p.added)
+                     for o, p in zip(out, parts, strict=True))
+        return normal, sum(o[2] for o in out), sum(o[3] for o in out)
+
     iterations = 0
     for iterations in range(1, MAX_ITERATIONS + 1):  # noqa: B007
-        scale = robust_scale(res)
-        _, normal, _, _ = _pass(chunk_fn, robot, fit_arrays, theta, scale, chunk_size)
+        scale = robust_scale(np.concatenate(res))
+        normal, _, _ = passes(theta, scale)
         if use_offsets:
             est, offsets = estimate_with_offsets(normal, prior_theta, prior_std)
         else:
@@ -204,11 +266,11 @@ def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, c
         std = np.r_[est.std, offsets.std] if use_offsets else est.std
         moved = np.abs(new - theta) / np.where(np.isfinite(std) & (std > 0), std, np.inf)
         theta = new
-        res = _residuals(chunk_fn, robot, fit_arrays, theta, chunk_size)
+        res = _all_residuals(chunk_fn, robot, parts, theta, chunk_size)
         if np.max(moved) < TOLERANCE:
             break
-    scale = robust_scale(res)
-    _, _, a, b = _pass(chunk_fn, robot, fit_arrays, theta, scale, chunk_size)
+    scale = robust_scale(np.concatenate(res))
+    _, a, b = passes(theta, scale)
     # sandwich on the base-independent lumped columns and the identifiable offsets
     cols = list(est.base.independent)
     if use_offsets:
@@ -230,13 +292,20 @@ def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, c
     if use_offsets:
         offsets = offsets._replace(std=np.where(offsets.identifiable, std_all[N_PARAMETERS:],
                                                 np.inf))
-    found = outliers_of(res, scale, index)
+    found = [o for r, part in zip(res, parts, strict=True)
+             for o in outliers_of(r, scale, part.index, part.source)]
     validation_rms = np.full(6, np.nan)
-    if val_arrays is not None and np.shape(val_arrays[0])[0]:
-        vres, _, _, _ = _pass(chunk_fn, robot, val_arrays, theta, scale, chunk_size)
-        found += outliers_of(vres, scale, val_index)
+    squares, counts = np.zeros(6), np.zeros(6)
+    for part in val_parts:
+        if not np.shape(part.arrays[0])[0]:
+            continue
+        vres = _residuals(chunk_fn, robot, part.arrays, _shifted(theta, part.added), chunk_size)
+        found += outliers_of(vres, scale, part.index, part.source)
         good = np.abs(vres / scale) <= OUTLIER_THRESHOLD
-        validation_rms = np.sqrt(np.sum(np.where(good, vres, 0.0) ** 2, axis=0)
-                                 / np.maximum(good.sum(axis=0), 1))
-    found.sort(key=lambda o: (o.sample, o.channel))
+        squares += np.sum(np.where(good, vres, 0.0) ** 2, axis=0)
+        counts += good.sum(axis=0)
+    if counts.any():
+        validation_rms = np.sqrt(squares / np.maximum(counts, 1))
+    order = {p.source: k for k, p in enumerate(list(parts) + list(val_parts))}
+    found.sort(key=lambda o: (order.get(o.source, 0), o.sample, o.channel))
     return est, offsets, RobustFit("huber", iterations, scale, tuple(found)), validation_rms

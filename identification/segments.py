@@ -49,7 +49,7 @@ class Segment(NamedTuple):
     """One stretch of a log between gaps: raw samples ``start`` .. ``stop - 1`` (0-based; line
     ``start + 2`` of a CSV is its first), t_start, t_stop [s] the times of its first and last
     samples, ``kept`` the samples left after trimming the filter transients (0: dropped),
-    ``jittered`` whether it was resampled (non-uniform steps)."""
+    ``jittered`` whether it was resampled (non-uniform steps), ``source`` the log's name."""
 
     start: int
     stop: int
@@ -57,6 +57,7 @@ class Segment(NamedTuple):
     t_stop: float
     kept: int
     jittered: bool
+    source: str = ""
 
     def text(self) -> str:
         what = f"{self.kept} kept" if self.kept else "dropped (too short for the filter)"
@@ -165,7 +166,7 @@ def segment_states(times, joints, cutoff: float | None = None, *,
             if kept.size < MIN_SEGMENT_SAMPLES:
                 kept = np.arange(0)
         segments.append(Segment(int(start), int(stop), float(t[0]), float(t[-1]), int(kept.size),
-                                jittered))
+                                jittered, source))
         if kept.size:
             parts.append((start + kept, q_f[kept], qd[kept], qdd[kept]))
     if not parts:

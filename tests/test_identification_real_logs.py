@@ -473,3 +473,113 @@ def test_force_constants_identified_with_a_known_added_payload(two_payloads, tru
     np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)  # in N
     with pytest.raises(InputError, match="without torque constants and no known payload"):
         identify_logs(logs, tj.paper_robot(), payload_added=[0.0, 0.0], currents=True)
+
+
+def _toml(path):
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    return tomllib.loads(path.read_text())
+
+
+def _cli(tmp_path, paths, *extra, robot="robot.toml", out="id.toml"):
+    import argparse
+
+    from identification.cli import register
+
+    parser = argparse.ArgumentParser(prog="ttrs")
+    register(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["identify", *map(str, paths), "--robot", str(tmp_path / robot),
+                              "--out", str(tmp_path / out), "--no-progress", *extra])
+    return args.func(args)
+
+
+def test_cli_currents_use_the_robot_files_actuators_table(clean, tmp_path, capsys):
+    from ttrs_jax.robot import load_torque_constants, torque_constants_table
+
+    log = clean[0]
+    k = 10.0 * (1.0 + 0.1 * np.random.default_rng(15).uniform(-1.0, 1.0, 6))  # 10 % off nominal
+    np.savez(tmp_path / "c.npz", **_current_columns(log, k))
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml", extra_tables=torque_constants_table(k))
+    tj.save_robot(tj.paper_robot(), tmp_path / "plain.toml")
+    assert _cli(tmp_path, [tmp_path / "c.npz"], "--currents") == 0
+    assert f"force constants [N/A] ([actuators] of {tmp_path / 'robot.toml'})" in capsys.readouterr().out
+    # the same numbers as the force log itself (the currents times the file's constants)
+    leaves = jax.tree_util.tree_leaves
+    for a, b in zip(leaves(tj.load_robot(tmp_path / "id.toml")), leaves(clean[2].robot), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(load_torque_constants(tmp_path / "id.toml"), k, rtol=1e-15)
+    record = _toml(tmp_path / "id.toml")["identification"]["torque_constants"]
+    np.testing.assert_allclose(record["values"], k, rtol=1e-15)
+    assert record["std"] == [0.0] * 6 and "[actuators]" in record["origin"]
+    # --torque-constants wins over the file's table; no constants anywhere is one line
+    assert _cli(tmp_path, [tmp_path / "c.npz"], "--currents", "--torque-constants",
+                *map(str, 1.1 * k)) == 0
+    np.testing.assert_allclose(load_torque_constants(tmp_path / "id.toml"), 1.1 * k)
+    with pytest.raises(InputError, match="without torque constants and no known payload") as e:
+        _cli(tmp_path, [tmp_path / "c.npz"], "--currents", robot="plain.toml")
+    assert "\n" not in str(e.value) and "[actuators]" in str(e.value)
+    # a robot file with a bad [actuators] table: one line naming the key, before any fit
+    (tmp_path / "bad.toml").write_text((tmp_path / "robot.toml").read_text().replace(
+        "torque_constants = [", "torque_constants = [-1.0, "))
+    with pytest.raises(tj.RobotFileError, match="actuators.torque_constants must be a list of 6"):
+        _cli(tmp_path, [tmp_path / "c.npz"], "--currents", robot="bad.toml")
+
+
+def test_robot_file_and_summary_record_segments_and_offsets(all_defects):
+    from identification.report import identification_table, summary_markdown
+
+    log = all_defects
+    result = identify(log, tj.paper_robot(), offsets=True)
+    record = _toml_text(identification_table(result))["identification"]
+    seg = record["segments"]
+    assert seg["count"] == 4 == len(result.segments) and seg["dropped"] == 0
+    assert seg["kept"] == [s.kept for s in result.segments]
+    assert sum(seg["kept"]) == result.samples_fit + result.samples_validation
+    assert seg["first_line"][0] == 2 and seg["last_line"][-1] == len(log) + 1
+    assert seg["resampled"] == [True] * 4 and seg["log"] == ["all"] * 4
+    steps = np.diff(log.times)
+    for first in seg["first_line"][1:]:  # each segment after the first starts after a gap
+        assert steps[first - 3] > 0.04
+    off = record["offsets"]
+    np.testing.assert_allclose(off["values"], result.offsets.values, rtol=1e-15)
+    np.testing.assert_allclose(off["std"], result.offsets.std, rtol=1e-15)
+    assert off["identifiable"] == [True] * 6 and off["unidentifiable"] == []
+    assert np.all(np.abs((np.array(off["values"]) - OFFSETS) / np.array(off["std"])) < 4.0)
+    assert "robust" not in record and "torque_constants" not in record
+    text = summary_markdown(result)
+    assert text.count("| yes |") == 4 and "Force offsets: offset[Q1] =" in text
+
+
+@pytest.mark.slow
+def test_robot_file_and_summary_record_the_outliers(all_defects, truth):
+    from identification.report import identification_table, summary_markdown
+
+    log = all_defects
+    rng = np.random.default_rng(16)  # 0.2 % of the samples with a 20 N spike on one channel
+    samples = np.sort(rng.choice(len(log), size=int(0.002 * len(log)) + 1, replace=False))
+    channels = rng.integers(0, 6, samples.size)
+    forces = log.forces.copy()
+    forces[samples, channels] += 20.0 * rng.choice([-1.0, 1.0], samples.size)
+    bad = MotionLog(log.times, log.joints, forces, None, "all.csv")
+    result = identify(bad, tj.paper_robot(), offsets=True, robust="huber")
+    rob = _toml_text(identification_table(result))["identification"]["robust"]
+    kept = set(segment_states(log.times, log.joints, result.cutoff).index.tolist())
+    inside = {(int(k) + 2, f"Q{int(c) + 1}") for k, c in zip(samples, channels, strict=True)
+              if k in kept}
+    listed = set(zip(rob["outlier_lines"], rob["outlier_channels"], strict=True))
+    assert inside and listed == inside and rob["outliers"] == len(inside)
+    assert rob["outlier_log"] == ["all.csv"] * len(inside) and rob["method"] == "huber"
+    _within(result, truth)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+    text = summary_markdown(result)
+    assert f"{rob['outliers']} outlier(s): line {rob['outlier_lines'][0]}" in text
+
+
+def _toml_text(text):
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+    return tomllib.loads(text)
