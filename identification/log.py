@@ -3,15 +3,14 @@
 A log has the columns ``t, q1..q6, Q1..Q6`` (SI: s, m, N); extra columns are ignored, and the
 optional measured pose ``X, Y, Z, psi, theta, phi`` (m, rad; all six or none) is kept when
 present: the estimator does not use it, the pipeline checks the known geometry with it. Formats:
-CSV (header row), NumPy ``.npz`` (one array per column name) and, when the optional package
-``pyarrow`` is installed (imported only for a Parquet file), Parquet. Every problem raises
+CSV (header row) and Parquet, both read by Apache Arrow (:func:`ttrs_jax.io.read_table_columns`),
+and NumPy ``.npz`` (one array per column name). Every problem raises
 :class:`ttrs_jax.io.InputError` with a one-line message naming the file, the column and the line
 or sample.
 """
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import os
 import zipfile
@@ -22,7 +21,7 @@ import numpy as np
 
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
 from ttrs_jax.errors import InputError
-from ttrs_jax.io import check_header, check_times, npz_member, read_csv_columns
+from ttrs_jax.io import check_times, is_parquet, npz_member, read_table_columns
 from ttrs_jax.limits import MAX_FORCE, MAX_POSITION
 
 REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
@@ -79,50 +78,6 @@ def check_joint_jumps(log: MotionLog) -> None:
 _USED_COLUMNS = REQUIRED_COLUMNS + POSE_COLUMNS
 
 
-def _read_csv_fast(path: Path) -> dict[str, np.ndarray]:
-    """Numeric CSV into columns with one C-level parse; falls back to the careful (slow) reader of
-    :mod:`ttrs_jax.io` for the exact error message when the fast parse fails. The header goes
-    through the csv module (quoted names); a UTF-8 byte-order mark is skipped."""
-    try:
-        with open(path, encoding="utf-8-sig") as f:
-            header_line = f.readline()
-            body = f.read()
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except UnicodeDecodeError:
-        raise InputError(f"{path}: not a UTF-8 text CSV file (binary or another encoding)") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a folder, expected a log file") from None
-    except OSError as e:
-        raise InputError(f"{path}: cannot read ({' '.join(str(e).split())})") from None
-    if not header_line.strip():
-        raise InputError(f"{path}: empty file")
-    header = [h.strip() for h in next(csv.reader([header_line]))]
-    check_header(path, header, REQUIRED_COLUMNS, unique=POSE_COLUMNS)
-    rows = body.replace("\r", "").strip().split("\n")
-    # every row as many cells as the header (else one bad row would shift all later ones)
-    ok = bool(body.strip()) and all(row.count(",") == len(header) - 1 for row in rows)
-    if ok:
-        try:
-            values = np.fromstring(",".join(rows), sep=",")
-            ok = values.size == len(rows) * len(header)
-        except ValueError:
-            ok = False
-    if not ok:  # a non-numeric cell, a ragged or blank row, quoting: the careful reader names it
-        wanted = [c for c in header if c in _USED_COLUMNS]
-        return read_csv_columns(path, wanted)
-    table = values.reshape(-1, len(header))
-    return {name: table[:, j] for j, name in enumerate(header)}
-
-
-def _numeric(path: Path, name: str, values) -> np.ndarray:
-    """A column as float64 [N] (one-line error naming it when it is not numeric)."""
-    try:
-        return np.asarray(values, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: column {name} is not numeric") from None
-
-
 def _npz_column(path: Path, name: str, values: np.ndarray) -> np.ndarray:
     """An .npz array as float64 [N]: one-dimensional, real numbers (integer or float)."""
     if not isinstance(values, np.ndarray):  # a member that is not an .npy file: raw bytes
@@ -162,32 +117,17 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     return columns
 
 
-def _read_parquet(path: Path) -> dict[str, np.ndarray]:
-    try:
-        import pyarrow.parquet as pq
-    except ModuleNotFoundError:
-        raise InputError(f"{path}: reading Parquet needs the optional package pyarrow "
-                         "(pip install pyarrow)") from None
-    try:
-        table = pq.read_table(path)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except Exception as e:  # pyarrow raises its own error types
-        raise InputError(f"{path}: cannot read as Parquet ({' '.join(str(e).split())})") from None
-    # only the used columns are converted: extra (e.g. text) columns are ignored
-    return {name: _numeric(path, name, table[name]) for name in table.column_names
-            if name in _USED_COLUMNS}
-
-
 def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The raw columns of a log file (.csv, .npz or .parquet), as float64 arrays."""
+    """The raw columns of a log file (.csv, .npz or .parquet), as float64 arrays [N]: CSV and
+    Parquet through :func:`ttrs_jax.io.read_table_columns` (the required columns and present
+    pose columns checked there: named once, finite numbers)."""
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix == ".npz":
+    if path.suffix.lower() == ".npz":
         return _read_npz(path)
-    if suffix in (".parquet", ".pq"):
-        return _read_parquet(path)
-    return _read_csv_fast(path)
+    if path.is_dir() and not is_parquet(path):  # a Parquet folder is a data set
+        raise InputError(f"{path}: is a folder, expected a log file")
+    # Arrow, the careful reader for the exact error (ttrs_jax.io.read_table_columns)
+    return read_table_columns(path, REQUIRED_COLUMNS, optional=POSE_COLUMNS)
 
 
 def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,

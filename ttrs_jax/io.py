@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import io
 import os
+import re
 import tempfile
 import zipfile
 import zlib
@@ -177,13 +179,119 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
         tmp.write_text(text)
 
 
-def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[str, np.ndarray]:
-    """Read a numeric CSV with a header row into {column: float64 array}.
+TABLE_SUFFIXES = (".parquet", ".pq")
+"""Suffixes (any case) read and written as Parquet; every other name is a CSV file."""
 
-    Raises :class:`InputError` for a missing file, an empty table, a missing or duplicated
-    required column, a row with more or fewer cells than the header, a non-numeric cell or a
-    NaN/inf (naming the column and the line). Extra columns are kept. Header names may be quoted;
-    a UTF-8 byte-order mark (Excel) is skipped; blank lines are skipped.
+
+def is_parquet(path: str | os.PathLike) -> bool:
+    """True when ``path`` names a Parquet file (:data:`TABLE_SUFFIXES`)."""
+    return Path(path).suffix.lower() in TABLE_SUFFIXES
+
+
+def read_table_columns(path: str | os.PathLike, required: Sequence[str],
+                       optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Read a numeric table, CSV with a header row or Parquet (:func:`is_parquet`), into
+    {column: float64 array [N]}.
+
+    ``required`` columns must be present; ``optional`` ones are checked like them when present.
+    Both must be named once and hold finite numbers. A CSV file is parsed by Apache Arrow
+    (multi-threaded); whenever Arrow fails or its result is not plainly clean (a cell Arrow cannot
+    read as a number, a quote character after the header, a blank first line, a duplicated
+    column name, a NaN or inf in a checked column, no pyarrow), the file is read again by
+    :func:`read_csv_careful`, which returns the same arrays or raises its one-line error naming
+    the file, line and column. Extra CSV columns are kept (a cell that is not a number is NaN
+    there); see :func:`read_parquet_columns` for Parquet.
+    """
+    if is_parquet(path):
+        return read_parquet_columns(path, required, optional)
+    columns = _read_csv_arrow(Path(path), required, optional)
+    if columns is None:
+        return read_csv_careful(path, required, optional)
+    return columns
+
+
+def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[str, np.ndarray]:
+    """:func:`read_table_columns` with only ``required`` columns (the name trajectory readers use)."""
+    return read_table_columns(path, required)
+
+
+def _csv_header(data: bytes) -> tuple[list[str], list[str]] | None:
+    """(names as written, names stripped) of the first line of a CSV file's bytes, a UTF-8
+    byte-order mark skipped; None when that line is blank, not UTF-8 or spans lines (an odd
+    number of quotes)."""
+    ends = [i for i in (data.find(b"\n"), data.find(b"\r")) if i >= 0]
+    line = data[:min(ends)] if ends else data
+    if line.count(b'"') % 2:
+        return None
+    try:
+        text = line.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return None
+    if not text.strip():
+        return None
+    raw = next(csv.reader([text]))
+    return raw, [h.strip() for h in raw]
+
+
+def _read_csv_arrow(path: Path, required: Sequence[str],
+                    optional: Sequence[str]) -> dict[str, np.ndarray] | None:
+    """The columns of a clean numeric CSV file parsed by pyarrow, or None whenever anything is
+    unusual (then :func:`read_csv_careful` words the error or reads the file)."""
+    try:
+        import pyarrow as pa
+        import pyarrow.csv as pcsv
+    except ModuleNotFoundError:
+        return None
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    header = _csv_header(data)
+    if header is None:
+        return None
+    raw, names = header
+    checked = list(required) + [c for c in optional if c in names]
+    if len(set(names)) != len(names) or any(c not in names for c in required):
+        return None
+    first = min(i for i in (data.find(b"\n"), data.find(b"\r"), len(data)) if i >= 0)
+    if data.find(b'"', first) >= 0:  # quoting (maybe a line break inside a cell)
+        return None
+    keys = [f"c{j}" for j in range(len(names))]  # Arrow's names: the header is parsed above
+    try:
+        table = pcsv.read_csv(
+            pa.py_buffer(data),
+            read_options=pcsv.ReadOptions(column_names=keys, skip_rows=1, use_threads=True),
+            parse_options=pcsv.ParseOptions(ignore_empty_lines=True),
+            convert_options=pcsv.ConvertOptions(column_types={k: pa.float64() for k in keys},
+                                                null_values=[], strings_can_be_null=False,
+                                                quoted_strings_can_be_null=False))
+    except (pa.ArrowException, ValueError):  # a ragged row, a cell that is not a number, ...
+        return None
+    if table.num_rows == 0 or table.num_columns != len(names):
+        return None
+    columns = {}
+    for key, name in zip(keys, names, strict=True):
+        column = table[key]
+        if column.null_count:
+            return None
+        values = np.ascontiguousarray(column.to_numpy(), dtype=np.float64)
+        if name in checked and not np.isfinite(values).all():
+            return None
+        columns[name] = values
+    return columns
+
+
+def read_csv_careful(path: str | os.PathLike, required: Sequence[str],
+                     optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Read a numeric CSV with a header row into {column: float64 array}, cell by cell (Python's
+    csv module): the reader that words every error.
+
+    Raises :class:`InputError` for a missing file, an empty table, a missing ``required`` column,
+    a ``required`` or ``optional`` column named twice, a row with more or fewer cells than the
+    header, a non-numeric cell or a NaN/inf in a required or present optional column (naming the
+    column and the line). Extra columns are kept (a cell that is not a number is NaN there).
+    Header names may be quoted; a UTF-8 byte-order mark (Excel) is skipped; blank lines are
+    skipped (and counted in line numbers).
     """
     path = Path(path)
     try:
@@ -199,7 +307,8 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
     if not rows:
         raise InputError(f"{path}: empty file")
     header = [h.strip() for h in rows[0][1]]
-    check_header(path, header, required)
+    check_header(path, header, required, unique=optional)
+    checked = list(required) + [c for c in optional if c in header]
     data = rows[1:]
     if not data:
         raise InputError(f"{path}: no data rows")
@@ -213,15 +322,61 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
             try:
                 values[i] = float(row[j])
             except ValueError:
-                if name in required:
+                if name in checked:
                     msg = f"{path}: line {line}, column {name}: not a number ({row[j]!r})"
                     raise InputError(msg) from None
                 values[i] = np.nan
-        if name in required:
+        if name in checked:
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size:
                 line = data[bad[0]][0]
                 raise InputError(f"{path}: line {line}, column {name}: value is {values[bad[0]]}")
+        columns[name] = values
+    return columns
+
+
+def read_parquet_columns(path: str | os.PathLike, required: Sequence[str],
+                         optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
+    """Read a Parquet file into {column: float64 array [N]} (pyarrow, multi-threaded).
+
+    ``required`` and present ``optional`` columns must be named once, integer or floating point,
+    without nulls and finite; other numeric columns are kept (nulls as NaN), other types left
+    out. Errors are one line naming the file and the column, and the line as if the table were a
+    CSV file (line 2 is the first row): a missing, duplicated or non-numeric column, a null, a
+    NaN or inf, no rows, a file that is not Parquet, no pyarrow.
+    """
+    path = Path(path)
+    try:
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+    except ModuleNotFoundError:
+        raise InputError(f"{path}: reading Parquet needs the optional package pyarrow "
+                         "(pip install pyarrow)") from None
+    try:
+        table = pq.read_table(path)
+    except FileNotFoundError:
+        raise InputError(f"{path}: no such file") from None
+    except Exception as e:  # pyarrow raises its own error types
+        raise InputError(f"{path}: cannot read as Parquet ({' '.join(str(e).split())})") from None
+    names = table.column_names
+    check_header(path, names, required, unique=optional)
+    checked = list(required) + [c for c in optional if c in names]
+    if table.num_rows == 0:
+        raise InputError(f"{path}: no data rows")
+    columns: dict[str, np.ndarray] = {}
+    for name, column in zip(names, table.columns, strict=True):
+        if not (pa.types.is_integer(column.type) or pa.types.is_floating(column.type)):
+            if name in checked:
+                raise InputError(f"{path}: column {name} is not numeric ({column.type})")
+            continue
+        if name in checked and column.null_count:
+            row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
+            raise InputError(f"{path}: line {row + 2}, column {name}: no value (null)")
+        values = np.asarray(column.to_numpy(), dtype=np.float64)
+        if name in checked:
+            bad = np.flatnonzero(~np.isfinite(values))
+            if bad.size:
+                raise InputError(f"{path}: line {bad[0] + 2}, column {name}: value is {values[bad[0]]}")
         columns[name] = values
     return columns
 
@@ -266,18 +421,82 @@ def check_finite_output(source, columns: dict[str, np.ndarray], cause: str = "")
                              f"{values[i]} ({bad.size} such value(s)){why}; nothing written")
 
 
-def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str = "%.10g",
+def round_significant(values: np.ndarray, digits: int) -> np.ndarray:
+    """``values`` [any shape] rounded to ``digits`` significant decimal digits (1..17): the
+    numbers ``float("%.{digits}g" % v)`` gives, by vectorised scaling where that is exact
+    (up to 12 digits, away from ties), by ``%`` elsewhere. NaN, inf and 0 stay as they are;
+    17 digits keep every float64 as it is."""
+    x = np.asarray(values, dtype=np.float64)
+    if digits >= 17:
+        return x.copy()
+    flat = x.reshape(-1)
+    if digits > 12:  # the scaled values below would carry too few bits below the digits kept
+        return np.array([float(f"%.{digits}g" % v) for v in flat]).reshape(x.shape)
+    with np.errstate(all="ignore"):
+        # log10 may be off by one within an ulp or two of 10^j, where every rounding gives 10^j
+        mag = np.floor(np.log10(np.abs(flat)))
+        k = digits - 1 - np.where(np.isfinite(mag), mag, 0).astype(np.int64)  # decimals kept
+        up = (10.0 ** np.arange(23.0))[np.minimum(np.abs(k), 22)]  # exact powers of ten
+        scaled = np.where(k >= 0, flat * up, flat / up)  # below 10^digits, error < 2^-53 10^digits
+        whole = np.rint(scaled)
+        out = np.where(k >= 0, whole / up, whole * up)
+        near_tie = np.abs(np.abs(scaled - whole) - 0.5) < 2.0 ** -50 * 10.0 ** digits
+    special = ~np.isfinite(flat) | (flat == 0)
+    out[special] = flat[special]
+    for i in np.flatnonzero(~special & (near_tie | (np.abs(k) > 22))):
+        out[i] = float(f"%.{digits}g" % flat[i])
+    return out.reshape(x.shape)
+
+
+def _fmt_digits(fmt: str | None) -> int | None:
+    """The significant digits of a ``%.Ng`` format, None for None (every digit)."""
+    if fmt is None:
+        return None
+    match = re.fullmatch(r"%\.(\d+)g", fmt)
+    if not match or not 1 <= int(match.group(1)) <= 17:
+        raise ValueError(f"write_csv: fmt must be None or '%.Ng' with N in 1..17, got {fmt!r}")
+    return int(match.group(1))
+
+
+def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str | None = None,
               *, finite: bool = False) -> None:
-    """Write equal-length columns as a CSV with a header, atomically. With ``finite`` (every
-    ``ttrs`` output), a NaN or inf anywhere is an :class:`InputError`
-    (:func:`check_finite_output`) and nothing is written."""
+    """Write equal-length columns [N] as a table, atomically (:func:`atomic_output`): Parquet
+    when ``path`` names one (:func:`is_parquet`), else a CSV file with a header row (through
+    pyarrow).
+
+    The numbers are exact: each float64 in the shortest text that reads back to the same value
+    (CSV) or as float64 (Parquet). ``fmt`` ``"%.Ng"`` first rounds every value to N significant
+    digits (:func:`round_significant`; a log as a logger with N digits would write it), in both
+    formats. With ``finite`` (every ``ttrs`` output), a NaN or inf anywhere is an
+    :class:`InputError` (:func:`check_finite_output`) and nothing is written; otherwise they are
+    written as ``nan``, ``inf``, ``-inf``.
+    """
+    digits = _fmt_digits(fmt)
     if finite:
         check_finite_output(path, columns)
     names = list(columns)
-    table = np.column_stack([np.asarray(columns[n], dtype=float) for n in names])
-    lines = [",".join(names)]
-    lines += [",".join(fmt % v for v in row) for row in table]
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    arrays = [np.asarray(columns[n], dtype=np.float64).reshape(-1) for n in names]
+    if len({a.size for a in arrays}) > 1:
+        sizes = ", ".join(f"{n} {a.size}" for n, a in zip(names, arrays, strict=True))
+        raise ValueError(f"write_csv: columns of unequal length ({sizes})")
+    if digits is not None:
+        arrays = [round_significant(a, digits) for a in arrays]
+    import pyarrow as pa
+
+    table = pa.table(dict(zip(names, arrays, strict=True)))
+    with atomic_output(path) as tmp:
+        if is_parquet(path):
+            import pyarrow.parquet as pq
+
+            pq.write_table(table, str(tmp))
+            return
+        import pyarrow.csv as pcsv
+
+        head = io.StringIO()
+        csv.writer(head, lineterminator="\n").writerow(names)  # quoted only where needed
+        with open(tmp, "wb") as f:
+            f.write(head.getvalue().encode())
+            pcsv.write_csv(table, f, write_options=pcsv.WriteOptions(include_header=False))
 
 
 def npz_member(path, archive, key: str, word: str = "array") -> np.ndarray:
