@@ -39,8 +39,9 @@ def default_cutoff(sample_rate: float) -> float:
 
 
 def trim_samples(sample_rate: float, cutoff: float) -> int:
-    """Samples dropped at each end: three periods of the cut-off frequency (at least 5)."""
-    return max(5, int(math.ceil(3.0 * sample_rate / cutoff)))
+    """Samples dropped at each end: three periods of the cut-off frequency (at least 5), rounded
+    up; a rate off by round-off (the median step of a longer log) does not add a sample."""
+    return max(5, int(math.ceil(3.0 * sample_rate / cutoff * (1.0 - 1e-9))))
 
 
 def lowpass(x: np.ndarray, sample_rate: float, cutoff: float) -> np.ndarray:

@@ -373,6 +373,13 @@ def test_cli_two_payload_experiment(two_payloads, truth, tmp_path, capsys):
 
     assert run("--payload-added", "0", "0.5", "--validate", paths[1]) == 0
     assert "held out" in capsys.readouterr().out
+    # a report and a mass prior with several logs
+    assert run("--payload-added", "0", "0.5", "--mass-prior", "0.2", "--report",
+               str(tmp_path / "report")) == 0
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    assert "Mass prior: Gaussian" in summary and (tmp_path / "report" / "parameters.png").exists()
+    assert summary.count(paths[0]) >= 2 and summary.count(paths[1]) >= 2  # title, segment rows
+    assert "prior_std" in _toml(tmp_path / "id.toml")["identification"]
     robot = tj.load_robot(tmp_path / "id.toml")
     try:
         import tomllib
@@ -583,3 +590,90 @@ def _toml_text(text):
     except ModuleNotFoundError:  # Python 3.10
         import tomli as tomllib
     return tomllib.loads(text)
+
+
+def _joined(a, b, pause=10.0):
+    """One log of a, then b after a pause of ``pause`` s (a gap)."""
+    return MotionLog(np.r_[a.times, a.times[-1] + pause + b.times - b.times[0]],
+                     np.r_[a.joints, b.joints], np.r_[a.forces, b.forces], None, "joined")
+
+
+def test_several_logs_sum_the_normal_equations_also_with_a_mass_prior(two_payloads):
+    from identification.multilog import identify_logs
+
+    light, heavy = two_payloads
+    # two logs are one log with a gap between them: the same segments, the same sums
+    one = identify(_joined(light, heavy), tj.paper_robot(), holdout=0.0, mass_prior=0.2)
+    two = identify_logs([light, heavy], tj.paper_robot(), holdout=0.0, mass_prior=0.2)
+    assert [s.kept for s in one.segments] == [s.kept for s in two.segments]
+    assert [s.source for s in two.segments] == [light.source, heavy.source]
+    assert two.mass_prior == 0.2 and two.estimate.prior_std is not None
+    np.testing.assert_allclose(two.estimate.theta, one.estimate.theta, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(two.estimate.std, one.estimate.std, rtol=1e-8)
+    assert two.estimate.prior_dominated == one.estimate.prior_dominated
+
+
+@pytest.mark.slow
+def test_several_logs_robust_fit_lists_spikes_by_log(two_payloads, truth):
+    from identification.multilog import identify_logs
+
+    light, heavy = two_payloads
+    rng = np.random.default_rng(17)  # 0.2 % of the heavy log's samples with a 20 N spike
+    samples = np.sort(rng.choice(len(heavy), size=int(0.002 * len(heavy)) + 1, replace=False))
+    channels = rng.integers(0, 6, samples.size)
+    forces = heavy.forces.copy()
+    forces[samples, channels] += 20.0 * rng.choice([-1.0, 1.0], samples.size)
+    spiked = MotionLog(heavy.times, heavy.joints, forces, None, "spiked")
+    clean2 = identify_logs([light, heavy], tj.paper_robot(), payload_added=[0.0, 0.5])
+    result = identify_logs([light, spiked], tj.paper_robot(), payload_added=[0.0, 0.5],
+                           robust="auto")  # detects the spikes
+    rob = result.robust
+    assert rob is not None and {o.source for o in rob.outliers} == {"spiked"}
+    trim = trim_samples(RATE, result.cutoff)
+    inside = {(int(k) + 2, f"Q{int(c) + 1}") for k, c in zip(samples, channels, strict=True)
+              if trim <= k < len(heavy) - trim}
+    assert inside and {(o.line, o.channel) for o in rob.outliers} == inside
+    _within(result, truth)
+    ratio = result.estimate.std / clean2.estimate.std  # honest: the clean fit's, within Huber's
+    assert np.all((ratio > 0.97) & (ratio < 1.15)), np.round(ratio, 3)  # efficiency
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+    # the same as one log with a gap (the known payload aside): the IRLS sums over the logs
+    one = identify(_joined(light, spiked), tj.paper_robot(), holdout=0.0, robust="huber")
+    two = identify_logs([light, spiked], tj.paper_robot(), holdout=0.0, robust="huber")
+    np.testing.assert_allclose(two.estimate.theta, one.estimate.theta, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(two.estimate.std, one.estimate.std, rtol=1e-7)
+    assert [o.sample - len(light) for o in one.robust.outliers] == [
+        o.sample for o in two.robust.outliers]
+
+
+def test_force_constants_std_at_the_cramer_rao_bound(two_payloads, clean, truth):
+    """The jointly identified force constants and masses: std against the Cramer-Rao bound of
+    the current-space model i_j = Y_j (theta + dm e_payload) / k_j + noise (exact regressor)."""
+    from identification.multilog import identify_logs
+
+    k_true = 10.0 * (1.0 + 0.1 * np.random.default_rng(14).uniform(-1.0, 1.0, 6))
+    logs = [MotionLog(log.times, log.joints, log.forces / k_true, None, log.source)
+            for log in two_payloads]
+    result = identify_logs(logs, tj.paper_robot(), payload_added=[0.0, 0.5], currents=True)
+    exact = clean[1]
+    trim = trim_samples(RATE, result.cutoff)
+    n_fit = result.samples_fit // 2
+    s = slice(trim, trim + n_fit)
+    y, valid = jax.jit(jax.vmap(regressor, (None, 0, 0, 0)))(
+        truth, exact["joints"][s], exact["qd"][s], exact["qdd"][s])
+    assert np.all(np.asarray(valid)) and 2 * n_fit == result.samples_fit
+    y = np.asarray(y)
+    theta = np.asarray(parameter_vector(truth), dtype=float)
+    k_p = PARAMETER_NAMES.index("payload")
+    info = np.zeros((27, 27))
+    for dm in (0.0, 0.5):
+        t = theta.copy()
+        t[k_p] += dm
+        jac = np.zeros((y.shape[0], 6, 27))
+        jac[:, :, :21] = y / k_true[None, :, None]  # d i / d theta
+        for j in range(6):  # d i_j / d (1 / k_j)
+            jac[:, j, 21 + j] = y[:, j] @ t
+        info += np.einsum("j,njp,njq->pq", (k_true / NOISE) ** 2, jac, jac)
+    bound = np.sqrt(np.diag(np.linalg.inv(info)))
+    ratio = np.r_[result.estimate.std, result.torque_constants.std / k_true**2] / bound
+    assert np.all((ratio > 0.8) & (ratio < 1.2)), np.round(ratio, 3)
