@@ -216,6 +216,7 @@ def test_write_csv_round_trip_is_exact(tmp_path, name):
     write_csv(tmp_path / name, cols, finite=True)
     back = read_table_columns(tmp_path / name, ["t", "x", "y"])
     assert list(back) == ["t", "x", "y"]
+    assert all(v.flags.writeable for v in back.values())  # callers may edit them in place
     for k in cols:
         np.testing.assert_array_equal(back[k], cols[k])
         assert np.array_equal(np.signbit(back[k]), np.signbit(cols[k]))  # -0.0 stays -0.0

@@ -233,6 +233,12 @@ def _csv_header(data: bytes) -> tuple[list[str], list[str]] | None:
     return raw, [h.strip() for h in raw]
 
 
+def _writable(values: np.ndarray) -> np.ndarray:
+    """A column as a writable float64 array of its own (Arrow's zero-copy views are read-only)."""
+    values = np.asarray(values, dtype=np.float64)
+    return values if values.flags.writeable else values.copy()
+
+
 def _read_csv_arrow(path: Path, required: Sequence[str],
                     optional: Sequence[str]) -> dict[str, np.ndarray] | None:
     """The columns of a clean numeric CSV file parsed by pyarrow, or None whenever anything is
@@ -274,7 +280,7 @@ def _read_csv_arrow(path: Path, required: Sequence[str],
         column = table[key]
         if column.null_count:
             return None
-        values = np.ascontiguousarray(column.to_numpy(), dtype=np.float64)
+        values = _writable(column.to_numpy())
         if name in checked and not np.isfinite(values).all():
             return None
         columns[name] = values
@@ -372,7 +378,7 @@ def read_parquet_columns(path: str | os.PathLike, required: Sequence[str],
         if name in checked and column.null_count:
             row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
             raise InputError(f"{path}: line {row + 2}, column {name}: no value (null)")
-        values = np.asarray(column.to_numpy(), dtype=np.float64)
+        values = _writable(column.to_numpy())
         if name in checked:
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size:
