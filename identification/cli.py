@@ -55,6 +55,8 @@ def _identify(args) -> int:
     if args.mass_prior is not None:
         mass_prior_std(robot, args.mass_prior, floor)  # bad values: fail before reading the log
     constants = _torque_constants(args)
+    if args.payload_com is not None and args.payload_added is None:
+        raise InputError("--payload-com needs --payload-added (the added masses)")
     if args.more_logs or args.payload_added is not None or args.validate is not None:
         result = _identify_several(args, robot, constants)
     else:
@@ -111,8 +113,9 @@ def _identify(args) -> int:
     segments = result.segments
     if len(segments) > 1 or any(s.jittered for s in segments):
         print(f"{len(segments)} segment(s) between gaps, each filtered alone:")
+        several = len({seg.source for seg in segments}) > 1
         for k, seg in enumerate(segments):
-            print(f"  segment {k + 1}: {seg.text()}")
+            print(f"  segment {k + 1}: {seg.source + ': ' if several else ''}{seg.text()}")
     if result.offsets is not None:
         print(f"force offsets: {result.offsets.text()}")
     if result.robust is not None:
@@ -207,7 +210,8 @@ def _identify_several(args, robot, constants):
                          max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
                          currents=unknown, nominal_constants=None if constants is None
                          else constants.nominal, mass_prior=args.mass_prior,
-                         mass_prior_floor=args.mass_prior_floor, robust=args.robust)
+                         mass_prior_floor=args.mass_prior_floor, robust=args.robust,
+                         payload_com=args.payload_com)
 
 
 CHUNK_BYTES_PER_SAMPLE = 4 * 8 * 6 * 21
@@ -285,6 +289,11 @@ def register(subparsers) -> None:
                    help="known payload mass added in each log [kg], one value per log in their "
                    "order (0: the robot file's payload); the fit identifies the robot file's "
                    "configuration")
+    p.add_argument("--payload-com", type=float, nargs="+", default=None, metavar="M",
+                   help="with --payload-added: the centre of mass of each log's added payload, "
+                   "x y z [m] in the platform frame from its centre, three values per log (0 0 0: "
+                   "at the centre, as without this option); the added payload is a point mass "
+                   "there")
     p.add_argument("--validate", default=None, metavar="LOG",
                    help="with several logs: hold out this whole log for validation (default: "
                    "the last --holdout of each log)")

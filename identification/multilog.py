@@ -70,7 +70,8 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
                   chunk_size: int = DEFAULT_CHUNK_SIZE, max_jitter: float | None = None,
                   max_gap: float | None = None, offsets: bool = False,
                   currents: bool = False, nominal_constants=None, mass_prior: float | None = None,
-                  mass_prior_floor: float | None = None, robust: str = "none"):
+                  mass_prior_floor: float | None = None, robust: str = "none",
+                  payload_com=None):
     """Identify masses and friction from several logs (sequence of :class:`.log.MotionLog`).
 
     payload_added: None or one added payload mass [kg] per log (>= 0 or negative for a removed
@@ -79,6 +80,12 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     :class:`.pipeline.Identification` (``source`` names the logs, ``samples_*`` summed over
     them, ``segments`` of all logs in order, ``plot`` empty). Raises :class:`InputError` for a
     payload list whose length does not match the logs or a bad ``validate``.
+
+    payload_com: None (every added payload at the platform centre o, the lumped model's payload
+    point) or, per log, None or the added payload's centre of mass [3] (m, platform frame, from
+    o; also a flat list of 3 values per log): that log's forces less those of a point mass
+    ``payload_added`` at that point (:mod:`.known_payload`) are fitted as the robot file's
+    configuration.
 
     mass_prior, mass_prior_floor: the Gaussian mass prior of :func:`.pipeline.identify`, on the
     summed normal equations. robust: "none", "huber" or "auto" as in :func:`.pipeline.identify`:
@@ -122,6 +129,11 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         raise InputError("--validate needs at least two logs (one to fit, one to validate)")
     if not 0.0 <= holdout < 1.0:
         raise InputError(f"holdout must be in [0, 1), got {holdout}")
+    from .known_payload import check_payload_com, known_payload_forces
+
+    coms = check_payload_com(payload_com, len(logs))
+    if payload_com is not None and payload_added is None:
+        raise InputError("--payload-com needs --payload-added (the added masses)")
     floor = DEFAULT_MASS_PRIOR_FLOOR if mass_prior_floor is None else mass_prior_floor
     prior_std = None if mass_prior is None else mass_prior_std(robot, mass_prior, floor)
     if currents:
@@ -129,6 +141,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
 
         check_scale_fixed(payload_added, ", ".join(log.source for log in logs))
         for what, given in (("force offsets (--offsets)", offsets),
+                            ("--payload-com", payload_com is not None),
                             ("a mass prior (--mass-prior)", mass_prior is not None),
                             ("--robust huber", robust == "huber")):
             if given:
@@ -150,8 +163,15 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         rates.append(log.sample_rate)
         cutoffs.append(states.cutoff)
         idx = states.index
+        forces = log.forces[idx]
+        dm = float(added[k])
+        if coms[k] is not None:  # the known body's forces off the log: the file's configuration
+            forces = forces - known_payload_forces(
+                robot, states.positions, states.velocities, states.accelerations, dm, coms[k],
+                chunk_size=chunk_size, index=idx, source=log.source)
+            dm = 0.0
         arrays = (log.times[idx], states.positions, states.velocities, states.accelerations,
-                  log.forces[idx])
+                  forces)
         n = idx.size
         n_fit = 0 if validate == k else (n if validate is not None else int(round((1 - share) * n)))
         for part, lo, hi in ((fits, 0, n_fit), (vals, n_fit, n)):
@@ -164,13 +184,12 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
                 normal, _ = accumulate_kept(robot, *(a[lo:hi] for a in arrays), index=idx[lo:hi],
                                             offsets=offsets, chunk_size=chunk_size,
                                             source=log.source)
-                part.append(shift_known(normal, PAYLOAD_COLUMN, float(added[k])))
+                part.append(shift_known(normal, PAYLOAD_COLUMN, dm))
                 if robust != "none":
                     from .robust import Part
 
                     (fit_parts if part is fits else val_parts).append(Part(
-                        tuple(a[lo:hi] for a in arrays[1:]), idx[lo:hi], float(added[k]),
-                        log.source))
+                        tuple(a[lo:hi] for a in arrays[1:]), idx[lo:hi], dm, log.source))
     fit = add(fits)
     if fit.count < MIN_FIT_SAMPLES:
         raise InputError(f"logs too short: {fit.count} samples to fit, at least {MIN_FIT_SAMPLES}")
@@ -218,4 +237,8 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         samples_fit=fit.count, samples_validation=n_val, decimate=1, plot={}, source=source,
         mass_prior=mass_prior, mass_prior_floor=None if mass_prior is None else floor,
         segments=tuple(segments), offsets=offset_est, robust=robust_fit,
-        torque_constants=constants)
+        torque_constants=constants, logs=tuple(log.source for log in logs),
+        payload_added=None if payload_added is None else tuple(float(a) for a in added),
+        payload_com=None if payload_com is None else tuple(
+            None if c is None else tuple(float(x) for x in c) for c in coms),
+        validated=None if validate is None else logs[validate].source)

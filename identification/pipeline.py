@@ -226,6 +226,14 @@ class Identification:
     """:class:`identification.currents.ForceConstants` of a current log: identified
     (:func:`identification.multilog.identify_logs` with ``currents=True``) or given (set by
     ``ttrs identify --currents``)."""
+    logs: tuple = ()
+    """The names of the logs fitted together (:func:`identification.multilog.identify_logs`)."""
+    payload_added: tuple | None = None
+    """Known added payload mass per log [kg] (None: not given)."""
+    payload_com: tuple | None = None
+    """Per log None (at the platform centre) or the added payload's centre of mass (x, y, z) [m]."""
+    validated: str | None = None
+    """The log held out whole for validation (None: the last holdout of each log)."""
 
 
 def identify(

@@ -130,6 +130,22 @@ def real_log_tables(result: Identification) -> list[str]:
     the outliers of a robust fit by log, line and channel, the force constants of a current
     log). Tables without content are left out (segments are always listed)."""
     lines = []
+    if result.logs:
+        lines += [
+            "[identification.logs]",
+            "note = \"logs fitted together (normal equations summed); payload_added_kg: the known "
+            "payload mass added in each log (entered through the known term); payload_com_m: its "
+            "centre of mass (platform frame, from the platform centre; nan: at the centre)\"",
+            f"names = {_strings(result.logs)}",
+        ]
+        if result.payload_added is not None:
+            lines.append(f"payload_added_kg = {_value(result.payload_added)}")
+        if result.payload_com is not None:
+            lines.append("payload_com_m = [" + ", ".join(
+                _value([np.nan] * 3 if c is None else c) for c in result.payload_com) + "]")
+        if result.validated is not None:
+            lines.append(f"validation_log = {json.dumps(result.validated)}")
+        lines.append("")
     seg = result.segments
     if seg:
         lines += [
@@ -210,6 +226,15 @@ def real_log_markdown(result: Identification) -> list[str]:
     """Markdown lines on segments, offsets, outliers and force constants (see
     :func:`real_log_tables`)."""
     out = []
+    if result.logs:
+        added = result.payload_added or (0.0,) * len(result.logs)
+        coms = result.payload_com or (None,) * len(result.logs)
+        out += ["Logs fitted together:", ""]
+        for name, dm, com in zip(result.logs, added, coms, strict=True):
+            where = "" if com is None else f" at ({', '.join(f'{x:g}' for x in com)}) m"
+            held = " (held out whole for validation)" if name == result.validated else ""
+            out.append(f"- {name}: added payload {dm:g} kg{where}{held}")
+        out.append("")
     seg = result.segments
     if seg:
         several = len({s.source for s in seg}) > 1

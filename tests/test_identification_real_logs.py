@@ -373,13 +373,6 @@ def test_cli_two_payload_experiment(two_payloads, truth, tmp_path, capsys):
 
     assert run("--payload-added", "0", "0.5", "--validate", paths[1]) == 0
     assert "held out" in capsys.readouterr().out
-    # a report and a mass prior with several logs
-    assert run("--payload-added", "0", "0.5", "--mass-prior", "0.2", "--report",
-               str(tmp_path / "report")) == 0
-    summary = (tmp_path / "report" / "summary.md").read_text()
-    assert "Mass prior: Gaussian" in summary and (tmp_path / "report" / "parameters.png").exists()
-    assert summary.count(paths[0]) >= 2 and summary.count(paths[1]) >= 2  # title, segment rows
-    assert "prior_std" in _toml(tmp_path / "id.toml")["identification"]
     robot = tj.load_robot(tmp_path / "id.toml")
     try:
         import tomllib
@@ -677,3 +670,64 @@ def test_force_constants_std_at_the_cramer_rao_bound(two_payloads, clean, truth)
     bound = np.sqrt(np.diag(np.linalg.inv(info)))
     ratio = np.r_[result.estimate.std, result.torque_constants.std / k_true**2] / bound
     assert np.all((ratio > 0.8) & (ratio < 1.2)), np.round(ratio, 3)
+
+
+@pytest.mark.slow
+def test_cli_several_logs_with_report_mass_prior_and_payload_com(two_payloads, tmp_path):
+    from ttrs_jax.io import write_csv
+
+    paths = []
+    for name, log in zip(("light", "heavy"), two_payloads, strict=True):
+        cols = {"t": log.times}
+        cols.update({f"q{j + 1}": log.joints[:, j] for j in range(6)})
+        cols.update({f"Q{j + 1}": log.forces[:, j] for j in range(6)})
+        paths.append(tmp_path / f"{name}.csv")
+        write_csv(paths[-1], cols, fmt="%.10g")
+    tj.save_robot(tj.paper_robot(), tmp_path / "robot.toml")
+    assert _cli(tmp_path, paths, "--payload-added", "0", "0.5", "--payload-com", *["0"] * 6,
+                "--mass-prior", "0.2", "--report", str(tmp_path / "report")) == 0
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    assert "Mass prior: Gaussian" in summary and (tmp_path / "report" / "parameters.png").exists()
+    assert summary.count(str(paths[0])) >= 3 and summary.count(str(paths[1])) >= 3  # title, logs, segments
+    record = _toml(tmp_path / "id.toml")["identification"]
+    assert "prior_std" in record and record["logs"]["payload_added_kg"] == [0.0, 0.5]
+    assert record["logs"]["names"] == [str(p) for p in paths]
+    with pytest.raises(InputError, match="--payload-com needs --payload-added"):
+        _cli(tmp_path, paths, "--payload-com", *["0"] * 6)
+    with pytest.raises(InputError, match=r"--payload-com has 3 value\(s\) for 2 log\(s\)"):
+        _cli(tmp_path, paths, "--payload-added", "0", "0.5", "--payload-com", "0", "0", "0")
+
+
+@pytest.mark.slow
+def test_known_added_payload_off_the_platform_centre(two_payloads, clean, truth):
+    from identification.known_payload import point_mass_pi
+    from identification.multilog import identify_logs
+    from identification.payload_inertia import payload_regressor_from_joints
+
+    light, heavy = two_payloads
+    # c = 0 through the continuous-mass model is the lumped point mass at o (the known term)
+    at_o = identify_logs([light, heavy], tj.paper_robot(), payload_added=[0.0, 0.5],
+                         payload_com=[0.0] * 6)
+    plain = identify_logs([light, heavy], tj.paper_robot(), payload_added=[0.0, 0.5])
+    np.testing.assert_allclose(at_o.estimate.theta, plain.estimate.theta, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(at_o.estimate.std, plain.estimate.std, rtol=1e-7)
+    # 0.5 kg added 6 cm off the centre: the exact forces of that body (the light log's truth
+    # plus the body's, exact joint states), fresh noise
+    com = np.array([0.06, -0.04, 0.03])
+    exact = clean[1]
+    yp = jax.jit(jax.vmap(payload_regressor_from_joints, (None, 0, 0, 0)))(
+        truth, exact["joints"], exact["qd"], exact["qdd"])
+    forces = (exact["forces"] + np.asarray(yp) @ point_mass_pi(0.5, com)
+              + NOISE * np.random.default_rng(18).standard_normal(exact["forces"].shape))
+    off = MotionLog(light.times, light.joints, forces, None, "off-centre")
+    result = identify_logs([light, off], tj.paper_robot(), payload_added=[0.0, 0.5],
+                           payload_com=[0, 0, 0, *com])
+    assert result.estimate.unidentifiable == ()
+    _within(result, truth)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
+    assert result.payload_com == ((0.0, 0.0, 0.0), tuple(com))
+    # the body taken at the centre: the moment of its weight is unexplained
+    blind = identify_logs([light, off], tj.paper_robot(), payload_added=[0.0, 0.5])
+    assert np.max(blind.validation_rms) > 1.5 * NOISE
+    with pytest.raises(InputError, match=r"--payload-com has 3 value\(s\) for 2 log\(s\)"):
+        identify_logs([light, off], tj.paper_robot(), payload_added=[0.0, 0.5], payload_com=com)
