@@ -185,11 +185,9 @@ def _identify_several(args, robot, constants):
     from .multilog import identify_logs
     from .regressor import DEFAULT_CHUNK_SIZE
 
-    for option, given in (("--payload-inertia", args.payload_inertia),
-                          ("--decimate", args.decimate != 1)):
-        if given:
-            raise InputError(f"{option} is not available with several logs, --payload-added or "
-                             "--validate (yet)")
+    if args.payload_inertia:
+        raise InputError("--payload-inertia is not available with several logs, --payload-added "
+                         "or --validate (yet)")
     from pathlib import Path
 
     paths = [args.log, *args.more_logs]
@@ -211,7 +209,7 @@ def _identify_several(args, robot, constants):
                          currents=unknown, nominal_constants=None if constants is None
                          else constants.nominal, mass_prior=args.mass_prior,
                          mass_prior_floor=args.mass_prior_floor, robust=args.robust,
-                         payload_com=args.payload_com)
+                         payload_com=args.payload_com, decimate=args.decimate)
 
 
 CHUNK_BYTES_PER_SAMPLE = 4 * 8 * 6 * 21

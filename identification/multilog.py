@@ -71,7 +71,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
                   max_gap: float | None = None, offsets: bool = False,
                   currents: bool = False, nominal_constants=None, mass_prior: float | None = None,
                   mass_prior_floor: float | None = None, robust: str = "none",
-                  payload_com=None):
+                  payload_com=None, decimate: int = 1):
     """Identify masses and friction from several logs (sequence of :class:`.log.MotionLog`).
 
     payload_added: None or one added payload mass [kg] per log (>= 0 or negative for a removed
@@ -85,7 +85,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     point) or, per log, None or the added payload's centre of mass [3] (m, platform frame, from
     o; also a flat list of 3 values per log): that log's forces less those of a point mass
     ``payload_added`` at that point (:mod:`.known_payload`) are fitted as the robot file's
-    configuration.
+    configuration. decimate: every D-th kept sample of each log, as in :func:`.pipeline.identify`.
 
     mass_prior, mass_prior_floor: the Gaussian mass prior of :func:`.pipeline.identify`, on the
     summed normal equations. robust: "none", "huber" or "auto" as in :func:`.pipeline.identify`:
@@ -114,6 +114,8 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     from .segments import DEFAULT_MAX_JITTER, segment_states
 
     check_method(robust)
+    if not (isinstance(decimate, int) and decimate >= 1):
+        raise InputError(f"decimate must be an integer >= 1, got {decimate}")
     logs = list(logs)
     if not logs:
         raise InputError("no log given")
@@ -162,16 +164,17 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         segments += list(states.segments)
         rates.append(log.sample_rate)
         cutoffs.append(states.cutoff)
-        idx = states.index
+        idx = states.index[::decimate]  # raw forces with the filtered states (pipeline doc)
+        q_f, qd, qdd = (x[::decimate] for x in (states.positions, states.velocities,
+                                                 states.accelerations))
         forces = log.forces[idx]
         dm = float(added[k])
         if coms[k] is not None:  # the known body's forces off the log: the file's configuration
-            forces = forces - known_payload_forces(
-                robot, states.positions, states.velocities, states.accelerations, dm, coms[k],
-                chunk_size=chunk_size, index=idx, source=log.source)
+            forces = forces - known_payload_forces(robot, q_f, qd, qdd, dm, coms[k],
+                                                   chunk_size=chunk_size, index=idx,
+                                                   source=log.source)
             dm = 0.0
-        arrays = (log.times[idx], states.positions, states.velocities, states.accelerations,
-                  forces)
+        arrays = (log.times[idx], q_f, qd, qdd, forces)
         n = idx.size
         n_fit = 0 if validate == k else (n if validate is not None else int(round((1 - share) * n)))
         for part, lo, hi in ((fits, 0, n_fit), (vals, n_fit, n)):
@@ -234,7 +237,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     return Identification(
         estimate=est, prior=robot, robot=identified, validation_rms=validation_rms,
         sample_rate=float(np.median(rates)), cutoff=float(np.median(cutoffs)),
-        samples_fit=fit.count, samples_validation=n_val, decimate=1, plot={}, source=source,
+        samples_fit=fit.count, samples_validation=n_val, decimate=decimate, plot={}, source=source,
         mass_prior=mass_prior, mass_prior_floor=None if mass_prior is None else floor,
         segments=tuple(segments), offsets=offset_est, robust=robust_fit,
         torque_constants=constants, logs=tuple(log.source for log in logs),

@@ -604,6 +604,12 @@ def test_several_logs_sum_the_normal_equations_also_with_a_mass_prior(two_payloa
     np.testing.assert_allclose(two.estimate.theta, one.estimate.theta, rtol=1e-8, atol=1e-12)
     np.testing.assert_allclose(two.estimate.std, one.estimate.std, rtol=1e-8)
     assert two.estimate.prior_dominated == one.estimate.prior_dominated
+    # decimation: every other kept sample of each log (2880 kept: the same samples as one log's)
+    one = identify(_joined(light, heavy), tj.paper_robot(), holdout=0.0, decimate=2)
+    two = identify_logs([light, heavy], tj.paper_robot(), holdout=0.0, decimate=2)
+    assert two.samples_fit == one.samples_fit == 2880 and two.decimate == 2
+    np.testing.assert_allclose(two.estimate.theta, one.estimate.theta, rtol=1e-8, atol=1e-12)
+    np.testing.assert_allclose(two.estimate.std, one.estimate.std, rtol=1e-8)
 
 
 @pytest.mark.slow
