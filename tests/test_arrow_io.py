@@ -329,3 +329,26 @@ def test_import_does_not_load_pyarrow():
     probe = "import sys, ttrs_jax, ttrs_jax.io, identification.log; print('pyarrow' in sys.modules)"
     done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "False", done.stderr
+
+
+@pytest.mark.parametrize("name", ["s.csv", "s.parquet"])
+def test_write_table_mixed_columns(tmp_path, name):
+    """write_table (a summary with a text column, e.g. optimize timing --paths --out): empty cells
+    for None, text quoted where needed, the same file names decide the format."""
+    import csv
+
+    import pyarrow.parquet as pq
+
+    cols = {"path": np.arange(3), "peak": [1.5, None, 1 / 3], "feasible": np.array([1, 0, 1]),
+            "reason": ["ok", 'out of reach of rod 1, "far"', "ok"]}
+    tio.write_table(tmp_path / name, cols)
+    if name.endswith(".csv"):
+        with open(tmp_path / name, newline="") as f:
+            rows = list(csv.reader(f))
+        assert rows == [["path", "peak", "feasible", "reason"], ["0", "1.5", "1", "ok"],
+                        ["1", "", "0", 'out of reach of rod 1, "far"'], ["2", repr(1 / 3), "1", "ok"]]
+    else:
+        table = pq.read_table(tmp_path / name)
+        assert table.column_names == list(cols) and table["peak"].to_pylist() == cols["peak"]
+        assert table["reason"].to_pylist() == cols["reason"] and table["path"].to_pylist() == [0, 1, 2]
+    assert [p.name for p in tmp_path.iterdir()] == [name]

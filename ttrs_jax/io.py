@@ -487,9 +487,20 @@ def write_csv(path: str | os.PathLike, columns: dict[str, np.ndarray], fmt: str 
         raise ValueError(f"write_csv: columns of unequal length ({sizes})")
     if digits is not None:
         arrays = [round_significant(a, digits) for a in arrays]
+    write_table(path, dict(zip(names, arrays, strict=True)))
+
+
+def write_table(path: str | os.PathLike, columns: dict[str, Sequence]) -> None:
+    """Write equal-length columns of any type pyarrow takes (float, integer or bool arrays,
+    lists of str; None is an empty cell / a null) as Parquet when ``path`` names one
+    (:func:`is_parquet`), else as a CSV file with a header row, atomically
+    (:func:`atomic_output`). Floats are written exactly (the shortest text that reads back to
+    the same double); text is quoted only where a cell needs it. :func:`write_csv` is this for
+    float64 columns, with its checks."""
     import pyarrow as pa
 
-    table = pa.table(dict(zip(names, arrays, strict=True)))
+    names = list(columns)
+    table = pa.table({n: pa.array(columns[n]) for n in names})
     with atomic_output(path) as tmp:
         if is_parquet(path):
             import pyarrow.parquet as pq
