@@ -46,6 +46,13 @@ CASES = {
     "NaN text": (_table_text(POSE, _GOOD_ROWS + [["0.3", "0", "NaN", "0.5", "0", "0", "0"]]).encode(), POSE),
     "inf": (_table_text(POSE, _GOOD_ROWS + [["0.3", "0", "0", "inf", "0", "0", "0"]]).encode(), POSE),
     "-Infinity": (_table_text(POSE, _GOOD_ROWS + [["0.3", "0", "0", "-Infinity", "0", "0", "0"]]).encode(), POSE),
+    "nan after a blank line": (b"t,X\n0,1\n\n1,2\n2,nan\n", ["t", "X"]),
+    "nan, blank lines at the end": (b"t,X\n0,1\n1,nan\n\n\n", ["t", "X"]),
+    "nan, CRLF": (b"t,X\r\n0,1\r\n1,2\r\n2,nan\r\n", ["t", "X"]),
+    "inf, CR only, no final line end": (b"t,X\r0,1\r1,2\r2,-inf", ["t", "X"]),
+    "nan, mixed line ends": (b"t,X\r\n0,1\n1,2\r2,nan\n", ["t", "X"]),
+    "nan in two columns": (b"t,X,Y\n0,1,2\n1,2,nan\n2,nan,3\n", ["t", "X", "Y"]),
+    "nan in an extra column first": (b"t,W,X\n0,nan,2\n1,2,inf\n", ["t", "X"]),
     "1e400": (_table_text(POSE, _GOOD_ROWS + [["0.3", "0", "0", "1e400", "0", "0", "0"]]).encode(), POSE),
     "string": (_table_text(POSE, [["0", "0", "0", "abc", "0", "0", "0"]]).encode(), POSE),
     "all strings": (_table_text(LOG, [["x"] * len(LOG)]).encode(), LOG),
@@ -103,6 +110,16 @@ def test_arrow_and_careful_reader_agree(tmp_path, case):
         for name in careful:
             assert arrow[name].dtype == np.float64
             np.testing.assert_array_equal(arrow[name], careful[name])
+
+
+def test_non_finite_values_are_worded_without_the_careful_reader(tmp_path, monkeypatch):
+    """A NaN in a long log (a logger's dropout) is named from Arrow's arrays when the rows are
+    one per line; the message is the careful reader's (compared above)."""
+    data, required = CASES["nan, CRLF"]
+    (tmp_path / "c.csv").write_bytes(data)
+    monkeypatch.setattr(tio, "read_csv_careful", None)
+    with pytest.raises(InputError, match=r"c.csv: line 4, column X: value is nan$"):
+        read_table_columns(tmp_path / "c.csv", required)
 
 
 def test_missing_file_and_folder_messages_agree(tmp_path):

@@ -215,10 +215,10 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
     return read_table_columns(path, required)
 
 
-def _csv_header(data: bytes) -> tuple[list[str], list[str]] | None:
-    """(names as written, names stripped) of the first line of a CSV file's bytes, a UTF-8
-    byte-order mark skipped; None when that line is blank, not UTF-8 or spans lines (an odd
-    number of quotes)."""
+def _csv_header(data: bytes) -> list[str] | None:
+    """The column names (stripped) on the first line of a CSV file's bytes, a UTF-8 byte-order
+    mark skipped; None when that line is blank, not UTF-8 or spans lines (an odd number of
+    quotes)."""
     ends = [i for i in (data.find(b"\n"), data.find(b"\r")) if i >= 0]
     line = data[:min(ends)] if ends else data
     if line.count(b'"') % 2:
@@ -229,8 +229,7 @@ def _csv_header(data: bytes) -> tuple[list[str], list[str]] | None:
         return None
     if not text.strip():
         return None
-    raw = next(csv.reader([text]))
-    return raw, [h.strip() for h in raw]
+    return [h.strip() for h in next(csv.reader([text]))]
 
 
 def _writable(values: np.ndarray) -> np.ndarray:
@@ -252,10 +251,9 @@ def _read_csv_arrow(path: Path, required: Sequence[str],
         data = path.read_bytes()
     except OSError:
         return None
-    header = _csv_header(data)
-    if header is None:
+    names = _csv_header(data)
+    if names is None:
         return None
-    raw, names = header
     checked = list(required) + [c for c in optional if c in names]
     if len(set(names)) != len(names) or any(c not in names for c in required):
         return None
@@ -282,9 +280,24 @@ def _read_csv_arrow(path: Path, required: Sequence[str],
             return None
         values = _writable(column.to_numpy())
         if name in checked and not np.isfinite(values).all():
-            return None
+            return _raise_not_finite(path, data, table.num_rows, name, values)
         columns[name] = values
     return columns
+
+
+def _raise_not_finite(path: Path, data: bytes, rows: int, name: str, values: np.ndarray) -> None:
+    """Raise :func:`read_csv_careful`'s error for the first NaN or inf of column ``name`` (the
+    first checked column, in header order, that has one) when every row of the file is on its
+    own line (no blank lines: data row i is line i + 2); else return None (the careful reader
+    counts the lines)."""
+    ends = {b: data.count(b) for b in (b"\n", b"\r")}
+    if ends[b"\n"] and ends[b"\r"] and data.count(b"\r\n") != ends[b"\n"]:
+        return None  # mixed line ends: leave them to the csv module
+    lines = max(ends.values()) + (0 if data.endswith((b"\n", b"\r")) else 1)
+    if lines != rows + 1:
+        return None
+    i = int(np.flatnonzero(~np.isfinite(values))[0])
+    raise InputError(f"{path}: line {i + 2}, column {name}: value is {values[i]}")
 
 
 def read_csv_careful(path: str | os.PathLike, required: Sequence[str],
