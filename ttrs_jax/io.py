@@ -1,9 +1,10 @@
-"""File input/output at the eager boundary: CSV tables, atomic writes, clear errors.
+"""File input/output at the eager boundary: CSV and Parquet tables, atomic writes, clear errors.
 
 Nothing here runs inside jit. Every problem with a user's file raises :class:`InputError` with a
 one-line message naming the file, the column or the sample; the CLI turns it into a non-zero exit.
 Output files are written through a temporary file and a rename, so a failure never leaves a
-partial file behind.
+partial file behind. Tables are read and written by Apache Arrow (pyarrow, imported only inside
+the functions that need it: ``import ttrs_jax`` does not load it).
 """
 
 from __future__ import annotations
@@ -197,10 +198,11 @@ def read_table_columns(path: str | os.PathLike, required: Sequence[str],
     Both must be named once and hold finite numbers. A CSV file is parsed by Apache Arrow
     (multi-threaded); whenever Arrow fails or its result is not plainly clean (a cell Arrow cannot
     read as a number, a quote character after the header, a blank first line, a duplicated
-    column name, a NaN or inf in a checked column, no pyarrow), the file is read again by
-    :func:`read_csv_careful`, which returns the same arrays or raises its one-line error naming
-    the file, line and column. Extra CSV columns are kept (a cell that is not a number is NaN
-    there); see :func:`read_parquet_columns` for Parquet.
+    column name, no pyarrow), the file is read again by :func:`read_csv_careful`, which returns
+    the same arrays or raises its one-line error naming the file, line and column. A NaN or inf
+    in a checked column gets that reader's message from Arrow's arrays when every row is on its
+    own line, else from the careful reader too. Extra CSV columns are kept (a cell that is not a
+    number is NaN there); see :func:`read_parquet_columns` for Parquet.
     """
     if is_parquet(path):
         return read_parquet_columns(path, required, optional)
