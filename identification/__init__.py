@@ -26,6 +26,7 @@ _EXPORTS = {
         "payload_regressor",
         "pi_from_body",
     ),
+    ".multilog": ("identify_logs",),
     ".pipeline": ("Identification", "identify"),
     ".regressor": ("NormalEquations", "accumulate", "actuator_forces", "regressor"),
     ".report": (

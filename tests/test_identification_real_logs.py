@@ -463,10 +463,18 @@ def test_force_constants_identified_with_a_known_added_payload(two_payloads, tru
     k_true = 10.0 * (1.0 + 0.1 * np.random.default_rng(14).uniform(-1.0, 1.0, 6))
     logs = [MotionLog(log.times, log.joints, log.forces / k_true, None, log.source)
             for log in two_payloads]  # currents [A]; the force noise 0.2 N is 0.02 A
-    result = identify_logs(logs, tj.paper_robot(), payload_added=[0.0, 0.5], currents=True)
+    result = identify_logs(logs, tj.paper_robot(), payload_added=[0.0, 0.5], currents=True,
+                           nominal_constants=np.full(6, 10.0))
     k = result.torque_constants
     z = (k.values - k_true) / k.std
     assert np.all(np.abs(z) < 4.0), z
+    np.testing.assert_allclose(k.ratio, k.values / 10.0, rtol=1e-15)  # against the nominal ones
+    assert abs(k.scale - np.prod(k_true / 10.0) ** (1 / 6)) < 4 * np.max(k.std) / 10.0
+    from identification.report import identification_table
+
+    record = _toml_text(identification_table(result))["identification"]["torque_constants"]
+    np.testing.assert_allclose(record["std"], k.std, rtol=1e-15)
+    assert record["nominal"] == [10.0] * 6 and "identified" in record["origin"]
     assert np.all(k.std / k_true < 0.01)  # the 0.5 kg fixes the scale to better than 1 %
     assert result.estimate.unidentifiable == ()
     _within(result, truth)
@@ -675,7 +683,7 @@ def test_force_constants_std_at_the_cramer_rao_bound(two_payloads, clean, truth)
         info += np.einsum("j,njp,njq->pq", (k_true / NOISE) ** 2, jac, jac)
     bound = np.sqrt(np.diag(np.linalg.inv(info)))
     ratio = np.r_[result.estimate.std, result.torque_constants.std / k_true**2] / bound
-    assert np.all((ratio > 0.8) & (ratio < 1.2)), np.round(ratio, 3)
+    assert np.all((ratio > 0.9) & (ratio < 1.1)), np.round(ratio, 3)  # 0.99-1.01 measured
 
 
 @pytest.mark.slow
