@@ -10,6 +10,7 @@ import pytest
 import trajopt as to
 import ttrs_jax as tj
 from trajopt import reachability as reach
+from trajopt.batch_timing import fast_path_dynamics
 from trajopt.path_dynamics import frictionless, path_dynamics
 from trajopt.sampling import sample_solution
 from ttrs_jax.errors import InputError
@@ -87,12 +88,40 @@ def test_minimum_peak_matches_ipopt(robot, name, path):
     fast = to.minimize_peak(robot, path, duration, (1, 2, 3), nodes=200)
     ref = to.minimize_peak(robot, path, duration, (1, 2, 3), nodes=200, method="ipopt")
     assert fast.peak == pytest.approx(ref.peak, rel=1e-4)
+    assert fast.iterations <= 6  # minimum-time solves of the secant search
     assert fast.duration == pytest.approx(duration, rel=1e-9)
     assert fast.time_multiplier == pytest.approx(ref.time_multiplier, rel=1e-2)
     # the 1 kHz motion lasts exactly T and stays within O(ds^2) of the peak
     out = sample_solution(robot, path, fast)
     assert out.t[-1] == duration
     assert out.peak((1, 2, 3)) < fast.peak * (1 + 1e-3)
+
+
+def test_minimum_peak_without_gravity_is_the_scaled_minimum_time(robot):
+    """Without gravity the forces scale with b, so the peak at duration T is exactly
+    Q_max (T_min / T)^2 for the minimum time T_min at Q_max: the secant search needs three solves."""
+    weightless = robot.replace(gravity=0.0)
+    fastest = to.minimize_time(weightless, HELIX, LIMITS, nodes=80)
+    for stretch in (1.1, 2.5):
+        sol = to.minimize_peak(weightless, HELIX, stretch * fastest.duration, nodes=80)
+        assert sol.peak == pytest.approx(8.0 / stretch**2, rel=1e-9)
+        np.testing.assert_allclose(sol.b, fastest.b / stretch**2, rtol=1e-7, atol=1e-12)
+        assert sol.iterations <= 3
+
+
+def test_minimum_peak_search_vmaps_over_durations_and_limits(robot):
+    m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 40))
+    durations = jnp.asarray([3.0, 4.0, 2.0])
+    q_max = jnp.asarray([[np.inf] * 3, [8.0] * 3, [6.0] * 3])  # the last: 2 s is too short
+    batch = jax.jit(jax.vmap(reach.minimum_peak_scaling, (None, None, None, None, 0, 0, None)))
+    out = batch(m, c, g, jnp.ones(3), q_max, durations, 10.0)
+    one = jax.jit(reach.minimum_peak_scaling)
+    for i in range(2):
+        single = one(m, c, g, jnp.ones(3), q_max[i], durations[i], 10.0)
+        assert float(out.peak[i]) == pytest.approx(float(single.peak), rel=1e-12)
+        assert bool(out.feasible[i]) and bool(out.converged[i])
+    assert not bool(out.feasible[2]) and float(out.duration_at_limits[2]) > 2.0
+    assert np.all(np.isfinite(np.asarray(out.b)))
 
 
 def test_same_rows_give_toppras_profile(robot):
@@ -125,10 +154,30 @@ def test_batch_equals_a_loop_of_single_paths(robot):
         to.minimize_time(robot, paths[2], limits[2], nodes=40)
 
 
+def test_batch_minimum_peak_equals_single_paths(robot):
+    """batch_minimize_peak (closed-form coefficients, per-path durations and limits) against
+    minimize_peak path by path; a duration too short for its limits is reported, not raised."""
+    paths = [to.spline_path(_waypoints(i)) for i in range(3)]
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+    durations = np.array([3.0, 4.0, 0.5])
+    limits = np.array([[np.inf] * 3, [8.0] * 3, [8.0] * 3])
+    out = to.batch_minimize_peak(robot, stacked, durations, force_limits=limits, nodes=40)
+    for i in range(2):
+        single = to.minimize_peak(robot, paths[i], durations[i], nodes=40,
+                                  force_limits=None if i == 0 else limits[i])
+        assert out.peak[i] == pytest.approx(single.peak, rel=1e-10)
+        assert out.duration[i] == pytest.approx(durations[i], rel=1e-12)
+        np.testing.assert_allclose(out.b[i], single.b, rtol=1e-8, atol=1e-12)
+    assert out.feasible.tolist() == [True, True, False] and out.valid.all()
+    assert out.reasons()[:2] == ["ok", "ok"] and "too short" in out.reasons()[2]
+    with pytest.raises(to.TimingError, match="too short"):
+        to.minimize_peak(robot, paths[2], durations[2], force_limits=limits[2], nodes=40)
+
+
 @pytest.mark.parametrize("name, path", _paths()[:2])
 def test_closed_form_path_dynamics_equal_the_reference(robot, name, path):
     s = jnp.linspace(0.0, 1.0, 81)
-    fast = jax.jit(reach.fast_path_dynamics)(robot, path, s)
+    fast = jax.jit(fast_path_dynamics)(robot, path, s)
     ref = to.batched_path_dynamics(robot, path, s)
     for field in ("m", "c", "g", "joint_rates"):
         expected = np.asarray(getattr(ref, field))
@@ -280,3 +329,10 @@ def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
     assert cli.main(["optimize", "timing", "--paths", str(tmp_path / "none.npz"), "--max-force",
                      "8", "--out", str(out)]) == 1
     assert "none.npz" in capsys.readouterr().err
+    # minimum peak over 3 s: batched too, the same peak as one path at a time
+    assert cli.main(["optimize", "timing", "--paths", str(npz), "--duration", "3", "--nodes", "40",
+                     "--out", str(out)]) == 0
+    lines = out.read_text().splitlines()
+    assert lines[0] == "path,peak,feasible,reason" and lines[2].startswith("1,,0,")
+    single = to.minimize_peak(tj.paper_robot(), to.spline_path(waypoints[2]), 3.0, nodes=40)
+    assert float(lines[3].split(",")[1]) == pytest.approx(single.peak, rel=1e-9)

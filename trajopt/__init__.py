@@ -22,7 +22,8 @@ _EXPORTS = {
         "sample_times",
         "solve_within_limits",
     ),
-    ".reachability": ("BatchTiming", "Reachability", "batch_minimize_time", "time_optimal_scaling"),
+    ".batch_timing": ("BatchPeak", "BatchTiming", "batch_minimize_peak", "batch_minimize_time"),
+    ".reachability": ("PeakScaling", "Reachability", "minimum_peak_scaling", "time_optimal_scaling"),
     ".timing": ("TimingSolution", "minimize_peak", "minimize_time", "path_coefficients", "timing_nlp"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

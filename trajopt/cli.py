@@ -249,21 +249,20 @@ def _timing_options(args):
 
 
 def _timing_paths(args) -> int:
-    """``--paths FILE.npz``: every path time-scaled (minimum time in one batched call, or
-    minimum peak path by path), one row per path in ``--out``; with ``--out-dir`` the 1 kHz
-    trajectory of every feasible path as ``path_00000.csv`` there."""
-    import csv
-    import io as text_io
+    """``--paths FILE.npz``: every path time-scaled (one batched call with --method
+    reachability, else path by path), one row per path in ``--out`` (CSV or Parquet); with
+    ``--out-dir`` the 1 kHz trajectory of every feasible path as ``path_00000.csv`` there."""
     from pathlib import Path
 
     import jax
     import jax.numpy as jnp
 
     from ttrs_jax.errors import TimingError, WorkspaceError
-    from ttrs_jax.io import atomic_write_text, check_output_folder, check_output_paths
+    from ttrs_jax.io import check_output_folder, check_output_paths, write_table
 
+    from .batch_timing import batch_minimize_peak, batch_minimize_time
+    from .path_dynamics import has_friction
     from .paths import spline_path
-    from .reachability import batch_minimize_time
     from .sampling import sample_solution
     from .timing import TimingSolution, minimize_peak
 
@@ -295,9 +294,26 @@ def _timing_paths(args) -> int:
                 duration=float(res.duration[i]), peak=float(res.peak[i]), actuators=tuple(actuators),
                 weights=np.ones(len(actuators)), force_limits=np.asarray(limits),
                 status="Solve_Succeeded", iterations=int(res.iterations[i]), solve_time=float("nan"),
-                convex=True, time_multiplier=float("nan"), method="reachability")
+                convex=not has_friction(robot), time_multiplier=float("nan"), method="reachability")
         print(f"minimum-time time scaling of {n} paths: |Q_j| <= {limits} N on "
               f"{','.join(f'Q{j}' for j in actuators)}, {args.nodes} intervals")
+    elif args.method == "reachability":
+        stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+        res = batch_minimize_peak(robot, stacked, args.duration, actuators, weights, limits,
+                                  args.nodes)
+        reasons = res.reasons()
+        values, feasible = res.peak, res.feasible
+        for i in np.flatnonzero(feasible):
+            solutions[i] = TimingSolution(
+                problem="peak", s=np.linspace(0, 1, args.nodes + 1), b=res.b[i], a=res.a[i],
+                duration=float(res.duration[i]), peak=float(res.peak[i]), actuators=tuple(actuators),
+                weights=np.ones(len(actuators)) if weights is None else np.asarray(weights),
+                force_limits=limits, status="Solve_Succeeded", iterations=int(res.rounds[i]),
+                solve_time=float("nan"), convex=not has_friction(robot),
+                time_multiplier=float(res.multiplier[i]), method="reachability",
+                target_duration=args.duration)
+        print(f"minimum-peak time scaling of {n} paths: T = {args.duration:.6g} s, "
+              f"{args.nodes} intervals")
     else:
         values, feasible, reasons = np.full(n, np.nan), np.zeros(n, dtype=bool), [""] * n
         for i, path in enumerate(paths):
@@ -310,12 +326,8 @@ def _timing_paths(args) -> int:
         print(f"minimum-peak time scaling of {n} paths: T = {args.duration:.6g} s, "
               f"{args.nodes} intervals")
     column = "duration" if args.duration is None else "peak"
-    table = text_io.StringIO()
-    writer = csv.writer(table, lineterminator="\n")
-    writer.writerow(["path", column, "feasible", "reason"])
-    for i in range(n):
-        value = f"{values[i]:.10g}" if feasible[i] else ""
-        writer.writerow([i, value, int(feasible[i]), reasons[i]])
+    rows = {"path": np.arange(n), column: [float(values[i]) if feasible[i] else None for i in range(n)],
+            "feasible": feasible.astype(int), "reason": reasons}
     trajectories = {}
     if args.out_dir is not None:
         for i in np.flatnonzero(feasible):
@@ -325,7 +337,7 @@ def _timing_paths(args) -> int:
         folder.mkdir(parents=True, exist_ok=True)
         for name, columns in trajectories.items():
             write_csv(folder / name, columns, finite=True)
-    atomic_write_text(args.out, table.getvalue())
+    write_table(args.out, rows)
     print(f"{int(feasible.sum())} of {n} paths feasible; wrote {args.out}"
           + (f" and {len(trajectories)} trajectories in {args.out_dir}" if args.out_dir else ""))
     return 0

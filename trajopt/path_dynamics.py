@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ttrs_jax.dynamics import inverse_dynamics, inverse_dynamics_detailed
 from ttrs_jax.robot import Robot
@@ -43,6 +44,12 @@ class PathDynamics(NamedTuple):
     rod_cosines: jax.Array
     rod_sines: jax.Array
     conditioning: jax.Array
+
+
+def has_friction(robot: Robot) -> bool:
+    """True when any actuator has Coulomb or viscous friction (eager: reads the values)."""
+    return bool(np.any(np.asarray(robot.coulomb_friction) != 0)
+                or np.any(np.asarray(robot.viscous_friction) != 0))
 
 
 def frictionless(robot: Robot) -> Robot:

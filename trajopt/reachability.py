@@ -327,6 +327,151 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
     return out._replace(iterations=it + 1, converged=change <= tolerance)
 
 
+def profile_forces(m, c, g, b, a, friction: Friction | None = None):
+    """[N, 3, n] |Q_j| at the checks of a profile b [N + 1], a [N] as the constraints see them
+    (friction at the profile's own speeds, plus the Coulomb bound +-spread where it switches)."""
+    n = a.shape[0]
+    theta = jnp.asarray([0.0, 1.0, 2.0], dtype=b.dtype)
+    bb = b[:-1, None] + theta * a[:, None] / n
+    q = per_check(m) * a[:, None, None] + per_check(c) * bb[..., None] + per_check(g)
+    if friction is None:
+        return jnp.abs(q)
+    return jnp.abs(q + friction_forces(friction, check_speeds(b, a, 1.0 / n))) + friction.spread
+
+
+class PeakScaling(NamedTuple):
+    """Result of :func:`minimum_peak_scaling` (all fields vmap with a leading batch axis).
+
+    b: [N + 1], a: [N] the profile of exactly the requested duration [1/s^2]. peak: [] its
+    max |Q_j| / w_j at the checks (friction included as the constraints have it). z: [] the
+    peak level whose minimum time is the duration (the dual variable). duration_at_limits: []
+    the minimum time at the force limits alone [s] (inf: no motion; only evaluated when the
+    search reaches them, else inf). feasible: [] bool, a profile of the duration within the
+    limits was found. converged: [] bool, z met the tolerance. rounds: [] minimum-time solves.
+    multiplier: [] -dz/dT at the optimum (0 where the duration is slack).
+    """
+
+    b: jax.Array
+    a: jax.Array
+    peak: jax.Array
+    z: jax.Array
+    duration_at_limits: jax.Array
+    feasible: jax.Array
+    converged: jax.Array
+    rounds: jax.Array
+    multiplier: jax.Array
+
+
+def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_cap=None,
+                         friction: Friction | None = None, rtol: float = 1e-9,
+                         max_rounds: int = 60) -> PeakScaling:
+    """Rest-to-rest profile of ``duration`` [s] minimising max |Q_j| / w_j by the dual
+    (:class:`PeakScaling`).
+
+    Minimum time T(z) at the limits |Q_j| <= min(z w_j, q_max_j) falls monotonically with z, so
+    the optimal peak is the root of phi(z) = duration^2 / T(z)^2 - 1 (-1 where no motion exists).
+    phi is linear in z without gravity (b scales with the limits) and close to linear with it, so
+    the secant method through the two latest points (the first through the static peak, below
+    which phi = -1) finds it in a few minimum-time solves; a step outside the bracket, or one
+    that did not halve |phi|, is replaced by bisection, which also handles a jump of phi (a
+    static load sets the peak and the duration is slack). Every solved z gives a profile of
+    exactly ``duration`` by scaling b and a by (T(z) / duration)^2; the one with the smallest
+    peak within q_max is returned.
+
+    m, c, g: [2N + 1, n] (see :func:`stage_rows`). weights: [n] > 0. q_max: [n] force limits
+    (inf: none). duration: [] T > 0. z_start: [] > 0, a first guess of the peak (None: the
+    frictionless peak of s(t) = (1 - cos(pi t / T)) / 2, which lasts T). speed_cap,
+    friction: see :func:`time_optimal_scaling` and :func:`time_optimal_scaling_with_friction`.
+    Stops when |phi| <= rtol (at least 50 machine epsilons) or the bracket is narrower than
+    rtol z.
+    """
+    dtype = m.dtype
+    rtol = max(rtol, 50 * float(jnp.finfo(dtype).eps))  # float32: phi is known to ~1e-7
+    duration = jnp.asarray(duration, dtype=dtype)
+    q_max = jnp.asarray(q_max, dtype=dtype)
+    limited = jnp.isfinite(q_max)
+    z_cap = jnp.where(limited, q_max / weights, jnp.inf).max()  # above it the limits are q_max
+    z_cap = jnp.where(limited.any(), z_cap, jnp.inf)
+
+    def evaluate(z):
+        upper = jnp.minimum(z * weights, q_max)
+        if friction is None:
+            out = time_optimal_scaling(m, c, g, -upper, upper, speed_cap)
+        else:
+            out = time_optimal_scaling_with_friction(m, c, g, -upper, upper, friction, speed_cap)
+        ok = out.feasible & out.converged
+        t = jnp.where(ok, out.duration, jnp.inf)
+        phi = jnp.where(ok, (duration / jnp.where(ok, t, 1.0)) ** 2, 0.0) - 1.0
+        scale = jnp.where(ok, (jnp.where(ok, t, duration) / duration) ** 2, 0.0)
+        b, a = out.b * scale, out.a * scale
+        forces = profile_forces(m, c, g, b, a, friction)
+        within = jnp.all(forces <= q_max * (1 + 1e-9))
+        peak = jnp.where(ok & within, (forces / weights).max(), jnp.inf)
+        return phi, t, b, a, peak
+
+    def secant(z0, f0, z1, f1):
+        den = f1 - f0
+        ok = jnp.abs(den) > 0
+        return jnp.where(ok, z1 - f1 * (z1 - z0) / jnp.where(ok, den, 1.0), jnp.nan), ok
+
+    def update(state, z, phi, t, b, a, peak):
+        (z_lo, z_hi, z_prev, f_prev, z_cur, f_cur, slow, best, t_cap, rounds) = state
+        better = peak < best[2]
+        best = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old),
+                                      (b, a, peak, z), best)
+        z_lo = jnp.where(phi < 0, jnp.maximum(z_lo, z), z_lo)
+        z_hi = jnp.where(phi >= 0, jnp.minimum(z_hi, z), z_hi)
+        t_cap = jnp.where(z >= z_cap, t, t_cap)
+        slow = (rounds > 0) & (jnp.abs(phi) > 0.5 * jnp.abs(f_cur))
+        return (z_lo, z_hi, z_cur, f_cur, z, phi, slow, best, t_cap, rounds + 1)
+
+    def cond(state):
+        z_lo, z_hi, _, _, z_cur, f_cur, _, _, _, rounds = state
+        done = (jnp.abs(f_cur) <= rtol) | (z_hi - z_lo <= rtol * z_hi)
+        stuck = (f_cur < 0) & (z_cur >= z_cap)  # even the force limits are too slow
+        return ~done & ~stuck & (rounds < max_rounds)
+
+    def body(state):
+        z_lo, z_hi, z_prev, f_prev, z_cur, f_cur, slow, *_ = state
+        guess, ok = secant(z_prev, f_prev, z_cur, f_cur)
+        bracketed = jnp.isfinite(z_hi)
+        # no feasible z yet: extrapolate upward, at least 1.25x and at most 8x per round
+        up = jnp.clip(jnp.where(ok, guess, 4 * z_cur), 1.25 * z_cur, 8 * z_cur)
+        inside = ok & (guess > z_lo) & (guess < z_hi) & ~slow
+        z = jnp.where(bracketed, jnp.where(inside, guess, 0.5 * (z_lo + z_hi)),
+                      jnp.minimum(up, z_cap))
+        return update(state, z, *evaluate(z))
+
+    n_nodes = (m.shape[0] - 1) // 2
+    if z_start is None:
+        s = jnp.linspace(0.0, 1.0, n_nodes + 1, dtype=dtype)
+        b_sine = (jnp.pi / duration) ** 2 * s * (1 - s)
+        a_sine = jnp.diff(b_sine) * n_nodes / 2
+        z_start = (profile_forces(m, c, g, b_sine, a_sine) / weights).max()
+    # Below the static peak no motion exists (phi = -1): the secant's first anchor and the
+    # bracket's lower end.
+    rest = jnp.abs(per_check(g)) + (0.0 if friction is None else friction.spread)
+    z_rest = (rest / weights).max()
+    z0 = jnp.minimum(jnp.maximum(jnp.asarray(z_start, dtype=dtype), 1.01 * z_rest), z_cap)
+    zero = jnp.zeros((), dtype=dtype)
+    best0 = (jnp.zeros(n_nodes + 1, dtype=dtype), jnp.zeros(n_nodes, dtype=dtype),
+             jnp.asarray(jnp.inf, dtype=dtype), zero)
+    init = (z_rest, jnp.asarray(jnp.inf, dtype=dtype), zero, -jnp.ones((), dtype=dtype), z_rest,
+            -jnp.ones((), dtype=dtype), jnp.asarray(False), best0,
+            jnp.asarray(jnp.inf, dtype=dtype), jnp.asarray(0))
+    state = update(init, z0, *evaluate(z0))
+    state = jax.lax.while_loop(cond, body, state)
+    z_lo, z_hi, z_prev, f_prev, z_cur, f_cur, _, best, t_cap, rounds = state
+    b, a, peak, z_best = best
+    converged = (jnp.abs(f_cur) <= rtol) | (z_hi - z_lo <= rtol * z_hi)
+    # -dz/dT = 2 / (T dphi/dz) at the root (phi = T^2 / T(z)^2 - 1); 0 when the root is a jump
+    slope = (f_cur - f_prev) / jnp.where(z_cur != z_prev, z_cur - z_prev, 1.0)
+    active = (jnp.abs(f_cur) <= rtol) & (slope > 0) & (f_prev > -1)
+    multiplier = jnp.where(active, 2.0 / (duration * jnp.where(active, slope, 1.0)), 0.0)
+    return PeakScaling(b, a, peak, z_best, t_cap, jnp.isfinite(peak), converged, rounds,
+                       multiplier)
+
+
 def velocity_cap(rates, max_velocity):
     """[P] bound on b = sdot^2 from |dq_j/ds| sdot <= v_j: min_j v_j^2 / (dq_j/ds)^2 (B_CAP where
     no joint moves). rates: [P, 6] dq_j/ds [m]; max_velocity: [6] (m/s) (inf: no limit)."""
@@ -346,187 +491,6 @@ def coulomb_spread(rates, coulomb):
     scale = jnp.abs(rates).max(axis=0) + 1e-300
     switches = (per.min(axis=1) <= 1e-9 * scale) & (per.max(axis=1) >= -1e-9 * scale)
     return jnp.broadcast_to(jnp.where(switches, jnp.abs(coulomb), 0.0)[:, None, :], per.shape)
-
-
-class BatchTiming(NamedTuple):
-    """Result of :func:`batch_minimize_time` for n paths (NumPy arrays, leading axis n).
-
-    duration: [n] minimum time [s] (inf where infeasible). feasible: [n] bool. failed_stage: [n]
-    the node whose controllable set is empty (-1: none). valid: [n] bool, every point of the path
-    in the workspace and away from singularities; first_invalid: [n] index of the first invalid
-    point of the 2N + 1 (-1: none). converged: [n] the friction iteration converged (True without
-    friction). iterations: [n] friction iterations. b: [n, N + 1], a: [n, N] the profiles
-    [1/s^2]. peak: [n] max |Q_j| at the checks over the limited actuators, friction included [N].
-    """
-
-    duration: np.ndarray
-    feasible: np.ndarray
-    failed_stage: np.ndarray
-    valid: np.ndarray
-    first_invalid: np.ndarray
-    converged: np.ndarray
-    iterations: np.ndarray
-    b: np.ndarray
-    a: np.ndarray
-    peak: np.ndarray
-
-    def reasons(self) -> list[str]:
-        """One line per path: "ok", or why it has no time scaling."""
-        nodes = self.a.shape[1]
-        out = []
-        for i in range(self.duration.shape[0]):
-            if not self.valid[i]:
-                point = int(self.first_invalid[i])
-                out.append(f"the path leaves the workspace or meets a singularity at s = "
-                           f"{point / (2 * nodes):.4g}")
-            elif not self.converged[i]:
-                out.append(f"the friction iteration did not converge in {int(self.iterations[i])} "
-                           "iterations")
-            elif not self.feasible[i]:
-                k = int(self.failed_stage[i])
-                out.append(f"the force limits admit no motion: the controllable set is empty at "
-                           f"node {k} (s = {k / nodes:.4g})")
-            else:
-                out.append("ok")
-        return out
-
-
-class FastPathDynamics(NamedTuple):
-    """m, c, g, joint_rates [P, 6] and valid [P] at P path parameters (see
-    :class:`trajopt.path_dynamics.PathDynamics`)."""
-
-    m: jax.Array
-    c: jax.Array
-    g: jax.Array
-    joint_rates: jax.Array
-    valid: jax.Array
-
-
-def _coefficients_soa(robot, pose, d1, d2) -> FastPathDynamics:
-    """:class:`FastPathDynamics` from pose, pose', pose'' [..., 6] (any batch shape)."""
-    from ttrs_jax.fast_dynamics import inverse_dynamics_soa, stack_components
-
-    from .path_dynamics import frictionless
-
-    def soa(*motions):  # [6, 3, ...]: the three motions side by side, batch as the minor axes
-        return jnp.moveaxis(jnp.stack(motions), -1, 0)
-
-    zero = jnp.zeros_like(pose)
-    out = inverse_dynamics_soa(frictionless(robot), soa(pose, pose, pose), soa(zero, zero, d1),
-                               soa(zero, d1, d2))
-    q = jnp.moveaxis(stack_components(out.actuator_forces), 0, -1)  # [3, ..., 6]
-    rates = jnp.moveaxis(stack_components(out.actuated_velocities), 0, -1)[2]
-    return FastPathDynamics(q[1] - q[0], q[2] - q[0], q[0], rates, out.valid[2] & out.valid[0])
-
-
-def fast_path_dynamics(robot, path, s) -> FastPathDynamics:
-    """:func:`trajopt.path_dynamics.path_dynamics` at the path parameters s [P] through the
-    closed-form structure-of-arrays model (:mod:`ttrs_jax.fast_dynamics`, equal to the reference
-    to round-off): g = Q(pose, 0, 0), m = Q(pose, 0, pose') - g (Q is affine in pose_ddot),
-    c = Q(pose, pose', pose'') - g, joint rates the joint velocities at pose_dot = pose'."""
-    from .paths import path_derivatives
-
-    return _coefficients_soa(robot, *jax.vmap(path_derivatives, (None, 0))(path, s))
-
-
-_BATCH: dict = {}
-
-
-def _batch_chunk(treedef, nodes: int, actuators: tuple[int, ...], friction: bool):
-    """The map_chunked function for one path type and problem size (cached: one compilation)."""
-    key = (treedef, nodes, actuators, friction)
-    if key not in _BATCH:
-        from .paths import path_derivatives
-
-        idx = jnp.asarray(actuators) - 1
-
-        def one(robot, dyn, limits, max_velocity):
-            valid = dyn.valid & jnp.all(jnp.isfinite(dyn.m) & jnp.isfinite(dyn.c)
-                                        & jnp.isfinite(dyn.g), axis=1)
-            clean = jax.tree_util.tree_map(lambda v: jnp.where(valid[:, None], v, 0.0),
-                                           (dyn.m, dyn.c, dyn.g, dyn.joint_rates))
-            m, c, g, rates = clean
-            m, c, g = m[:, idx], c[:, idx], g[:, idx]
-            cap = velocity_cap(rates, max_velocity)
-            if friction:
-                coulomb = robot.coulomb_friction[idx]
-                fr = Friction(per_check(rates[:, idx]), coulomb, robot.viscous_friction[idx],
-                              robot.friction_smoothing_velocity,
-                              coulomb_spread(rates[:, idx], coulomb))
-                out = time_optimal_scaling_with_friction(m, c, g, -limits, limits, fr, cap)
-            else:
-                out = time_optimal_scaling(m, c, g, -limits, limits, cap)
-            theta = jnp.asarray([0.0, 1.0, 2.0], dtype=m.dtype)
-            bb = out.b[:-1, None] + theta * out.a[:, None] / nodes
-            q = per_check(m) * out.a[:, None, None] + per_check(c) * bb[..., None] + per_check(g)
-            if friction:
-                q = jnp.abs(q + friction_forces(fr, check_speeds(out.b, out.a, 1.0 / nodes))) + fr.spread
-            all_valid = valid.all()
-            first = jnp.where(all_valid, -1, jnp.argmin(valid))
-            return BatchTiming(jnp.where(all_valid, out.duration, jnp.inf), out.feasible & all_valid,
-                               out.failed_stage, all_valid, first, out.converged, out.iterations,
-                               out.b, out.a, jnp.abs(q).max())
-
-        def chunk(robot, *batched):
-            *leaves, limits, max_velocity = batched
-            paths = jax.tree_util.tree_unflatten(treedef, leaves)
-            s = jnp.linspace(0.0, 1.0, 2 * nodes + 1, dtype=limits.dtype)
-            derivatives = jax.vmap(lambda p: jax.vmap(path_derivatives, (None, 0))(p, s))(paths)
-            dyn = _coefficients_soa(robot, *derivatives)  # one SoA call for the whole chunk
-            return jax.vmap(one, (None, 0, 0, 0))(robot, dyn, limits, max_velocity)
-
-        _BATCH[key] = chunk
-    return _BATCH[key]
-
-
-def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: int = 200,
-                        velocity_limits=None, *, chunk_size: int | None = None,
-                        devices=None) -> BatchTiming:
-    """Minimum-time, rest-to-rest time scaling of a batch of paths in one call (:class:`BatchTiming`).
-
-    paths: one path pytree whose leaves have a leading axis n (e.g. n :class:`trajopt.SplinePath`
-    with the same number of waypoints, stacked). force_limits: |Q_j| <= Q_max_j [N] on the
-    1-based ``actuators``, [n_act] for all paths or [n, n_act] per path. velocity_limits: optional
-    |qdot_j| <= v_j [m/s] on q1..q6, [6] or [n, 6]. The paths are streamed through every local
-    device in chunks of ``chunk_size`` paths (:func:`ttrs_jax.batch.map_chunked`); each is the
-    same computation as :func:`trajopt.minimize_time` with ``method="reachability"`` (the
-    coefficients m, c, g computed on the device). Nothing raises for an infeasible or invalid
-    path: see ``feasible``, ``valid`` and :meth:`BatchTiming.reasons`.
-    """
-    from ttrs_jax.batch import map_chunked
-    from ttrs_jax.errors import InputError
-
-    actuators = tuple(int(j) for j in actuators)
-    if not actuators or any(j < 1 or j > 6 for j in actuators) or len(set(actuators)) != len(actuators):
-        raise InputError(f"actuators must be distinct numbers 1..6, got {list(actuators)}")
-    if int(nodes) < 2:
-        raise InputError(f"nodes must be >= 2, got {nodes}")
-    leaves, treedef = jax.tree_util.tree_flatten(paths)
-    if not leaves or any(np.ndim(v) < 1 for v in leaves):
-        raise InputError("paths: every leaf needs a leading batch axis")
-    n = int(np.shape(leaves[0])[0])
-    if n < 1 or any(int(np.shape(v)[0]) != n for v in leaves):
-        raise InputError("paths: the leaves disagree on the number of paths")
-    limits = np.asarray(force_limits, dtype=float)
-    limits = np.broadcast_to(limits, (n, len(actuators))) if limits.ndim <= 1 else limits
-    if limits.shape != (n, len(actuators)):
-        raise InputError(f"force limits: expected [{len(actuators)}] or [{n}, {len(actuators)}], got "
-                         f"shape {np.shape(force_limits)}")
-    if not np.all(np.isfinite(limits) & (limits > 0)):
-        raise InputError("force limits must be finite and > 0")
-    vel = np.full(6, np.inf) if velocity_limits is None else np.asarray(velocity_limits, dtype=float)
-    vel = np.broadcast_to(vel, (n, 6)) if vel.ndim <= 1 else vel
-    if vel.shape != (n, 6) or not np.all(vel > 0) or np.any(np.isnan(vel)):
-        raise InputError(f"velocity limits: expected [6] or [{n}, 6] values > 0, got shape "
-                         f"{np.shape(velocity_limits)}")
-    friction = bool(np.any(np.asarray(robot.coulomb_friction) != 0)
-                    or np.any(np.asarray(robot.viscous_friction) != 0))
-    fn = _batch_chunk(treedef, int(nodes), actuators, friction)
-    if chunk_size is None:
-        chunk_size = max(16, (1 << 16) // int(nodes))
-    dtype = robot.dtype
-    batched = [np.asarray(v) for v in leaves] + [limits, np.minimum(vel, 1e300)]
-    return map_chunked(fn, batched, (robot,), chunk_size=chunk_size, devices=devices, dtype=dtype)
 
 
 def toppra_instance(m, c, g, lower, upper):

@@ -54,7 +54,7 @@ from ttrs_jax.checks import check_actuators, check_range
 from ttrs_jax.errors import DurationTooShort, InputError, TimingError
 from ttrs_jax.workspace import WorkspaceError, invalid_reason
 
-from .path_dynamics import batched_path_dynamics
+from .path_dynamics import batched_path_dynamics, has_friction
 
 
 @dataclasses.dataclass(frozen=True)
@@ -74,8 +74,8 @@ class TimingSolution:
     method: "reachability" or "ipopt". target_duration: the requested T of a min-peak problem
     (None for min-time).
     For "reachability", status is "Solve_Succeeded", iterations counts the friction iterations
-    (min-time) or the bisection rounds (min-peak), and time_multiplier is -dz/dT by a central
-    difference of the dual.
+    (min-time) or the minimum-time solves of the dual search (min-peak), and time_multiplier is
+    -dz/dT from the search's last secant.
     """
 
     problem: str
@@ -268,11 +268,6 @@ def path_coefficients(robot, path, nodes: int):
     return out
 
 
-def _has_friction(robot) -> bool:
-    return bool(np.any(np.asarray(robot.coulomb_friction) != 0)
-                or np.any(np.asarray(robot.viscous_friction) != 0))
-
-
 def _sine_profile(nodes: int):
     """Scaled (b~, a~, e~) of s(tau) = (1 - cos(pi tau)) / 2 on tau in [0, 1]: e~ = pi sqrt(s(1-s))."""
     s = np.linspace(0.0, 1.0, nodes + 1)
@@ -387,7 +382,7 @@ def _limit_vector(actuators, limits):
 def _minimize_peak_ipopt(robot, path, duration, actuators, weights, limits, nodes, hessian,
                          max_iter) -> TimingSolution:
     coef = path_coefficients(robot, path, int(nodes))
-    friction = _has_friction(robot)
+    friction = has_friction(robot)
     nlp = timing_nlp(int(nodes), actuators, actuators if limits is not None else (), "peak",
                      friction, hessian, int(max_iter))
     inv_w = np.zeros(6)
@@ -447,7 +442,7 @@ def _time_scale_guess(coef, actuators, limits, nodes):
 
 def _minimize_time_ipopt(robot, path, limits, actuators, nodes, hessian, max_iter):
     coef = path_coefficients(robot, path, int(nodes))
-    friction = _has_friction(robot)
+    friction = has_friction(robot)
     nlp = timing_nlp(int(nodes), actuators, actuators, "time", friction, hessian, int(max_iter))
     ts = _time_scale_guess(coef, actuators, limits, int(nodes))
     p = _parameters(robot, coef, ts, np.zeros(6), _limit_vector(actuators, limits))
@@ -499,9 +494,9 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
     force_limits: optional |Q_j| <= Q_max_j [N] on the same actuators; a duration too short for
     them raises :class:`DurationTooShort` naming the minimum duration at the nodes.
     method: "reachability" (default): the smallest z with minimum time at limits min(z w_j, Q_max_j)
-    <= T (minimum time falls monotonically with z), found by bracketing and interpolation with
-    several z per round in one vmapped call; the fastest motion at that z is then slowed
-    uniformly to last exactly T (b and a scaled by one factor, a convex combination with rest,
+    <= T (minimum time falls monotonically with z), found by a safeguarded secant search in one
+    jitted call (:func:`trajopt.reachability.minimum_peak_scaling`); the fastest motion at that z
+    is then slowed uniformly to last exactly T (b and a scaled by one factor, a convex combination with rest,
     so the forces stay within the limits wherever rest is within them). "ipopt": the convex NLP
     (``hessian``, ``max_iter`` apply to it only). velocity_limits: |qdot_j| <= v_j [m/s] on the
     joints q1..q6 (1 or 6 values; reachability only). Raises :class:`TimingError` when the solver
@@ -558,7 +553,7 @@ def reachability_data(robot, coef, actuators):
     m, c, g, rates = coef
     idx = np.asarray(actuators) - 1
     friction = None
-    if _has_friction(robot):
+    if has_friction(robot):
         nodes = (rates.shape[0] - 1) // 2
         spread = _coulomb_spread(robot, rates).reshape(nodes, 3, 6)[:, :, idx]
         friction = Friction(_per_check(rates[:, idx]),
@@ -579,11 +574,12 @@ def _solve_one(m, c, g, lower, upper, speed_cap, friction, b_start, b_end):
 
 @functools.cache
 def _solvers():
-    """(one solve, a vmapped solve over candidate limits [K, n]), jitted once per process."""
+    """(one minimum-time solve, one minimum-peak search), jitted once per process."""
     import jax
 
-    many = jax.vmap(_solve_one, in_axes=(None, None, None, 0, 0, None, None, None, None))
-    return jax.jit(_solve_one), jax.jit(many)
+    from .reachability import minimum_peak_scaling
+
+    return jax.jit(_solve_one), jax.jit(minimum_peak_scaling)
 
 
 def _as_jax(*values):
@@ -602,21 +598,13 @@ def _speed_cap(coef, velocity_limits):
     return np.asarray(velocity_cap(*_as_jax(coef[3], velocity_limits)), dtype=float)
 
 
-def check_forces(data, b, a):
-    """(Q, spread) [N, 3, n] at the checks of a profile b [N + 1], a [N], friction included as the
+def _profile_peak(data, b, a, weights):
+    """max |Q_j| / w_j at the checks of a profile b [N + 1], a [N], friction included as the
     constraints have it (Coulomb as +-spread where dq_j/ds changes sign)."""
-    from .reachability import check_speeds, friction_forces
+    from .reachability import profile_forces
 
-    m, c, g, friction = data
-    n = a.size
-    theta = np.arange(3.0)
-    bb = b[:-1, None] + theta * a[:, None] / n
-    q = _per_check(m) * a[:, None, None] + _per_check(c) * bb[..., None] + _per_check(g)
-    if friction is None:
-        return q, np.zeros_like(q)
-    speeds = check_speeds(*_as_jax(b, a), 1.0 / n)
-    q = q + np.asarray(friction_forces(_as_jax(friction)[0], speeds), dtype=float)
-    return q, np.asarray(friction.spread)
+    forces = profile_forces(*_as_jax(*data[:3], b, a, data[3]))
+    return float(np.max(np.asarray(forces, dtype=float) / weights))
 
 
 def _stage_message(stage, nodes):
@@ -640,111 +628,37 @@ def _minimize_time_reachability(robot, path, limits, actuators, nodes, velocity_
         raise TimingError(f"minimum-time time scaling failed: the friction iteration did not "
                           f"converge in {int(out.iterations)} iterations")
     b, a = np.asarray(out.b, dtype=float), np.asarray(out.a, dtype=float)
-    q, spread = check_forces(data, b, a)
     return TimingSolution(
         problem="time", s=np.linspace(0, 1, nodes + 1), b=b, a=a, duration=float(out.duration),
-        peak=float(np.max(np.abs(q) + spread)), actuators=tuple(actuators),
+        peak=_profile_peak(data, b, a, 1.0), actuators=tuple(actuators),
         weights=np.ones(len(actuators)), force_limits=limits, status="Solve_Succeeded",
         iterations=int(out.iterations), solve_time=elapsed, convex=data[3] is None,
         time_multiplier=float("nan"), method="reachability")
 
 
-PEAK_CANDIDATES = 8
-"""Candidate peaks z per bisection round of :func:`minimize_peak` (one vmapped solve)."""
-
-
 def _minimize_peak_reachability(robot, path, duration, actuators, weights, limits, nodes,
-                                velocity_limits, rtol=1e-10, max_rounds=60):
+                                velocity_limits):
     coef = path_coefficients(robot, path, nodes)
     data = reachability_data(robot, coef, actuators)
     cap = _speed_cap(coef, velocity_limits)
-    _, many = _solvers()
-    fixed = _as_jax(*data[:3], cap, data[3])
-    zero = _as_jax(0.0)[0]
+    _, search = _solvers()
     q_max = np.full(len(actuators), np.inf) if limits is None else limits
+    args = _as_jax(*data[:3], weights, q_max, duration, None, cap, data[3])
     start = time.perf_counter()
-
-    def solve(z):
-        upper = np.minimum(np.asarray(z, dtype=float)[:, None] * weights, q_max)
-        out = many(*fixed[:3], *_as_jax(-upper, upper), fixed[3], fixed[4], zero, zero)
-        return np.asarray(out.duration, dtype=float), out
-
-    if limits is not None:
-        t_limits, out = solve(np.array([np.inf]))
-        if not np.isfinite(t_limits[0]) or t_limits[0] > duration:
-            hint = (f"; the force limits need at least {t_limits[0]:.6g} s" if np.isfinite(t_limits[0])
+    out = search(*args)
+    out.b.block_until_ready()
+    elapsed = time.perf_counter() - start
+    if not bool(out.feasible):
+        t_limits = float(out.duration_at_limits)
+        if limits is not None and not (t_limits <= duration):
+            hint = (f"; the force limits need at least {t_limits:.6g} s" if np.isfinite(t_limits)
                     else "; the force limits admit no motion along this path")
             raise DurationTooShort(f"duration {duration:g} s is too short for the force limits", hint)
-    b0, a0, _ = _sine_profile(nodes)
-    sine = _scaled_forces(coef, b0, a0, duration)[:, np.asarray(actuators) - 1]
-    z_sine = float(np.max(np.abs(sine) / weights)) * 1.01 + 1e-12  # T fits at this peak
-    seen_z, seen_t = [], []
-    z_lo, t_lo, z_hi, t_hi, best = 0.0, np.inf, np.inf, np.inf, None
-
-    def record(z, t, out):
-        nonlocal z_lo, t_lo, z_hi, t_hi, best
-        seen_z.extend(z.tolist())
-        seen_t.extend(t.tolist())
-        ok = t <= duration
-        if ok.any():
-            i = int(np.flatnonzero(ok)[0])
-            if z[i] < z_hi:
-                z_hi, t_hi, best = float(z[i]), float(t[i]), _entry(out, i)
-        below = ~ok & (z < z_hi)
-        if below.any():
-            i = int(np.flatnonzero(below)[-1])
-            if z[i] > z_lo:
-                z_lo, t_lo = float(z[i]), float(t[i])
-
-    z = z_sine * np.geomspace(0.25, 1.0, PEAK_CANDIDATES)  # first bracket, one call
-    record(z, *solve(z))
-    for _ in range(60):  # friction or a force limit: the sine profile's peak may not suffice
-        if best is not None:
-            break
-        z = z * 4.0
-        record(z, *solve(z))
-    else:
         raise TimingError("minimum-peak time scaling failed: no peak admits this duration")
-    estimate_before, rounds = None, 1
-    while z_hi - z_lo > rtol * z_hi and rounds < max_rounds:
-        rounds += 1
-        if np.isfinite(t_lo):  # 1 / T^2 is close to linear in z (exactly so without gravity)
-            f_lo, f_hi = 1 / t_lo**2 - 1 / duration**2, 1 / t_hi**2 - 1 / duration**2
-            estimate = z_lo + (z_hi - z_lo) * (-f_lo) / (f_hi - f_lo)
-        else:
-            estimate = z_hi * (t_hi / duration) ** 2
-        width = z_hi - z_lo
-        half = 0.02 * width if estimate_before is None else min(
-            0.5 * width, max(4 * abs(estimate - estimate_before), 1e-3 * width))
-        estimate_before = estimate
-        z = np.concatenate([estimate + half * np.linspace(-1, 1, PEAK_CANDIDATES - 1),
-                            [0.5 * (z_lo + z_hi)]])
-        z = np.unique(np.clip(z, z_lo + 1e-3 * rtol * width, z_hi - 1e-3 * rtol * width))
-        record(z, *solve(z))
-    multiplier = 0.0
-    if t_hi > duration * (1 - 1e-7):  # the duration is active: -dz/dT from the evaluated points
-        zs, ts = np.asarray(seen_z), np.asarray(seen_t)
-        far = np.isfinite(ts) & (np.abs(zs - z_hi) > 1e-5 * z_hi)
-        if far.any():
-            i = int(np.flatnonzero(far)[np.argmin(np.abs(zs[far] - z_hi))])
-            if ts[i] != t_hi:
-                multiplier = float((z_hi - zs[i]) / (ts[i] - t_hi))
-    elapsed = time.perf_counter() - start
-    scale = (t_hi / duration) ** 2  # slow the fastest motion at z down to exactly T
-    b, a = np.asarray(best.b, dtype=float) * scale, np.asarray(best.a, dtype=float) * scale
-    q, spread = check_forces(data, b, a)
-    peak = float(np.max((np.abs(q) + spread) / weights))
+    b, a = np.asarray(out.b, dtype=float), np.asarray(out.a, dtype=float)
     return TimingSolution(
         problem="peak", s=np.linspace(0, 1, nodes + 1), b=b, a=a, duration=_duration(b, nodes),
-        peak=peak, actuators=tuple(actuators), weights=weights, force_limits=limits,
-        status="Solve_Succeeded", iterations=rounds, solve_time=elapsed,
-        convex=data[3] is None, time_multiplier=multiplier, method="reachability",
-        target_duration=duration)
-
-
-def _entry(tree, i):
-    """Entry ``i`` of every leaf of a batched pytree, as NumPy (host copies: indexing the device
-    arrays with a new static index compiles a new slice each time)."""
-    import jax
-
-    return jax.tree_util.tree_map(lambda v: np.asarray(v)[i], tree)
+        peak=_profile_peak(data, b, a, weights), actuators=tuple(actuators),
+        weights=weights, force_limits=limits, status="Solve_Succeeded",
+        iterations=int(out.rounds), solve_time=elapsed, convex=data[3] is None,
+        time_multiplier=float(out.multiplier), method="reachability", target_duration=duration)
