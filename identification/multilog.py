@@ -240,6 +240,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         samples_fit=fit.count, samples_validation=n_val, decimate=decimate, plot={}, source=source,
         mass_prior=mass_prior, mass_prior_floor=None if mass_prior is None else floor,
         segments=tuple(segments), offsets=offset_est, robust=robust_fit,
+        robust_method="none" if currents else robust,
         torque_constants=constants, logs=tuple(log.source for log in logs),
         payload_added=None if payload_added is None else tuple(float(a) for a in added),
         payload_com=None if payload_com is None else tuple(

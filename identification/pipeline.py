@@ -222,6 +222,8 @@ class Identification:
     """:class:`identification.offsets.OffsetEstimate` with ``offsets=True``."""
     robust: object | None = None
     """:class:`identification.robust.RobustFit` when a robust fit was made."""
+    robust_method: str = "none"
+    """The robust method asked for ("none", "huber" or "auto": huber only if an outlier was found)."""
     torque_constants: object | None = None
     """:class:`identification.currents.ForceConstants` of a current log: identified
     (:func:`identification.multilog.identify_logs` with ``currents=True``) or given (set by
@@ -388,5 +390,5 @@ def identify(
         decimate=decimate, plot=plot, source=log.source, mass_prior=mass_prior,
         mass_prior_floor=None if mass_prior is None else mass_prior_floor, pose_check=pose_check,
         payload_inertia=payload, segments=states.segments, offsets=offset_est,
-        robust=robust_fit,
+        robust=robust_fit, robust_method=robust,
     )

@@ -185,6 +185,17 @@ def real_log_tables(result: Identification) -> list[str]:
             "",
         ]
     rob = result.robust
+    if rob is None and result.robust_method == "auto":
+        from .robust import OUTLIER_THRESHOLD
+
+        lines += [
+            "[identification.robust]",
+            f"note = \"--robust auto: the least-squares residuals have no sample beyond "
+            f"{OUTLIER_THRESHOLD:g} robust noise scales (1.4826 MAD), so the fit is least squares\"",
+            'method = "none"',
+            "outliers = 0",
+            "",
+        ]
     if rob is not None:
         from .robust import HUBER_K, OUTLIER_THRESHOLD
 
@@ -251,6 +262,11 @@ def real_log_markdown(result: Identification) -> list[str]:
     if result.robust is not None:
         out += [result.robust.text(limit=200)[0].upper() + result.robust.text(limit=200)[1:] + ".",
                 ""]
+    elif result.robust_method == "auto":
+        from .robust import OUTLIER_THRESHOLD
+
+        out += [f"Outliers: none (no least-squares residual beyond {OUTLIER_THRESHOLD:g} robust "
+                "noise scales; least-squares fit).", ""]
     if result.torque_constants is not None:
         text = result.torque_constants.text()
         out += [text[0].upper() + text[1:] + ".", ""]

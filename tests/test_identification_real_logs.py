@@ -518,9 +518,12 @@ def test_cli_currents_use_the_robot_files_actuators_table(clean, tmp_path, capsy
     for a, b in zip(leaves(tj.load_robot(tmp_path / "id.toml")), leaves(clean[2].robot), strict=True):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(load_torque_constants(tmp_path / "id.toml"), k, rtol=1e-15)
-    record = _toml(tmp_path / "id.toml")["identification"]["torque_constants"]
+    full = _toml(tmp_path / "id.toml")["identification"]
+    record = full["torque_constants"]
     np.testing.assert_allclose(record["values"], k, rtol=1e-15)
     assert record["std"] == [0.0] * 6 and "[actuators]" in record["origin"]
+    assert full["robust"]["method"] == "none" and full["robust"]["outliers"] == 0  # auto: clean
+    assert full["segments"]["count"] == 1 and full["segments"]["resampled"] == [False]
     # --torque-constants wins over the file's table; no constants anywhere is one line
     assert _cli(tmp_path, [tmp_path / "c.npz"], "--currents", "--torque-constants",
                 *map(str, 1.1 * k)) == 0
