@@ -77,6 +77,37 @@ def test_timing_of_a_waypoint_path_and_minimum_time(ttrs, tmp_path, capsys):
     np.testing.assert_allclose([cols[c][-1] for c in ("X", "Y", "Z")], waypoints[-1, :3], atol=1e-9)
 
 
+def test_timing_with_joint_velocity_limits(ttrs, tmp_path, capsys):
+    """--max-velocity: the joint speeds of the 1 kHz output (kinematics of its poses) stay
+    within the limit up to the O(ds^2) between the solver's points, and the motion is slower."""
+    import jax
+
+    from ttrs_jax.kinematics import joint_kinematics
+
+    robot = tj.paper_robot()
+    outs = {}
+    for name, extra in (("free", []), ("slow", ["--max-velocity", "0.05"])):
+        outs[name] = tmp_path / f"{name}.csv"
+        rc = ttrs(["optimize", "timing", "--max-force", "8,8,8", "--nodes", "80", "--out",
+                   str(outs[name])] + extra)
+        assert rc == 0, capsys.readouterr().err
+    free, slow = (read_csv_columns(outs[k], COLUMNS) for k in ("free", "slow"))
+    assert slow["t"][-1] > free["t"][-1]
+
+    def speeds(cols):
+        pose = np.column_stack([cols[c] for c in COLUMNS[1:7]])
+        rate = np.column_stack([cols[c] for c in COLUMNS[7:13]])
+        joints = jax.vmap(lambda p, d: joint_kinematics(robot, p, d, 0 * d))(pose, rate)
+        return np.abs(np.asarray(joints.joint_velocities)[:, :6]).max()
+
+    assert speeds(free) > 0.06  # the limit binds
+    assert speeds(slow) <= 0.05 * (1 + 1e-3) and speeds(slow) > 0.05 * (1 - 1e-3)
+    capsys.readouterr()
+    assert ttrs(["optimize", "timing", "--max-force", "8", "--max-velocity", "0.05",
+                 "--method", "ipopt", "--out", str(tmp_path / "x.csv")]) == 1
+    assert "--max-velocity needs --method reachability" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--max-force", "2,2,2"], "admit no motion"),
     (["--duration", "1.0", "--max-force", "5,5,5"], "too short"),
@@ -135,6 +166,7 @@ EXCITE = ["excite", "--duration", "3", "--control-points", "10", "--samples", "3
     (FREE + ["--samples", "2"], "--samples"),  # fewer than the control points
     (EXCITE + ["--control-points", "3"], "--control-points"),
     (["timing", "--max-force", "20,20,20", "--weights", "1,2,3"], "--weights"),  # ignored there
+    (["timing", "--max-force", "8", "--max-velocity", "0"], "--max-velocity"),
 ])
 def test_bad_numeric_options_are_one_line_errors_naming_the_option(ttrs, tmp_path, capsys, argv,
                                                                     option):

@@ -238,14 +238,18 @@ def _read_paths(name: str) -> np.ndarray:
 
 
 def _timing_options(args):
-    """(actuators, weights or None, force limits or None) of ``optimize timing``, checked."""
+    """(actuators, weights or None, force limits or None, velocity limits [6] or None) of
+    ``optimize timing``, checked."""
     actuators = _numbers(args.actuators, "--actuators", int)
     weights = _weights(args)
     limits = _positive(_numbers(args.max_force, "--max-force") if args.max_force else None,
                        "--max-force")
     if weights is not None and args.duration is None:
         raise InputError("--weights applies to the minimum-peak mode (--duration) only")
-    return actuators, weights, limits
+    velocity = _positive(_six(args.max_velocity, "--max-velocity"), "--max-velocity")
+    if velocity is not None and args.method != "reachability":
+        raise InputError("--max-velocity needs --method reachability")
+    return actuators, weights, limits, velocity
 
 
 def _timing_paths(args) -> int:
@@ -275,7 +279,7 @@ def _timing_paths(args) -> int:
         check_output_folder(args.out_dir)
     robot = robot_from_args(args)
     waypoints = _read_paths(args.paths)
-    actuators, weights, limits = _timing_options(args)
+    actuators, weights, limits, velocity = _timing_options(args)
     paths = [spline_path(w) for w in waypoints]
     n = len(paths)
     solutions: list = [None] * n
@@ -285,7 +289,7 @@ def _timing_paths(args) -> int:
         if args.method != "reachability":
             raise InputError("--paths minimum time is batched by --method reachability only")
         stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
-        res = batch_minimize_time(robot, stacked, limits, actuators, args.nodes)
+        res = batch_minimize_time(robot, stacked, limits, actuators, args.nodes, velocity)
         reasons = res.reasons()
         values, feasible = res.duration, res.feasible
         for i in np.flatnonzero(feasible):
@@ -300,7 +304,7 @@ def _timing_paths(args) -> int:
     elif args.method == "reachability":
         stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
         res = batch_minimize_peak(robot, stacked, args.duration, actuators, weights, limits,
-                                  args.nodes)
+                                  args.nodes, velocity)
         reasons = res.reasons()
         values, feasible = res.peak, res.feasible
         for i in np.flatnonzero(feasible):
@@ -354,13 +358,13 @@ def _timing(args) -> int:
         raise InputError("--out-dir applies to --paths only")
     robot = robot_from_args(args)
     path, source = _load_path(args.path)
-    actuators, weights, limits = _timing_options(args)
+    actuators, weights, limits, velocity = _timing_options(args)
     names = ",".join(f"Q{j}" for j in actuators)
     used = limits
 
     def fastest(lim):
         return minimize_time(robot, path, lim, actuators, args.nodes, args.hessian,
-                             method=args.method)
+                             method=args.method, velocity_limits=velocity)
 
     if args.duration is not None:
         print(f"minimum-peak time scaling of {source}: T = {args.duration:.6g} s, "
@@ -368,7 +372,7 @@ def _timing(args) -> int:
 
         def solve(lim):
             return minimize_peak(robot, path, args.duration, actuators, weights, lim, args.nodes,
-                                 args.hessian, method=args.method)
+                                 args.hessian, method=args.method, velocity_limits=velocity)
 
         if limits is None:
             try:
@@ -522,6 +526,8 @@ def register(subparsers) -> None:
     t.add_argument("--weights", help="weights w_j for the actuators (default 1)")
     t.add_argument("--max-force", help="force limits Q_max_j [N] for the actuators; alone: "
                    "minimise the duration; with --duration: also enforce them")
+    t.add_argument("--max-velocity", help="joint velocity limits |dq_j/dt| <= v_j [m/s] on "
+                   "q1..q6 (1 or 6 values; reachability only), checked at the solver's points")
     t.add_argument("--nodes", type=int, default=200, help="intervals of the path (default 200)")
     t.add_argument("--method", choices=("reachability", "ipopt"), default="reachability",
                    help="solver: reachability analysis (TOPP-RA's algorithm in JAX, default) or "
