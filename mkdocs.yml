@@ -101,4 +101,5 @@ nav:
           - Exciting trajectories: api/trajopt.excitation.md
           - Plotting: api/trajopt.plotting.md
           - Time scaling by reachability (TOPP-RA): api/trajopt.reachability.md
+          - Time scaling of many paths: api/trajopt.batch_timing.md
           - Spline NLP: api/trajopt.spline_nlp.md
