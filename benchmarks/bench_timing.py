@@ -13,7 +13,8 @@ Needs the bench extra (``pip install ".[bench]"``: toppra). Prints Markdown tabl
    the same LP per stage: its algorithm is timed, ``compute_parameterization``), and IPOPT on
    the convex NLP (``minimize_time(method="ipopt")``, its own ``solve_time``); durations compared;
 2. minimum peak by the dual (``minimize_peak``) against one minimum-time solve and IPOPT's peak;
-3. ``batch_minimize_time`` of many random spline paths (coefficients on the device included).
+3. ``batch_minimize_time`` and ``batch_minimize_peak`` of many random spline paths
+   (coefficients on the device included).
 """
 
 from __future__ import annotations
@@ -125,6 +126,15 @@ def batch(robot, n_paths, nodes, repeat):
     print("| first call (compile + run) [s] | end to end, best [s] | per path [ms] | feasible |")
     print("|---|---|---|---|")
     print(f"| {first:.2f} | {wall:.3f} | {1e3 * wall / n_paths:.3f} | {int(out.feasible.sum())} / {n_paths} |")
+    durations = 1.2 * np.where(out.feasible, out.duration, 1.0)
+    t0 = time.perf_counter()
+    peak = to.batch_minimize_peak(robot, stacked, durations, nodes=nodes)
+    first_peak = time.perf_counter() - t0
+    wall_peak = best(lambda: to.batch_minimize_peak(robot, stacked, durations, nodes=nodes), repeat)
+    print(f"\nminimum peak of the same paths at T = 1.2 x their minimum time "
+          f"(batch_minimize_peak): first call {first_peak:.2f} s, best {wall_peak:.3f} s "
+          f"({wall_peak / wall:.1f}x the minimum-time batch), {int(peak.feasible.sum())} / {n_paths} "
+          f"feasible, {np.median(peak.rounds):.0f} solves per path (median)")
     # the same on precomputed coefficients (the solver alone), as a loop would feed TOPP-RA
     from trajopt import reachability as reach
 
