@@ -12,7 +12,7 @@ import ttrs_jax as tj
 from trajopt import reachability as reach
 from trajopt.batch_timing import fast_path_dynamics
 from trajopt.path_dynamics import frictionless, path_dynamics
-from trajopt.sampling import sample_solution
+from trajopt.sampling import sample_solution, solve_within_limits
 from ttrs_jax.errors import InputError
 
 HELIX = to.HelixPath()
@@ -321,10 +321,15 @@ def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
     lines = out.read_text().splitlines()
     assert lines[0] == "path,duration,feasible,reason" and len(lines) == 4
     assert lines[2].startswith("1,,0,") and "workspace" in lines[2]
-    single = to.minimize_time(tj.paper_robot(), to.spline_path(waypoints[2]), LIMITS, nodes=40)
+    # as for one path, the limits are lowered until the 1 kHz forces between the nodes meet them
+    robot, path = tj.paper_robot(), to.spline_path(waypoints[2])
+    single, _, used = solve_within_limits(
+        lambda lim: to.minimize_time(robot, path, lim, nodes=40), robot, path, (1, 2, 3), LIMITS)
+    assert np.any(used < 8.0)  # at N = 40 the excess between nodes is real
     assert float(lines[3].split(",")[1]) == pytest.approx(single.duration, rel=1e-9)
-    traj = read_csv_columns(folder / "path_00002.csv", ["t", "Q1"])
+    traj = read_csv_columns(folder / "path_00002.csv", ["t", "Q1", "Q2", "Q3"])
     assert traj["t"][-1] == pytest.approx(single.duration, rel=1e-9)
+    assert max(np.abs(traj[f"Q{j}"]).max() for j in (1, 2, 3)) <= 8.0
     assert sorted(p.name for p in folder.iterdir()) == ["path_00000.csv", "path_00002.csv"]
     assert cli.main(["optimize", "timing", "--paths", str(tmp_path / "none.npz"), "--max-force",
                      "8", "--out", str(out)]) == 1

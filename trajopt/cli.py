@@ -252,23 +252,74 @@ def _timing_options(args):
     return actuators, weights, limits, velocity
 
 
+def _batch_within_limits(robot, paths, args, actuators, weights, limits, velocity, rounds=4):
+    """Batched minimum time (no --duration) or minimum peak of ``paths``: (values [n],
+    feasible [n], reasons, {path index: sampled trajectory} when --out-dir is given). As for one
+    path (:func:`trajopt.sampling.solve_within_limits`), the limits of a path whose sampled
+    forces exceed them between the nodes are lowered by 1.5 times the excess and the batch is
+    solved again."""
+    import jax
+    import jax.numpy as jnp
+
+    from .batch_timing import batch_minimize_peak, batch_minimize_time
+    from .path_dynamics import has_friction
+    from .sampling import sample_solution
+    from .timing import TimingSolution
+
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+    n, idx = len(paths), np.asarray(actuators) - 1
+    used = None if limits is None else np.tile(np.asarray(limits, dtype=float), (n, 1))
+    w = np.ones(len(actuators)) if weights is None else np.asarray(weights, dtype=float)
+    for _ in range(rounds):
+        if args.duration is None:
+            res = batch_minimize_time(robot, stacked, used, actuators, args.nodes, velocity)
+            values, iterations, multiplier = res.duration, res.iterations, np.full(n, np.nan)
+        else:
+            res = batch_minimize_peak(robot, stacked, args.duration, actuators, weights, used,
+                                      args.nodes, velocity)
+            values, iterations, multiplier = res.peak, res.rounds, res.multiplier
+        feasible, reasons = res.feasible.copy(), res.reasons()
+        trajectories = {}
+        if args.out_dir is None:
+            break
+        excess = np.zeros((n, len(actuators)))
+        for i in np.flatnonzero(feasible):
+            sol = TimingSolution(
+                problem="time" if args.duration is None else "peak",
+                s=np.linspace(0, 1, args.nodes + 1), b=res.b[i], a=res.a[i],
+                duration=float(res.duration[i]), peak=float(res.peak[i]), actuators=tuple(actuators),
+                weights=w, force_limits=None if used is None else used[i], status="Solve_Succeeded",
+                iterations=int(iterations[i]), solve_time=float("nan"),
+                convex=not has_friction(robot), time_multiplier=float(multiplier[i]),
+                method="reachability", target_duration=args.duration)
+            trajectories[int(i)] = sample_solution(robot, paths[i], sol, args.rate)
+            if limits is not None:
+                excess[i] = np.max(np.abs(trajectories[int(i)].forces[:, idx]), axis=0) - limits
+        over = np.any(excess > 0, axis=1)
+        if not over.any():
+            break
+        used[over] -= 1.5 * np.maximum(excess[over], 0.0)
+    else:
+        for i in np.flatnonzero(over):
+            feasible[i] = False
+            reasons[i] = (f"the sampled forces exceed the limits by {excess[i].max():.3g} N after "
+                          f"{rounds} rounds; use more nodes")
+            trajectories.pop(int(i))
+    return values, feasible, reasons, trajectories
+
+
 def _timing_paths(args) -> int:
     """``--paths FILE.npz``: every path time-scaled (one batched call with --method
     reachability, else path by path), one row per path in ``--out`` (CSV or Parquet); with
     ``--out-dir`` the 1 kHz trajectory of every feasible path as ``path_00000.csv`` there."""
     from pathlib import Path
 
-    import jax
-    import jax.numpy as jnp
-
     from ttrs_jax.errors import TimingError, WorkspaceError
     from ttrs_jax.io import check_output_folder, check_output_paths, write_table
 
-    from .batch_timing import batch_minimize_peak, batch_minimize_time
-    from .path_dynamics import has_friction
     from .paths import spline_path
     from .sampling import sample_solution
-    from .timing import TimingSolution, minimize_peak
+    from .timing import minimize_peak
 
     if args.out is None:
         raise InputError("--paths needs --out (the CSV with one row per path)")
@@ -282,44 +333,13 @@ def _timing_paths(args) -> int:
     actuators, weights, limits, velocity = _timing_options(args)
     paths = [spline_path(w) for w in waypoints]
     n = len(paths)
-    solutions: list = [None] * n
-    if args.duration is None:
-        if limits is None:
-            raise InputError("give --duration (minimum peak) or --max-force (minimum time)")
-        if args.method != "reachability":
+    if args.duration is None and limits is None:
+        raise InputError("give --duration (minimum peak) or --max-force (minimum time)")
+    if args.method != "reachability":
+        if args.duration is None:
             raise InputError("--paths minimum time is batched by --method reachability only")
-        stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
-        res = batch_minimize_time(robot, stacked, limits, actuators, args.nodes, velocity)
-        reasons = res.reasons()
-        values, feasible = res.duration, res.feasible
-        for i in np.flatnonzero(feasible):
-            solutions[i] = TimingSolution(
-                problem="time", s=np.linspace(0, 1, args.nodes + 1), b=res.b[i], a=res.a[i],
-                duration=float(res.duration[i]), peak=float(res.peak[i]), actuators=tuple(actuators),
-                weights=np.ones(len(actuators)), force_limits=np.asarray(limits),
-                status="Solve_Succeeded", iterations=int(res.iterations[i]), solve_time=float("nan"),
-                convex=not has_friction(robot), time_multiplier=float("nan"), method="reachability")
-        print(f"minimum-time time scaling of {n} paths: |Q_j| <= {limits} N on "
-              f"{','.join(f'Q{j}' for j in actuators)}, {args.nodes} intervals")
-    elif args.method == "reachability":
-        stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
-        res = batch_minimize_peak(robot, stacked, args.duration, actuators, weights, limits,
-                                  args.nodes, velocity)
-        reasons = res.reasons()
-        values, feasible = res.peak, res.feasible
-        for i in np.flatnonzero(feasible):
-            solutions[i] = TimingSolution(
-                problem="peak", s=np.linspace(0, 1, args.nodes + 1), b=res.b[i], a=res.a[i],
-                duration=float(res.duration[i]), peak=float(res.peak[i]), actuators=tuple(actuators),
-                weights=np.ones(len(actuators)) if weights is None else np.asarray(weights),
-                force_limits=limits, status="Solve_Succeeded", iterations=int(res.rounds[i]),
-                solve_time=float("nan"), convex=not has_friction(robot),
-                time_multiplier=float(res.multiplier[i]), method="reachability",
-                target_duration=args.duration)
-        print(f"minimum-peak time scaling of {n} paths: T = {args.duration:.6g} s, "
-              f"{args.nodes} intervals")
-    else:
         values, feasible, reasons = np.full(n, np.nan), np.zeros(n, dtype=bool), [""] * n
+        solutions: list = [None] * n
         for i, path in enumerate(paths):
             try:
                 solutions[i] = minimize_peak(robot, path, args.duration, actuators, weights, limits,
@@ -327,20 +347,25 @@ def _timing_paths(args) -> int:
                 values[i], feasible[i], reasons[i] = solutions[i].peak, True, "ok"
             except (TimingError, WorkspaceError) as e:
                 reasons[i] = str(e)
+        trajectories = {i: sample_solution(robot, paths[i], solutions[i], args.rate)
+                        for i in np.flatnonzero(feasible)} if args.out_dir else {}
+    else:
+        values, feasible, reasons, trajectories = _batch_within_limits(
+            robot, paths, args, actuators, weights, limits, velocity)
+    if args.duration is None:
+        print(f"minimum-time time scaling of {n} paths: |Q_j| <= {limits} N on "
+              f"{','.join(f'Q{j}' for j in actuators)}, {args.nodes} intervals")
+    else:
         print(f"minimum-peak time scaling of {n} paths: T = {args.duration:.6g} s, "
               f"{args.nodes} intervals")
     column = "duration" if args.duration is None else "peak"
     rows = {"path": np.arange(n), column: [float(values[i]) if feasible[i] else None for i in range(n)],
             "feasible": feasible.astype(int), "reason": reasons}
-    trajectories = {}
     if args.out_dir is not None:
-        for i in np.flatnonzero(feasible):
-            traj = sample_solution(robot, paths[i], solutions[i], args.rate)
-            trajectories[f"path_{i:05d}.csv"] = trajectory_columns(traj)
         folder = Path(args.out_dir)
         folder.mkdir(parents=True, exist_ok=True)
-        for name, columns in trajectories.items():
-            write_csv(folder / name, columns, finite=True)
+        for i, traj in trajectories.items():
+            write_csv(folder / f"path_{i:05d}.csv", trajectory_columns(traj), finite=True)
     write_table(args.out, rows)
     print(f"{int(feasible.sum())} of {n} paths feasible; wrote {args.out}"
           + (f" and {len(trajectories)} trajectories in {args.out_dir}" if args.out_dir else ""))
