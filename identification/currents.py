@@ -131,19 +131,23 @@ def read_current_log(path: str | os.PathLike, torque_constants, *, max_jitter=No
 
 
 # Force constants identified jointly with the masses (several logs, some with a known added
-# payload): k_j i_j = Y_j (theta + dm e_payload), i.e. Y_j theta - k_j i_j = -dm y_payload,j.
-# Linear start: the six constants as six more linear parameters (column 21 + j is -i_j in row
-# j), profiled out per actuator like the offsets (:func:`.offsets.estimate_with_offsets`). The
-# scale of theta and k is fixed only by the known added mass (with no dm != 0 the equations are
+# payload): k_j i_j = Y_j theta + K_j, K the known forces of the added payload (dm y_payload for a
+# point mass at o, or :func:`.known_payload.known_payload_forces`), i.e. Y_j theta - k_j i_j =
+# -K_j. Linear start: the six constants as six more linear parameters (column 21 + j is -i_j in
+# row j), profiled out per actuator like the offsets (:func:`.offsets.estimate_with_offsets`).
+# The scale of theta and k is fixed only by the known term (with K = 0 the equations are
 # homogeneous), and the current noise in the column -i_j biases that scale towards 0, so the
 # start is refined by maximum likelihood in current space (:func:`fit_force_constants`).
 
 
 def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_size: int,
-                        source: str = "log"):
+                        source: str = "log", known=None):
     """27-column normal equations (21 lumped parameters, 6 force constants) of one log's kept
     samples: arrays = (positions, velocities, accelerations, currents) [N, 6] (currents in the
-    forces slot, A), raw sample numbers index [N]; target -payload_added y_payload [N]."""
+    forces slot, A), raw sample numbers index [N]; target -K [N, 6], the known forces K of the
+    added payload: ``known`` [N, 6] (N) or, without it, payload_added y_payload (a point mass
+    [kg] at o). Its moment and energy thus hold -Y^T K, sum i_j K_j and sum K_j^2, which
+    :func:`fit_force_constants` uses."""
     from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES
 
     from .offsets import chunk_regressor
@@ -153,9 +157,10 @@ def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_siz
     p = N_PARAMETERS + 6
     gram, moment, energy = np.zeros((6, p, p)), np.zeros((6, p)), np.zeros(6)
     n = int(np.shape(arrays[0])[0])
-    for start, stop, chunk in host_chunks(arrays, chunk_size, robot.dtype):
+    extra = () if known is None else (np.asarray(known, dtype=float),)
+    for start, stop, chunk in host_chunks(tuple(arrays) + extra, chunk_size, robot.dtype):
         mask = np.arange(chunk_size) < stop - start
-        y, _, bad, w = chunk_regressor(robot, *chunk, mask)
+        y, _, bad, w = chunk_regressor(robot, *chunk[:4], mask)
         bad = np.asarray(bad)
         if bad.any():
             from ttrs_jax.errors import WorkspaceError
@@ -165,8 +170,9 @@ def accumulate_currents(robot, arrays, index, payload_added: float, *, chunk_siz
                                  "or the configuration is invalid")
         y = np.asarray(y, dtype=float).copy()
         currents = np.asarray(chunk[3], dtype=float)
+        target = (-payload_added * y[:, :, k_p] if known is None
+                  else -np.asarray(chunk[4], dtype=float))
         y[:, :, N_PARAMETERS:] *= -currents[:, :, None]  # the ones of the offsets become -i_j
-        target = -payload_added * y[:, :, k_p]
         w = np.asarray(w, dtype=float)
         gram += np.einsum("c,cjp,cjq->jpq", w, y, y)
         moment += np.einsum("c,cjp,cj->jp", w, y, target)
@@ -188,22 +194,25 @@ def scale_fixed(payload_added) -> bool:
     return payload_added is not None and bool(np.any(np.asarray(payload_added, dtype=float) != 0))
 
 
-def fit_force_constants(normals, payload_added, est, k_start, *, iterations: int = 30):
+def fit_force_constants(normals, est, k_start, *, iterations: int = 30):
     """Maximum-likelihood force constants and parameters from per-log 27-column current normal
-    equations (:func:`accumulate_currents`; one per log, ``payload_added`` [kg] each), started
+    equations (:func:`accumulate_currents`, one per log, each with its known term K), started
     from the linear estimate (``est``, ``k_start``: biased towards a smaller common scale, the
     current noise being in the column -i_j).
 
-    Residuals in current space, r_j = i_j - phi_j Y_j (theta + dm e_p), phi_j = 1 / k_j, so the
+    Residuals in current space, r_j = i_j - phi_j (Y_j theta + K_j), phi_j = 1 / k_j, so the
     noise is in the data only; Gauss-Newton on the identifiable parameters of ``est`` and the
-    six phi_j, with the sums G_j, b_j = sum Y_j i_j, E_j = sum i_j^2 of every log. Returns
-    (theta [21], covariance [21, 21] (zero where not identifiable), k [6], k_std [6],
-    noise_std [6] in N (k_j sigma_i,j), rss_of(normal, dm) -> [6] N^2 for held-out normal
+    six phi_j, with the sums G_j = sum Y_j^T Y_j, b_j = sum Y_j i_j, E_j = sum i_j^2,
+    c_j = sum Y_j K_j, f_j = sum i_j K_j, D_j = sum K_j^2 of every log:
+
+        RSS_j = E_j - 2 phi_j (b_j . theta + f_j) + phi_j^2 (theta^T G_j theta + 2 c_j . theta + D_j).
+
+    Returns (theta [21], covariance [21, 21] (zero where not identifiable), k [6], k_std [6],
+    noise_std [6] in N (k_j sigma_i,j), rss_of(normal) -> [6] N^2 for held-out normal
     equations)."""
-    from ttrs_jax.parameters import N_PARAMETERS, PARAMETER_NAMES
+    from ttrs_jax.parameters import N_PARAMETERS
 
     p = N_PARAMETERS
-    k_p = PARAMETER_NAMES.index("payload")
     free = np.flatnonzero(est.identifiable)
     nf = free.size
 
@@ -211,36 +220,37 @@ def fit_force_constants(normals, payload_added, est, k_start, *, iterations: int
         g = normal.gram[:, :p, :p]
         b = -np.stack([normal.gram[j, :p, p + j] for j in range(6)])
         e = np.array([normal.gram[j, p + j, p + j] for j in range(6)])
-        return g, b, e
+        c = -normal.moment[:, :p]
+        f = np.array([normal.moment[j, p + j] for j in range(6)])
+        return g, b, e, c, f, normal.energy
 
-    logs = [(parts(n), float(dm), n.count) for n, dm in zip(normals, payload_added, strict=True)]
+    logs = [parts(n) for n in normals]
     theta = np.asarray(est.theta, dtype=float).copy()
     phi = 1.0 / np.asarray(k_start, dtype=float)
-    count = sum(c for _, _, c in logs)
+    count = sum(n.count for n in normals)
+
+    def rss_part(part, theta, phi):
+        g, b, e, c, f, d = part
+        model = np.einsum("jp,p->j", g @ theta, theta) + 2 * c @ theta + d  # sum (Y theta + K)^2
+        return e - 2 * phi * (b @ theta + f) + phi**2 * model
 
     def rss(theta, phi):
-        out = np.zeros(6)
-        for (g, b, e), dm, _ in logs:
-            t = theta.copy()
-            t[k_p] += dm
-            out += e - 2 * phi * (b @ t) + phi**2 * np.einsum("jp,p->j", g @ t, t)
-        return np.maximum(out, 0.0)
+        return np.maximum(sum(rss_part(part, theta, phi) for part in logs), 0.0)
 
     sigma2 = rss(theta, phi) / count
     for _ in range(iterations):
         h = np.zeros((nf + 6, nf + 6))
         grad = np.zeros(nf + 6)
-        for (g, b, _), dm, _ in logs:
-            t = theta.copy()
-            t[k_p] += dm
+        for g, b, _, c, f, d in logs:
             for j in range(6):
                 w = 1.0 / sigma2[j]
-                gt = g[j] @ t
+                gt = g[j] @ theta + c[j]  # sum Y_j^T (Y_j theta + K_j)
+                tgt = theta @ g[j] @ theta + 2 * c[j] @ theta + d[j]  # sum (Y_j theta + K_j)^2
                 h[:nf, :nf] += 2 * w * phi[j] ** 2 * g[j][np.ix_(free, free)]
                 h[:nf, nf + j] += 2 * w * phi[j] * gt[free]
-                h[nf + j, nf + j] += 2 * w * (t @ gt)
+                h[nf + j, nf + j] += 2 * w * tgt
                 grad[:nf] += w * (-2 * phi[j] * b[j][free] + 2 * phi[j] ** 2 * gt[free])
-                grad[nf + j] += w * (-2 * (b[j] @ t) + 2 * phi[j] * (t @ gt))
+                grad[nf + j] += w * (-2 * (b[j] @ theta + f[j]) + 2 * phi[j] * tgt)
         h[nf:, :nf] = h[:nf, nf:].T
         s = 1.0 / np.sqrt(np.diag(h))
         step = -s * np.linalg.solve(h * np.outer(s, s), s * grad)
@@ -257,10 +267,7 @@ def fit_force_constants(normals, payload_added, est, k_start, *, iterations: int
     k_std = np.sqrt(np.diag(cov_all)[nf:]) / phi**2
     sigma_i = np.sqrt(sigma2)
 
-    def rss_of(normal, dm):
-        (g, b, e) = parts(normal)
-        t = theta.copy()
-        t[k_p] += dm
-        return k**2 * np.maximum(e - 2 * phi * (b @ t) + phi**2 * np.einsum("jp,p->j", g @ t, t), 0)
+    def rss_of(normal):
+        return k**2 * np.maximum(rss_part(parts(normal), theta, phi), 0.0)
 
     return theta, cov, k, k_std, k * sigma_i, rss_of

@@ -43,7 +43,7 @@ def add(normals) -> NormalEquations:
                            sum(n.energy for n in normals), sum(n.count for n in normals))
 
 
-def _current_estimate(normals, payload_added, total, prior, nominal=None):
+def _current_estimate(normals, total, prior, nominal=None):
     """(Estimate, :class:`.currents.ForceConstants`, rss_of) of current logs: the linear estimate
     of the summed normal equations as the start, then the maximum-likelihood fit in current
     space (:func:`.currents.fit_force_constants`). nominal: the robot file's constants [6] N/A
@@ -54,7 +54,7 @@ def _current_estimate(normals, payload_added, total, prior, nominal=None):
     from .offsets import estimate_with_offsets
 
     est, k = estimate_with_offsets(total, prior, coulomb=False)
-    theta, cov, k, k_std, noise, rss_of = fit_force_constants(normals, payload_added, est, k.values)
+    theta, cov, k, k_std, noise, rss_of = fit_force_constants(normals, est, k.values)
     std = np.where(est.identifiable, np.sqrt(np.maximum(np.diag(cov), 0.0)), np.inf)
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = np.where(est.identifiable, 100.0 * std / np.abs(theta), np.inf)
@@ -85,7 +85,9 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     point) or, per log, None or the added payload's centre of mass [3] (m, platform frame, from
     o; also a flat list of 3 values per log): that log's forces less those of a point mass
     ``payload_added`` at that point (:mod:`.known_payload`) are fitted as the robot file's
-    configuration. decimate: every D-th kept sample of each log, as in :func:`.pipeline.identify`.
+    configuration (with ``currents``: those forces are the known term of the current model,
+    :func:`.currents.accumulate_currents`). decimate: every D-th kept sample of each log, as in
+    :func:`.pipeline.identify`.
 
     mass_prior, mass_prior_floor: the Gaussian mass prior of :func:`.pipeline.identify`, on the
     summed normal equations. robust: "none", "huber" or "auto" as in :func:`.pipeline.identify`:
@@ -143,7 +145,6 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
 
         check_scale_fixed(payload_added, ", ".join(log.source for log in logs))
         for what, given in (("force offsets (--offsets)", offsets),
-                            ("--payload-com", payload_com is not None),
                             ("a mass prior (--mass-prior)", mass_prior is not None),
                             ("--robust huber", robust == "huber")):
             if given:
@@ -152,7 +153,6 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     prior = np.asarray(parameter_vector(robot), dtype=float)
     jitter = DEFAULT_MAX_JITTER if max_jitter is None else max_jitter
     fits, vals, segments, rates, cutoffs = [], [], [], [], []
-    fit_dm, val_dm = [], []
     fit_parts, val_parts = [], []  # the samples themselves, for the robust fit
     for k, log in enumerate(logs):
         check_joint_geometry(log, robot)
@@ -168,21 +168,22 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         q_f, qd, qdd = (x[::decimate] for x in (states.positions, states.velocities,
                                                  states.accelerations))
         forces = log.forces[idx]
-        dm = float(added[k])
+        dm, known = float(added[k]), None
         if coms[k] is not None:  # the known body's forces off the log: the file's configuration
-            forces = forces - known_payload_forces(robot, q_f, qd, qdd, dm, coms[k],
-                                                   chunk_size=chunk_size, index=idx,
-                                                   source=log.source)
+            known = known_payload_forces(robot, q_f, qd, qdd, dm, coms[k], chunk_size=chunk_size,
+                                         index=idx, source=log.source)
+            if not currents:
+                forces = forces - known
             dm = 0.0
         arrays = (log.times[idx], q_f, qd, qdd, forces)
         n = idx.size
         n_fit = 0 if validate == k else (n if validate is not None else int(round((1 - share) * n)))
         for part, lo, hi in ((fits, 0, n_fit), (vals, n_fit, n)):
             if hi > lo and currents:
-                (fit_dm if part is fits else val_dm).append(float(added[k]))
                 part.append(accumulate_currents(
                     robot, tuple(a[lo:hi] for a in arrays[1:]), idx[lo:hi], float(added[k]),
-                    chunk_size=chunk_size, source=log.source))
+                    chunk_size=chunk_size, source=log.source,
+                    known=None if known is None else known[lo:hi]))
             elif hi > lo:
                 normal, _ = accumulate_kept(robot, *(a[lo:hi] for a in arrays), index=idx[lo:hi],
                                             offsets=offsets, chunk_size=chunk_size,
@@ -200,7 +201,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
     constants = None
     try:
         if currents:
-            est, constants, est_rss = _current_estimate(fits, fit_dm, fit, prior, nominal_constants)
+            est, constants, est_rss = _current_estimate(fits, fit, prior, nominal_constants)
             offset_est = None
         elif offsets:
             est, offset_est = estimate_with_offsets(fit, prior, prior_std)
@@ -216,7 +217,7 @@ def identify_logs(logs, robot: tj.Robot, *, payload_added=None, validate: int | 
         val = add(vals)
         n_val = val.count
         if currents:
-            rss = sum(est_rss(v, dm) for v, dm in zip(vals, val_dm, strict=True))
+            rss = sum(est_rss(v) for v in vals)
         else:
             rss = (est.residual_sum_of_squares(val) if offset_est is None
                    else offset_rss(val, est.theta, offset_est))

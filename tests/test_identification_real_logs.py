@@ -748,3 +748,14 @@ def test_known_added_payload_off_the_platform_centre(two_payloads, clean, truth)
     assert np.max(blind.validation_rms) > 1.5 * NOISE
     with pytest.raises(InputError, match=r"--payload-com has 3 value\(s\) for 2 log\(s\)"):
         identify_logs([light, off], tj.paper_robot(), payload_added=[0.0, 0.5], payload_com=com)
+    # the same logs as motor currents, the force constants identified with the masses
+    k_true = 10.0 * (1.0 + 0.1 * np.random.default_rng(19).uniform(-1.0, 1.0, 6))
+    currents = [MotionLog(log.times, log.joints, log.forces / k_true, None, log.source)
+                for log in (light, off)]
+    result = identify_logs(currents, tj.paper_robot(), payload_added=[0.0, 0.5],
+                           payload_com=[0, 0, 0, *com], currents=True)
+    k = result.torque_constants
+    assert np.all(np.abs((k.values - k_true) / k.std) < 4.0) and np.all(k.std / k_true < 0.01)
+    assert result.estimate.unidentifiable == ()
+    _within(result, truth)
+    np.testing.assert_allclose(result.validation_rms, NOISE, rtol=0.15)
