@@ -124,8 +124,15 @@ def sample_solution(robot, path, solution: TimingSolution, rate: float = 1000.0,
 def paper_time_scaling(t, duration: float):
     """(s, sdot, sddot) of the paper's lambda(t) profile stretched to ``duration`` [s]:
     s = paper_lambda(t 3 pi / (2 T)) / (2 pi) (accelerate, cruise, decelerate; Section 4)."""
-    k = float(HELIX_DURATION) / duration
+    t = jnp.asarray(t)
+    k = jnp.asarray(float(HELIX_DURATION) / duration, dtype=t.dtype)
+    return tuple(np.asarray(v) for v in _paper_scaling(t, k))
 
+
+@jax.jit
+def _paper_scaling(t, k):
+    """(s, sdot, sddot) [n] of the paper's profile at times t [n] compressed by k (jitted once
+    per sample count: eager, its ops would each compile)."""
     h = float(HELIX_DURATION)
 
     def scaling(tt):
@@ -142,7 +149,7 @@ def paper_time_scaling(t, duration: float):
         (s, sd), (_, sdd) = jax.jvp(first, (tt,), (jnp.ones_like(tt),))
         return s, sd, sdd
 
-    return tuple(np.asarray(v) for v in jax.vmap(both)(jnp.asarray(t)))
+    return jax.vmap(both)(t)
 
 
 def sample_paper_profile(robot, path, duration: float, rate: float = 1000.0) -> SampledTrajectory:

@@ -574,12 +574,13 @@ def _solve_one(m, c, g, lower, upper, speed_cap, friction, b_start, b_end):
 
 @functools.cache
 def _solvers():
-    """(one minimum-time solve, one minimum-peak search), jitted once per process."""
+    """(one minimum-time solve, one minimum-peak search, the forces of a profile), jitted once
+    per process (eager, the small ones would compile every op)."""
     import jax
 
-    from .reachability import minimum_peak_scaling
+    from .reachability import minimum_peak_scaling, profile_forces
 
-    return jax.jit(_solve_one), jax.jit(minimum_peak_scaling)
+    return jax.jit(_solve_one), jax.jit(minimum_peak_scaling), jax.jit(profile_forces)
 
 
 def _as_jax(*values):
@@ -601,9 +602,7 @@ def _speed_cap(coef, velocity_limits):
 def _profile_peak(data, b, a, weights):
     """max |Q_j| / w_j at the checks of a profile b [N + 1], a [N], friction included as the
     constraints have it (Coulomb as +-spread where dq_j/ds changes sign)."""
-    from .reachability import profile_forces
-
-    forces = profile_forces(*_as_jax(*data[:3], b, a, data[3]))
+    forces = _solvers()[2](*_as_jax(*data[:3], b, a, data[3]))
     return float(np.max(np.asarray(forces, dtype=float) / weights))
 
 
@@ -615,7 +614,7 @@ def _minimize_time_reachability(robot, path, limits, actuators, nodes, velocity_
     coef = path_coefficients(robot, path, nodes)
     data = reachability_data(robot, coef, actuators)
     cap = _speed_cap(coef, velocity_limits)
-    one, _ = _solvers()
+    one = _solvers()[0]
     args = _as_jax(*data[:3], -limits, limits, cap, data[3], speeds[0] ** 2, speeds[1] ** 2)
     start = time.perf_counter()
     out = one(*args)
@@ -641,7 +640,7 @@ def _minimize_peak_reachability(robot, path, duration, actuators, weights, limit
     coef = path_coefficients(robot, path, nodes)
     data = reachability_data(robot, coef, actuators)
     cap = _speed_cap(coef, velocity_limits)
-    _, search = _solvers()
+    search = _solvers()[1]
     q_max = np.full(len(actuators), np.inf) if limits is None else limits
     args = _as_jax(*data[:3], weights, q_max, duration, None, cap, data[3])
     start = time.perf_counter()
