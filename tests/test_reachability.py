@@ -285,6 +285,36 @@ def test_gradients_match_finite_differences(robot):
         assert abs(derivative) > 1e-3  # a real sensitivity, not a zero gradient
 
 
+@pytest.mark.slow
+def test_minimum_peak_gradient_matches_finite_differences(robot):
+    """d(optimal peak) / d(payload mass, duration) by the implicit Newton step of
+    differentiable_minimum_peak, against central differences of the search itself."""
+    mcg = _coefficients_jit(robot, HELIX)
+    peak = jax.jit(lambda mcg, t: reach.differentiable_minimum_peak(*mcg, jnp.ones(3), t))
+    grad = jax.jit(jax.grad(lambda mcg, t: reach.differentiable_minimum_peak(*mcg, jnp.ones(3), t),
+                            argnums=(0, 1)))
+    duration = 3.0
+    value = float(peak(mcg, duration))
+    search = jax.jit(reach.minimum_peak_scaling)
+    assert value == pytest.approx(float(search(*mcg, jnp.ones(3), jnp.full(3, jnp.inf),
+                                               duration).peak), rel=1e-8)
+    g_mcg, g_t = grad(mcg, duration)
+    h = 1e-4
+    fd_t = (float(peak(mcg, duration + h)) - float(peak(mcg, duration - h))) / (2 * h)
+    assert float(g_t) == pytest.approx(fd_t, rel=1e-4) and float(g_t) < 0
+    zero_path = jax.tree_util.tree_map(jnp.zeros_like, HELIX)
+    d_robot = jax.tree_util.tree_map(jnp.zeros_like, robot).replace(payload_mass=1.0)
+    tangent = _coefficients_jvp(robot, HELIX, d_robot, zero_path)
+    derivative = sum(float(jnp.vdot(gr, t)) for gr, t in zip(g_mcg, tangent, strict=True))
+    mass = float(robot.payload_mass)
+
+    def at(x):
+        return float(peak(_coefficients_jit(robot.replace(payload_mass=x), HELIX), duration))
+
+    fd = (at(mass * (1 + 1e-5)) - at(mass * (1 - 1e-5))) / (2e-5 * mass)
+    assert derivative == pytest.approx(fd, rel=1e-4) and abs(derivative) > 1e-3
+
+
 def test_no_nan_in_gradients_when_infeasible_or_unlimited(robot):
     m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 20))
 

@@ -23,7 +23,8 @@ _EXPORTS = {
         "solve_within_limits",
     ),
     ".batch_timing": ("BatchPeak", "BatchTiming", "batch_minimize_peak", "batch_minimize_time"),
-    ".reachability": ("PeakScaling", "Reachability", "minimum_peak_scaling", "time_optimal_scaling"),
+    ".reachability": ("PeakScaling", "Reachability", "differentiable_minimum_peak",
+                      "minimum_peak_scaling", "time_optimal_scaling"),
     ".timing": ("TimingSolution", "minimize_peak", "minimize_time", "path_coefficients", "timing_nlp"),
 }
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _EXPORTS)

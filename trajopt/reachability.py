@@ -472,6 +472,35 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
                        multiplier)
 
 
+def differentiable_minimum_peak(m, c, g, weights, duration, speed_cap=None, **search):
+    """The optimal peak z* of :func:`minimum_peak_scaling` (no force limits, no friction) as a
+    differentiable function of m, c, g, weights and the duration (a [] array).
+
+    The search's loop is not differentiated. Instead z* is returned through one Newton step on
+    T(z) = duration, z* - (T(z*) - duration) / T'(z*), with T'(z*) held constant: its value is
+    z* to the search's tolerance and its derivative is the implicit one,
+    dz*/dtheta = -(dT/dtheta) / (dT/dz). Where the duration is slack the peak is the static
+    load's, differentiated as such. It costs one more minimum-time solve and its derivative;
+    call :func:`minimum_peak_scaling` when no gradient is needed.
+    """
+    fixed = jax.lax.stop_gradient((m, c, g, weights, duration, speed_cap))
+    n = m.shape[1]
+    out = minimum_peak_scaling(*fixed[:4], jnp.full(n, jnp.inf, dtype=m.dtype), fixed[4], None,
+                               fixed[5], **search)
+    z = jax.lax.stop_gradient(out.z)
+
+    def time_at(z, m, c, g, weights):
+        upper = z * weights
+        return time_optimal_scaling(m, c, g, -upper, upper, speed_cap).duration
+
+    _, slope = jax.jvp(lambda z: time_at(z, *fixed[:4]), (z,), (jnp.ones_like(z),))
+    active = out.feasible & (out.multiplier > 0) & (slope < 0)
+    safe = jnp.where(active, jax.lax.stop_gradient(slope), -1.0)
+    newton = z - (time_at(z, m, c, g, weights) - duration) / safe
+    static = (jnp.abs(per_check(g)) / weights).max()  # a slack duration: the static load's peak
+    return jnp.where(out.feasible, jnp.where(active, newton, static), jnp.inf)
+
+
 def velocity_cap(rates, max_velocity):
     """[P] bound on b = sdot^2 from |dq_j/ds| sdot <= v_j: min_j v_j^2 / (dq_j/ds)^2 (B_CAP where
     no joint moves). rates: [P, 6] dq_j/ds [m]; max_velocity: [6] (m/s) (inf: no limit)."""
