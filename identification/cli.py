@@ -275,7 +275,8 @@ def register(subparsers) -> None:
                    help="huber: iteratively reweighted least squares with Huber weights against "
                    "outlier spikes, outliers listed by line, sandwich std; none: least squares; "
                    "auto (default): huber when the least-squares residuals show an outlier "
-                   "(beyond 5 robust noise scales)")
+                   "(beyond max(5, a level clean Gaussian noise exceeds with 1 %% chance in the whole log) "
+                   "robust noise scales)")
     p.add_argument("--currents", action="store_true",
                    help="the log has motor currents i1..i6 [A] instead of forces Q1..Q6, converted "
                    "with --torque-constants, else identified with the masses when a log has a "

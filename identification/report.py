@@ -186,25 +186,26 @@ def real_log_tables(result: Identification) -> list[str]:
         ]
     rob = result.robust
     if rob is None and result.robust_method == "auto":
-        from .robust import OUTLIER_THRESHOLD
+        from .robust import outlier_threshold
 
         lines += [
             "[identification.robust]",
             f"note = \"--robust auto: the least-squares residuals have no sample beyond "
-            f"{OUTLIER_THRESHOLD:g} robust noise scales (1.4826 MAD), so the fit is least squares\"",
+            f"{outlier_threshold(6 * result.samples_fit):.3g} robust noise scales (1.4826 MAD), "
+            "so the fit is least squares\"",
             'method = "none"',
             "outliers = 0",
             "",
         ]
     if rob is not None:
-        from .robust import HUBER_K, OUTLIER_THRESHOLD
+        from .robust import HUBER_K
 
         out = rob.outliers
         lines += [
             "[identification.robust]",
             f"note = \"Huber M-estimate (k = {HUBER_K:g}) by iteratively reweighted least squares, "
             "sandwich covariance; an outlier is a sample channel whose residual exceeds "
-            f"{OUTLIER_THRESHOLD:g} robust noise scales (1.4826 MAD); lines are CSV lines "
+            f"{rob.threshold:.3g} robust noise scales (1.4826 MAD); lines are CSV lines "
             "(sample + 2)\"",
             f"method = {json.dumps(rob.method)}",
             f"iterations = {rob.iterations}",
@@ -263,9 +264,10 @@ def real_log_markdown(result: Identification) -> list[str]:
         out += [result.robust.text(limit=200)[0].upper() + result.robust.text(limit=200)[1:] + ".",
                 ""]
     elif result.robust_method == "auto":
-        from .robust import OUTLIER_THRESHOLD
+        from .robust import outlier_threshold
 
-        out += [f"Outliers: none (no least-squares residual beyond {OUTLIER_THRESHOLD:g} robust "
+        out += [f"Outliers: none (no least-squares residual beyond "
+                f"{outlier_threshold(6 * result.samples_fit):.3g} robust "
                 "noise scales; least-squares fit).", ""]
     if result.torque_constants is not None:
         text = result.torque_constants.text()

@@ -18,15 +18,24 @@ Covariance (the M-estimator's sandwich, Huber 1981): with psi(u) = clip(u, -k, k
 
 on the base-independent columns of the weighted estimate (and the identifiable offsets). It is
 honest whatever the weights: for Gaussian noise without outliers it is about 1.03x the
-Cramér-Rao bound (1 / sqrt(0.95), Huber's efficiency). A sample is listed as an outlier when
-|u| > ``OUTLIER_THRESHOLD`` on some channel (5 scales: fewer than 6e-7 false ones per sample and
-channel for Gaussian noise).
+Cramér-Rao bound (1 / sqrt(0.95), Huber's efficiency).
+
+Outliers: a sample is listed as an outlier when |u| > T(M) on some channel, with M the number of
+residuals tested (samples times 6 channels) and
+
+    T(M) = max(OUTLIER_THRESHOLD, Phi^-1(1 - OUTLIER_FALSE_ALARM / (2 M)))
+
+(:func:`outlier_threshold`; Phi the standard normal CDF): for Gaussian noise the chance that a
+clean log shows any outlier is at most ``OUTLIER_FALSE_ALARM`` = 1 %, whatever its length (a
+fixed threshold would flag a few clean samples in every long log). The same rule decides
+``--robust auto`` (:func:`detect_parts`, M from the fit samples).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -40,7 +49,9 @@ from ttrs_jax.parameters import N_PARAMETERS
 
 HUBER_K = 1.345
 OUTLIER_THRESHOLD = 5.0
-"""|residual| / robust scale above which a sample's channel is listed as an outlier."""
+"""Smallest |residual| / robust scale above which a sample's channel is an outlier."""
+OUTLIER_FALSE_ALARM = 0.01
+"""Chance that a log of clean Gaussian noise shows an outlier (:func:`outlier_threshold`)."""
 MAX_ITERATIONS = 20
 TOLERANCE = 1e-3
 """IRLS stops when no parameter moves by more than this fraction of its std."""
@@ -74,12 +85,14 @@ class Part(NamedTuple):
 
 class RobustFit(NamedTuple):
     """method ('huber'), iterations, scale [6] N (robust noise scale per actuator), outliers:
-    tuple of :class:`Outlier` on the fit and held-out samples, in sample order."""
+    tuple of :class:`Outlier` on the fit and held-out samples, in sample order; threshold: the
+    |residual| / scale above which a sample channel was listed (:func:`outlier_threshold`)."""
 
     method: str
     iterations: int
     scale: np.ndarray
     outliers: tuple
+    threshold: float = OUTLIER_THRESHOLD
 
     def text(self, limit: int = 20) -> str:
         several = len({o.source for o in self.outliers}) > 1
@@ -89,6 +102,18 @@ class RobustFit(NamedTuple):
         return (f"robust fit ({self.method}, {self.iterations} passes, noise scale "
                 f"{' '.join(f'{s:.3g}' for s in self.scale)} N): {len(self.outliers)} outlier(s)"
                 f"{': ' + shown + more if self.outliers else ''}")
+
+
+def outlier_threshold(count: int, false_alarm: float = OUTLIER_FALSE_ALARM) -> float:
+    """T(M) = max(OUTLIER_THRESHOLD, Phi^-1(1 - false_alarm / (2 M))) for M = ``count`` tested
+    residuals (module doc): the two-sided Gaussian level that all M clean residuals stay under
+    with probability at least 1 - false_alarm (Bonferroni)."""
+    tail = false_alarm / max(int(count), 1)  # P(|u| > T) = erfc(T / sqrt(2)) for one residual
+    lo, hi = 0.0, 40.0
+    for _ in range(80):  # bisection: erfc is decreasing
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if math.erfc(mid / math.sqrt(2.0)) > tail else (lo, mid)
+    return max(OUTLIER_THRESHOLD, hi)
 
 
 def check_method(method: str) -> str:
@@ -181,11 +206,14 @@ def _shifted(theta, added):
     return out
 
 
-def outliers_of(residuals, scale, index, source: str = "") -> list:
-    """:class:`Outlier` for each |residual| > OUTLIER_THRESHOLD scale (residuals [N, 6] of the
-    samples whose raw numbers are index [N])."""
+def outliers_of(residuals, scale, index, source: str = "", threshold: float | None = None) -> list:
+    """:class:`Outlier` for each |residual| > threshold scale (residuals [N, 6] of the samples
+    whose raw numbers are index [N]; threshold default :func:`outlier_threshold` of the 6 N
+    residuals)."""
+    if threshold is None:
+        threshold = outlier_threshold(np.size(residuals))
     u = residuals / scale
-    rows, cols = np.nonzero(np.abs(u) > OUTLIER_THRESHOLD)
+    rows, cols = np.nonzero(np.abs(u) > threshold)
     return [Outlier(int(index[i]) + 2, int(index[i]), FORCE_COLUMNS[j], float(residuals[i, j]),
                     float(u[i, j]), source) for i, j in zip(rows, cols, strict=True)]
 
@@ -204,15 +232,18 @@ def _all_residuals(chunk_fn, robot, parts, theta, chunk_size):
 
 
 def detect_parts(parts, robot, est, offsets, *, chunk_size) -> bool:
-    """Whether the ordinary estimate leaves an outlier (|r| > OUTLIER_THRESHOLD robust scales)
-    in some part (:class:`Part`; one robust scale per actuator over all of them)."""
+    """Whether the ordinary estimate leaves an outlier (|r| > :func:`outlier_threshold` of all
+    the parts' residuals, in robust scales) in some part (:class:`Part`; one robust scale per
+    actuator over all of them)."""
     res = _all_residuals(_chunk_fn(offsets), robot, parts, _full_theta(est, offsets), chunk_size)
     scale = robust_scale(np.concatenate(res))
-    return any(outliers_of(r, scale, p.index) for r, p in zip(res, parts, strict=True))
+    threshold = outlier_threshold(sum(r.size for r in res))
+    return any(outliers_of(r, scale, p.index, threshold=threshold)
+               for r, p in zip(res, parts, strict=True))
 
 
 def detect(fit_arrays, robot, est, offsets, *, chunk_size, index) -> bool:
-    """Whether the ordinary estimate leaves an outlier (|r| > OUTLIER_THRESHOLD robust scales)."""
+    """Whether the ordinary estimate leaves an outlier (:func:`detect_parts`)."""
     return detect_parts([Part(fit_arrays, index)], robot, est, offsets, chunk_size=chunk_size)
 
 
@@ -292,20 +323,22 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
     if use_offsets:
         offsets = offsets._replace(std=np.where(offsets.identifiable, std_all[N_PARAMETERS:],
                                                 np.inf))
+    tested = 6 * sum(int(np.shape(p.arrays[0])[0]) for p in list(parts) + list(val_parts))
+    threshold = outlier_threshold(tested)
     found = [o for r, part in zip(res, parts, strict=True)
-             for o in outliers_of(r, scale, part.index, part.source)]
+             for o in outliers_of(r, scale, part.index, part.source, threshold)]
     validation_rms = np.full(6, np.nan)
     squares, counts = np.zeros(6), np.zeros(6)
     for part in val_parts:
         if not np.shape(part.arrays[0])[0]:
             continue
         vres = _residuals(chunk_fn, robot, part.arrays, _shifted(theta, part.added), chunk_size)
-        found += outliers_of(vres, scale, part.index, part.source)
-        good = np.abs(vres / scale) <= OUTLIER_THRESHOLD
+        found += outliers_of(vres, scale, part.index, part.source, threshold)
+        good = np.abs(vres / scale) <= threshold
         squares += np.sum(np.where(good, vres, 0.0) ** 2, axis=0)
         counts += good.sum(axis=0)
     if counts.any():
         validation_rms = np.sqrt(squares / np.maximum(counts, 1))
     order = {p.source: k for k, p in enumerate(list(parts) + list(val_parts))}
     found.sort(key=lambda o: (order.get(o.source, 0), o.sample, o.channel))
-    return est, offsets, RobustFit("huber", iterations, scale, tuple(found)), validation_rms
+    return est, offsets, RobustFit("huber", iterations, scale, tuple(found), threshold), validation_rms

@@ -317,6 +317,33 @@ def test_auto_robust_leaves_a_clean_log_unchanged(clean):
         identify(log, tj.paper_robot(), robust="tukey")
 
 
+def test_outlier_threshold_keeps_the_false_alarm_rate_of_a_whole_log():
+    from scipy.stats import norm
+
+    from identification.robust import OUTLIER_THRESHOLD, outlier_threshold
+
+    assert outlier_threshold(6 * 100) == OUTLIER_THRESHOLD  # short logs: the 5-scale floor
+    for count in (6 * 48_000, 6 * 480_000, 6 * 2_880_000, 10**12):
+        t = outlier_threshold(count)
+        np.testing.assert_allclose(t, norm.isf(0.01 / (2 * count)), rtol=1e-9)
+        # chance that some of count clean Gaussian residuals exceeds t: 1 % (Bonferroni, tight)
+        np.testing.assert_allclose(-np.expm1(count * np.log1p(-2 * norm.sf(t))), 0.01, rtol=0.01)
+    np.testing.assert_allclose([outlier_threshold(6 * n) for n in (48_000, 480_000, 2_880_000)],
+                               [5.52, 5.91, 6.20], atol=0.01)  # 1 min, 10 min, 1 h fitted at 1 kHz
+    assert outlier_threshold(6 * 2_880_000) < 20.0 / NOISE  # a 20 N spike on 0.2 N noise is caught
+
+
+@pytest.mark.slow
+def test_auto_robust_leaves_a_clean_ten_minute_log_least_squares(truth):
+    """In a long clean log some residuals pass 5 scales by chance; auto must not call that an
+    outlier (the threshold grows with the number of residuals)."""
+    times = np.arange(int(600 * RATE)) / RATE
+    log = simulate_log(truth, times, force_noise=NOISE, seed=1)  # a 5-scale residual or more
+    result = identify(log, tj.paper_robot(), robust="auto")
+    assert result.robust is None
+    assert result.samples_fit > 450_000
+
+
 @pytest.fixture(scope="module")
 def two_payloads(truth, clean):
     """The clean log, and the same motion with 0.5 kg more payload (another noise draw)."""
