@@ -690,3 +690,92 @@ def test_map_chunked_accepts_nested_sequences():
     forces = batch_inverse_dynamics(tj.paper_robot(), pose, rest, rest)
     expected = batch_inverse_dynamics(tj.paper_robot(), np.asarray(pose), np.zeros((3, 6)), np.zeros((3, 6)))
     np.testing.assert_array_equal(forces, expected)
+
+
+# --- small batches: one jitted call (batch.single_call) ------------------------------------------
+
+@pytest.fixture()
+def single_calls(monkeypatch):
+    """Counts the calls of batch.single_call made through map_chunked."""
+    from ttrs_jax import batch
+
+    calls = []
+    original = batch.single_call
+
+    def spy(fn, batched, replicated=(), **kw):
+        calls.append(int(np.shape(batched[0])[0]))
+        return original(fn, batched, replicated, **kw)
+
+    monkeypatch.setattr(batch, "single_call", spy)
+    return calls
+
+
+@pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
+def test_small_batches_take_one_call_and_equal_the_chunked_path(single_calls, dtype):
+    """Up to SMALL_BATCH samples batch_inverse_dynamics(_detailed) takes the one-call path by
+    itself; its numbers equal the chunked path's (chunks of 16 x odd, padded) and the vmap
+    reference to round-off, in the robot's dtype, with no NaN, for N = 1 (a bucket of 64
+    rows, 63 padded) up to a whole bucket."""
+    robot = _robot().astype(dtype)
+    poses, dots, ddots = _samples(1000, seed=7)
+    ref = np.asarray(_REFERENCE(_robot(), poses, dots, ddots).actuator_forces)
+    scale = np.max(np.abs(ref))
+    tol = 1e-12 * scale if dtype == jnp.float64 else 2e-6 * scale
+    for n in (1, 64, 65, 1000):  # buckets of 64, 64, 128, 1024 rows
+        p, d, dd = poses[:n], dots[:n], ddots[:n]
+        small = batch_inverse_dynamics(robot, p, d, dd)
+        assert single_calls[-1] == n
+        chunked = batch_inverse_dynamics(robot, p, d, dd, chunk_size=40)  # chunks of 48, padded
+        assert small.shape == (n, 6) and small.dtype == np.dtype(dtype) and small.flags.writeable
+        assert np.all(np.isfinite(small))
+        np.testing.assert_allclose(small, chunked, rtol=0, atol=tol, err_msg=str(n))
+        np.testing.assert_allclose(small, ref[:n], rtol=0, atol=1e-10 if dtype == jnp.float64 else 1e-5 * scale)
+    assert single_calls == [1, 1, 64, 65, 1000]  # the chunked calls did not (n = 1: one chunk anyway)
+    if dtype == jnp.float32:
+        return
+    detailed = batch_inverse_dynamics_detailed(robot, poses[:100], dots[:100], ddots[:100])
+    chunked = batch_inverse_dynamics_detailed(robot, poses[:100], dots[:100], ddots[:100], chunk_size=40)
+    assert single_calls[-1] == 100 and len(single_calls) == 6
+    for name, a, b in zip(detailed._fields, detailed, chunked, strict=True):
+        assert a.dtype == b.dtype and a.shape == b.shape, name
+        np.testing.assert_allclose(a, b, rtol=0, atol=tol if name == "actuator_forces" else 1e-5, err_msg=name)
+
+
+def test_small_batch_path_is_chosen_only_where_it_applies(single_calls, monkeypatch):
+    """Taken for N <= SMALL_BATCH without explicit devices (and with a chunk_size of at least N);
+    progress then hears of all N at once; over SMALL_BATCH, with devices or with smaller chunks,
+    the chunked path runs; map_chunked by itself never takes it."""
+    from ttrs_jax import batch
+
+    monkeypatch.setattr(batch, "SMALL_BATCH", 64)  # read at each call
+    robot = _robot()
+    poses, dots, ddots = _samples(65, seed=8)
+    done = []
+    small = batch_inverse_dynamics(robot, poses[:64], dots[:64], ddots[:64], progress=done.append)
+    assert single_calls == [64] and done == [64]
+    batch_inverse_dynamics(robot, poses[:10], dots[:10], ddots[:10], chunk_size=10)
+    assert single_calls == [64, 10]
+    big = batch_inverse_dynamics(robot, poses, dots, ddots)
+    batch_inverse_dynamics(robot, poses[:10], dots[:10], ddots[:10], devices=jax.devices()[:1])
+    map_chunked(lambda a: a * 2, (poses[:10],))
+    assert single_calls == [64, 10]
+    np.testing.assert_allclose(big[:64], small, rtol=0, atol=1e-10)
+
+
+def test_small_trajectory_batches_take_one_call(single_calls, sampled):
+    """trajectory_metrics and parametric_trajectory_metrics of 5 x 40 samples take the one-call
+    path by default and agree with the chunked path (2 trajectories per chunk) and with NumPy."""
+    robot = _robot()
+    expected = _numpy_metrics(robot, *sampled)
+    small = trajectory_metrics(robot, *sampled)
+    par = parametric_trajectory_metrics(robot, _family, _TIMES, _PARAMS)
+    assert single_calls == [5, 5]
+    chunked = trajectory_metrics(robot, *sampled, chunk_size=90)
+    assert single_calls == [5, 5]
+    for name, value in expected.items():
+        for got in (small, par, chunked):
+            np.testing.assert_allclose(getattr(got, name), value, rtol=1e-12, atol=1e-11, err_msg=name)
+        assert getattr(small, name).dtype == getattr(chunked, name).dtype, name
+    one = trajectory_metrics(robot, *(a[:1] for a in sampled))
+    assert single_calls[-1] == 1
+    np.testing.assert_allclose(one.peak_force, expected["peak_force"][:1], rtol=1e-12)

@@ -106,6 +106,12 @@ BLOCKED_CHUNK_SIZE = 1 << 17
 cache, so larger chunks only amortise the per-call cost; run L in ``benchmarks/results.md``);
 rounded up to whole blocks by :func:`chunk_length`."""
 
+SMALL_BATCH = 4096
+"""Largest batch (samples) that :func:`batch_inverse_dynamics` and the trajectory metrics compute
+in one jitted call on the default device (:func:`map_chunked`'s ``small_batch``), without chunks,
+placement or shape inference: there, the per-call cost of that machinery exceeds the computation
+(``benchmarks/results.md``, small batches)."""
+
 _MIN_BUCKET = 64
 
 
@@ -528,10 +534,8 @@ def _scatter_share(out, rows, ranges) -> None:
         position += stop - start
 
 
-def _setup(fn, batched, replicated, chunk_size, devices, block_size):
-    """What :func:`map_chunked` and :func:`resident_chunks` share: checked ``batched`` arrays, N,
-    the effective block size, the chunk length, the compiled function, the data sharding and the
-    placed replicated arguments (``keep`` first; placed once per value, :func:`placed_replicated`)."""
+def _checked_batch(batched) -> tuple[list, int]:
+    """``batched`` as arrays (sequences converted by NumPy) and their common leading length N >= 1."""
     if not batched:
         raise InputError("map_chunked needs at least one batched array")
     n = int(np.shape(batched[0])[0])
@@ -540,7 +544,14 @@ def _setup(fn, batched, replicated, chunk_size, devices, block_size):
             raise InputError(f"batched arrays disagree on the leading length: {np.shape(b)[0]} != {n}")
     if n < 1:
         raise InputError("empty batch")
-    batched = [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched]
+    return [b if hasattr(b, "shape") and hasattr(b, "dtype") else np.asarray(b) for b in batched], n
+
+
+def _setup(fn, batched, replicated, chunk_size, devices, block_size):
+    """What :func:`map_chunked` and :func:`resident_chunks` share: checked ``batched`` arrays, N,
+    the effective block size, the chunk length, the compiled function, the data sharding and the
+    placed replicated arguments (``keep`` first; placed once per value, :func:`placed_replicated`)."""
+    batched, n = _checked_batch(batched)
     mesh = local_mesh(devices)
     block_size = _effective_block_size(mesh, block_size)
     if chunk_size is None:
@@ -578,6 +589,51 @@ def resident_chunks(fn: Callable, batched: Sequence[Any], replicated: Sequence[A
     return run
 
 
+_SINGLE: dict[Any, Any] = {}
+
+
+def _single_call_compiled(fn, on_cpu: bool):
+    """``jax.jit`` of ``_columns_stacked(fn)`` for :func:`single_call` (default device), cached."""
+    import jax
+
+    options = dict(CPU_COMPILER_OPTIONS) if on_cpu else {}
+    key = (fn, on_cpu, tuple(sorted(options.items())))
+    jitted = _SINGLE.get(key)
+    if jitted is None:
+        jitted = _SINGLE[key] = jax.jit(_columns_stacked(fn, store=on_cpu),
+                                        compiler_options=options or None)
+    return jitted
+
+
+def bucket_length(n: int) -> int:
+    """Rows :func:`single_call` computes for n items: the power of two at or above n, at least 64
+    (varying small n reuse a few compilations)."""
+    return max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
+
+
+def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
+                dtype: Any = None):
+    """``fn(*replicated, *batched)`` in one jitted call on JAX's default device: the small-batch
+    path of :func:`map_chunked` (same function contract, same outputs). The batched arrays, cast
+    to ``dtype`` (floating ones; default: keep), are padded to :func:`bucket_length` rows by
+    repeating the last item; the padded rows are dropped. ``replicated`` is passed to the jitted
+    function as it is (JAX arrays stay where they are)."""
+    import jax
+
+    n = int(np.shape(batched[0])[0])
+    length = bucket_length(n)
+    arrays = []
+    for b in batched:
+        a = np.asarray(b)
+        a = a.astype(_chunk_dtype(a, dtype), copy=False)
+        if length > n:
+            a = np.concatenate([a, np.broadcast_to(a[-1:], (length - n,) + a.shape[1:])])
+        arrays.append(a)
+    on_cpu = jax.default_backend() == "cpu"
+    out = _single_call_compiled(fn, on_cpu)(np.True_, *replicated, *arrays)
+    return jax.tree_util.tree_map(lambda x: np.array(np.asarray(x)[:n]), out)
+
+
 def map_chunked(
     fn: Callable,
     batched: Sequence[Any],
@@ -588,6 +644,7 @@ def map_chunked(
     dtype: Any = None,
     progress: Callable[[int], None] | None = None,
     block_size: int | None = None,
+    small_batch: int | None = None,
 ):
     """``fn(*replicated, *batched_chunk)`` over chunks of the leading axis of ``batched``, streamed
     through all local devices; returns the outputs (a pytree) as NumPy arrays of leading length N.
@@ -613,9 +670,19 @@ def map_chunked(
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
       device computes its share of a chunk in blocks of this many items (:func:`in_blocks`), whose
       intermediates stay in cache; ignored otherwise (without that fusion, blocks are slower).
+    small_batch: batches of at most this many items (``devices`` left at its default, at most
+      ``chunk_size`` items: one chunk anyway) are computed by :func:`single_call` instead (one
+      jitted call on the default device; same outputs). Default: never.
     """
     import jax
 
+    if small_batch and devices is None:
+        checked, n = _checked_batch(batched)
+        if n <= small_batch and (chunk_size is None or chunk_size >= n):
+            out = single_call(fn, checked, replicated, dtype=dtype)
+            if progress is not None:
+                progress(n)
+            return out
     batched, n, block_size, length, jitted, data_sharding, replicated = _setup(
         fn, batched, replicated, chunk_size, devices, block_size)
     # One chunk: its host (NumPy) arrays go straight into the jitted call, which places them by
@@ -738,13 +805,15 @@ def batch_inverse_dynamics(robot, poses, pose_dots, pose_ddots, *, chunk_size: i
     """Actuator forces Q1..Q6 [N, 6] (N, newtons) for poses, pose_dots, pose_ddots [N, 6].
 
     Chunked and sharded over every local device (:func:`map_chunked`); memory is the output
-    plus a few chunks. ``method="fast"`` (default) uses :mod:`ttrs_jax.fast_dynamics`,
-    ``"reference"`` uses ``vmap(inverse_dynamics)``; both agree to round-off. Computes in the
-    robot's dtype. Returns a NumPy array; for gradients differentiate the JAX functions themselves.
+    plus a few chunks. Up to :data:`SMALL_BATCH` samples (``devices`` not given), one jitted
+    call on the default device instead (:func:`single_call`). ``method="fast"`` (default) uses
+    :mod:`ttrs_jax.fast_dynamics`, ``"reference"`` uses ``vmap(inverse_dynamics)``; both agree
+    to round-off. Computes in the robot's dtype. Returns a NumPy array; for gradients
+    differentiate the JAX functions themselves.
     Check validity with :func:`batch_inverse_dynamics_detailed`.
     """
     return _run_method(map_chunked, _FORCES, robot, poses, pose_dots, pose_ddots, method,
-                       chunk_size=chunk_size, devices=devices, progress=progress)
+                       chunk_size=chunk_size, devices=devices, progress=progress, small_batch=SMALL_BATCH)
 
 
 def resident_inverse_dynamics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int | None = None,
@@ -763,4 +832,4 @@ def batch_inverse_dynamics_detailed(robot, poses, pose_dots, pose_ddots, *,
     """Like :func:`batch_inverse_dynamics`, returning a :class:`BatchResult` (forces, actuated
     joints and velocities, rod sines, conditioning, validity of every sample)."""
     return _run_method(map_chunked, _METHODS, robot, poses, pose_dots, pose_ddots, method,
-                       chunk_size=chunk_size, devices=devices, progress=progress)
+                       chunk_size=chunk_size, devices=devices, progress=progress, small_batch=SMALL_BATCH)

@@ -10,9 +10,11 @@ the numbers people screen designs on. Two inputs:
 
 Trajectories are streamed through every local device in chunks (:func:`ttrs_jax.batch.map_chunked`),
 the forces computed by :mod:`ttrs_jax.fast_dynamics` and reduced on the device, so memory is
-the metrics plus a few chunks of samples. Force, power and stroke metrics run over the valid
-samples (inside the workspace, away from singularities); ``all_valid``, ``first_invalid`` and
-``valid_samples`` say how many those are. Margins run over all samples.
+the metrics plus a few chunks of samples; up to :data:`ttrs_jax.batch.SMALL_BATCH` samples in
+all, one jitted call on the default device instead (:func:`ttrs_jax.batch.single_call`). Force,
+power and stroke metrics run over the valid samples (inside the workspace, away from
+singularities); ``all_valid``, ``first_invalid`` and ``valid_samples`` say how many those are.
+Margins run over all samples.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .batch import DEFAULT_BLOCK_SIZE, default_samples_per_chunk, map_chunked
+from .batch import DEFAULT_BLOCK_SIZE, SMALL_BATCH, default_samples_per_chunk, map_chunked
 from .errors import InputError
 
 
@@ -141,6 +143,7 @@ def trajectory_metrics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int |
         chunk_size=_trajectories_per_chunk(chunk_size, *np.shape(poses)[:2], devices), devices=devices,
         dtype=robot.dtype, progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, np.shape(poses)[1]),
+        small_batch=SMALL_BATCH // np.shape(poses)[1],
     )
 
 
@@ -187,6 +190,7 @@ def parametric_trajectory_metrics(robot, trajectory: Callable, times, params, *,
         chunk_size=_trajectories_per_chunk(chunk_size, params.shape[0], times.size, devices), devices=devices,
         progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, times.size),
+        small_batch=SMALL_BATCH // times.size,
     )
 
 
