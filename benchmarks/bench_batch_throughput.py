@@ -3,8 +3,8 @@
 peers computing the same lumped model in the same run on the same machine.
 
     python benchmarks/bench_batch_throughput.py [--sizes 1e3,1e4,1e5,1e6] [--devices N]
-        [--max-peer-size 1e6] [--max-pinocchio-size 1e4] [--skip workload,gradient,chunks]
-        [--json out.json]
+        [--max-peer-size 1e6] [--max-pinocchio-size 1e4]
+        [--skip throughput,small,default,workload,gradient,chunks] [--default-size 2e6] [--json out.json]
 
 ``--devices N`` sets the number of JAX CPU devices through
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before JAX starts (an ``XLA_FLAGS``
@@ -25,6 +25,14 @@ before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked b
 - pinocchio: a general rigid-body engine called once per sample from Python (RNEA on the open
   tree plus the loop-closure solve, the test suite's oracle ``tests/pinocchio_model.py``; joint
   kinematics from ttrs_jax, not timed), and bare ``pin.rnea`` per sample (``pinocchio_peer.py``).
+
+Section ``small``: microseconds per call of ``batch_inverse_dynamics`` (float64, as a user calls
+it) for N = 1 .. 4096, the one-call path it takes by itself (``batch.single_call``) against the
+chunked path on the same device (``devices=`` given), and the compiled chunk function alone on
+arguments already on the device (``resident_inverse_dynamics``; the rest is the per-call overhead). Section ``default``: a plain
+script (a fresh process, no ``XLA_FLAGS``, no set-up calls) and the README's set-up
+(``use_multi_output_fusion()``, ``use_all_cpu_cores()``) at N = ``--default-size``, against the C
+loop on all cores in the same run.
 
 Times are the best of a few repeats of the wall clock after a warm-up (compilation excluded).
 Other jobs may share the machine: the 1-minute load average is recorded with every row.
@@ -47,7 +55,8 @@ def _parse():
     p.add_argument("--max-numpy-size", type=float, default=1e6, help="largest N for the NumPy peer (its temporaries: ~2 GB per 1e6)")
     p.add_argument("--max-reference-size", type=float, default=1e5, help="largest N for the vmap reference")
     p.add_argument("--max-pinocchio-size", type=float, default=1e4, help="largest N for the Pinocchio peer (per-sample Python loop)")
-    p.add_argument("--skip", default="", help="comma list of: peers,workload,gradient,chunks")
+    p.add_argument("--skip", default="", help="comma list of: throughput,peers,small,default,workload,gradient,chunks")
+    p.add_argument("--default-size", type=float, default=2e6, help="N of the default-path section")
     p.add_argument("--workload", default="10000x1000", help="reference workload n_traj x n_samples")
     p.add_argument("--json", help="write all results to this JSON file")
     p.add_argument("--xla-default", action="store_true",
@@ -154,6 +163,100 @@ def chunk_scaling(n=1_000_000):
     return rows
 
 
+def per_call_us(fn, calls=200, repeats=5):
+    """(best, median) microseconds per call of fn() over ``repeats`` rounds of ``calls`` calls."""
+    import time
+
+    fn()
+    rounds = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        rounds.append((time.perf_counter() - t0) / calls * 1e6)
+    return min(rounds), float(np.median(rounds))
+
+
+def small_batches(sizes=(1, 100, 1000, 4096)):
+    """Per-call time of batch_inverse_dynamics for small N: the one-call path (the default up to
+    batch.SMALL_BATCH), the chunked path on the same device, and the compiled chunk alone."""
+    from ttrs_jax import batch
+    from ttrs_jax.batch import resident_inverse_dynamics
+
+    robot = tj.paper_robot()
+    device = jax.devices()[:1]
+    rows = []
+    for n in sizes:
+        poses, dots, ddots = random_samples(n)
+        calls = max(5, min(500, 200_000 // max(n, 100)))
+        row = {"N": n, "bucket": batch.bucket_length(n)}
+        row["one_call_us"], row["one_call_median_us"] = per_call_us(
+            lambda: batch_inverse_dynamics(robot, poses, dots, ddots), calls)
+        row["chunked_us"], row["chunked_median_us"] = per_call_us(
+            lambda: batch_inverse_dynamics(robot, poses, dots, ddots, devices=device), calls)
+        run = resident_inverse_dynamics(robot, poses, dots, ddots, devices=device)  # one chunk, placed
+        row["executable_us"], row["executable_median_us"] = per_call_us(lambda: jax.block_until_ready(run()), calls)
+        row["one_call_Msps"] = n / row["one_call_us"]
+        row["max_abs_diff"] = float(np.max(np.abs(batch_inverse_dynamics(robot, poses, dots, ddots)
+                                                  - batch_inverse_dynamics(robot, poses, dots, ddots, devices=device))))
+        row["loadavg"] = os.getloadavg()[0]
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
+PLAIN = textwrap.dedent("""
+    import json, os, sys, time
+    import numpy as np
+    import jax
+    import ttrs_jax as tj
+    setup = sys.argv[2] == "setup"
+    took = [tj.use_multi_output_fusion(), tj.use_all_cpu_cores()] if setup else []
+    jax.config.update("jax_enable_x64", True)
+    sys.path.insert(0, sys.argv[3])
+    from bench_common import best_time, random_samples
+    n = int(float(sys.argv[1]))
+    robot = tj.paper_robot()
+    poses, dots, ddots = random_samples(n)
+    c0, t0 = time.process_time(), time.perf_counter()
+    seconds = best_time(lambda: tj.batch_inverse_dynamics(robot, poses, dots, ddots), repeats=3, min_time=0.0)
+    print(json.dumps({"N": n, "path": sys.argv[2], "took_effect": took, "devices": len(jax.devices()),
+                      "multi_output_fusion": tj.batch.multi_output_fusion_active(),
+                      "evals_per_s": n / seconds,
+                      "cores": (time.process_time() - c0) / (time.perf_counter() - t0)}))
+""")
+
+
+def default_path(n, with_peers=True):
+    """A plain script (fresh process, XLA_FLAGS removed, no set-up calls) against the README's
+    set-up and the C loop on all cores, alternating, at N = n."""
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    x, bins = None, None
+    if with_peers:
+        import casadi_peer
+
+        poses, dots, ddots = random_samples(n)
+        x = np.concatenate([poses, dots, ddots], axis=1)
+        bins = casadi_peer.build(tj.paper_robot())
+    cores = len(os.sched_getaffinity(0))
+    rows = []
+    for rnd in range(2):
+        for path in ("plain", "setup"):
+            out = subprocess.run([sys.executable, "-c", PLAIN, str(n), path, str(HERE)], capture_output=True,
+                                 text=True, env=env)
+            if out.returncode:
+                raise RuntimeError(out.stderr[-2000:])
+            row = json.loads(out.stdout.strip().splitlines()[-1])
+            row["round"] = rnd
+            if with_peers:
+                row["casadi_c_openmp_all"] = casadi_peer.run(bins["openmp"], x, cores, reps=3)[0]
+                row["ratio_to_casadi_all"] = row["evals_per_s"] / row["casadi_c_openmp_all"]
+            row["loadavg"] = os.getloadavg()[0]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    return rows
+
+
 WORKLOAD = textwrap.dedent("""
     import json, sys, time
 
@@ -247,8 +350,13 @@ def main():
                "multi_output_fusion": tj.batch.multi_output_fusion_active()}
     print(json.dumps(results["machine"]), flush=True)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
-    results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip,
-                                       args.max_pinocchio_size, args.max_numpy_size)
+    if "throughput" not in skip:
+        results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip,
+                                           args.max_pinocchio_size, args.max_numpy_size)
+    if "small" not in skip:
+        results["small"] = small_batches()
+    if "default" not in skip:
+        results["default"] = default_path(int(args.default_size), "peers" not in skip)
     if "chunks" not in skip:
         results["chunks"] = chunk_scaling()
     if "gradient" not in skip:
@@ -262,6 +370,25 @@ def main():
 
 
 def print_table(results):
+    if results.get("small"):
+        print("\n| N | one call [us] best / median | chunked, same device [us] | executable alone [us] |"
+              " overhead [us] | one call [M/s] | load |")
+        print("|---|---|---|---|---|---|---|")
+        for r in results["small"]:
+            print(f"| {r['N']} | {r['one_call_us']:.0f} / {r['one_call_median_us']:.0f} | {r['chunked_us']:.0f} /"
+                  f" {r['chunked_median_us']:.0f} | {r['executable_us']:.0f} / {r['executable_median_us']:.0f} |"
+                  f" {r['one_call_us'] - r['executable_us']:.0f} | {r['one_call_Msps']:.2f} | {r['loadavg']:.1f} |")
+    if results.get("default"):
+        print("\n| path | N | devices | multi-output fusion | jax f64 [M/s] | cores | casadi C all cores [M/s] |"
+              " jax / C | load |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for r in results["default"]:
+            c = r.get("casadi_c_openmp_all")
+            print(f"| {r['path']} | {r['N']:.0e} | {r['devices']} | {r['multi_output_fusion']} |"
+                  f" {r['evals_per_s'] / 1e6:.2f} | {r['cores']:.2f} | {'' if c is None else f'{c / 1e6:.2f}'} |"
+                  f" {r.get('ratio_to_casadi_all', float('nan')):.2f} | {r['loadavg']:.1f} |")
+    if not results.get("throughput"):
+        return
     print("\n| N | jax fast f64 | jax fast f64 resident | jax fast f32 | jax vmap ref f64 | numpy | casadi C 1 thr |"
           " casadi C all cores | pinocchio per sample | jax f64 / casadi 1 thr | jax f64 / casadi all |"
           " jax f64 resident / casadi all | jax f64 / pinocchio | load |")

@@ -24,7 +24,11 @@ compile shows multi-output fusions (:func:`multi_output_fusion_active`): without
 slower.
 
 Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
-thread pool (1.4-1.8 of 2 cores). The device count can also be set before Python starts::
+thread pool (1.4-1.8 of 2 cores). Neither setting can be made for the library's executables alone:
+multi-output fusion is a key of XLA's ``xla_backend_extra_options`` map, which ``jax.jit``'s
+``compiler_options`` cannot set (they take scalar ``DebugOptions`` fields only), and the device
+count is fixed when the backend starts (``benchmarks/results.md``, fast by default). The device
+count can also be set before Python starts::
 
     XLA_FLAGS=--xla_force_host_platform_device_count=$(nproc) python my_script.py
 
@@ -32,6 +36,14 @@ CPU executables are compiled with :data:`CPU_COMPILER_OPTIONS` (512-bit vectors 
 has them), passed to ``jax.jit`` for these functions only.
 
 On GPUs nothing is needed either: every local GPU is used.
+
+Small batches
+-------------
+Up to :data:`SMALL_BATCH` samples (no ``devices`` given), :func:`batch_inverse_dynamics` and the
+trajectory metrics skip the chunks, the placement and the shape inference: :func:`single_call`
+pads the inputs, cast to the robot's dtype, to a power of two of rows (:func:`bucket_length`)
+and makes one jitted call on JAX's default device (same numbers as the chunked path to
+round-off).
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
 with float64 to about 3e-7 of the largest force (``tests/test_batch.py`` checks 1e-6). The inputs
@@ -624,7 +636,7 @@ def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] 
     length = bucket_length(n)
     arrays = []
     for b in batched:
-        a = np.asarray(b)
+        a = np.asarray(b[0:n])  # sliced first, as the chunks are: lazy arrays load on indexing
         a = a.astype(_chunk_dtype(a, dtype), copy=False)
         if length > n:
             a = np.concatenate([a, np.broadcast_to(a[-1:], (length - n,) + a.shape[1:])])
