@@ -81,6 +81,24 @@ def test_minimum_time_matches_ipopt(robot, name, path):
     assert fast.duration == pytest.approx(ref.duration, rel=2e-5)
 
 
+def test_exact_polish_reaches_the_convex_optimum(robot):
+    """At N = 30 the greedy profile is 1e-3 slower than the convex optimum (zero-inertia
+    points); the barrier polish (the default below EXACT_BELOW) closes the gap to IPOPT's
+    tolerance, keeps every check within the limits, and makes the dual minimum peak exact too."""
+    path = to.spline_path(_waypoints(0))
+    ref = to.minimize_time(robot, path, LIMITS, nodes=30, method="ipopt")
+    greedy = to.minimize_time(robot, path, LIMITS, nodes=30, exact=False)
+    polished = to.minimize_time(robot, path, LIMITS, nodes=30)
+    assert greedy.duration > ref.duration * (1 + 1e-4)
+    assert polished.duration == pytest.approx(ref.duration, rel=1e-8)
+    q = np.asarray(_direct_check_forces(robot, path, jnp.asarray(polished.b), jnp.asarray(polished.a)))
+    assert np.abs(q[..., :3]).max() <= 8.0 * (1 + 1e-9)
+    duration = 1.2 * ref.duration
+    peak = to.minimize_peak(robot, path, duration, nodes=30)
+    peak_ref = to.minimize_peak(robot, path, duration, nodes=30, method="ipopt")
+    assert peak.peak == pytest.approx(peak_ref.peak, rel=1e-7)
+
+
 @pytest.mark.parametrize("name, path", _paths()[:1] + SLOW_SPLINES[1:])
 def test_minimum_peak_matches_ipopt(robot, name, path):
     """The dual (bisection on z of minimum time) against the convex minimum-peak NLP."""

@@ -30,6 +30,7 @@ from .reachability import (
     time_optimal_scaling_with_friction,
     velocity_cap,
 )
+from .timing import resolve_exact
 
 
 def _path_problem(valid, first_invalid, converged, iterations, nodes: int) -> str | None:
@@ -173,9 +174,9 @@ def _one_path(robot, dyn: FastPathDynamics, idx, friction: bool):
     return m[:, idx], c[:, idx], g[:, idx], fr, rates, valid
 
 
-def _solve_time(m, c, g, fr, cap, valid, limits):
+def _solve_time(m, c, g, fr, cap, valid, limits, exact):
     if fr is None:
-        out = time_optimal_scaling(m, c, g, -limits, limits, cap)
+        out = time_optimal_scaling(m, c, g, -limits, limits, cap, exact=exact)
     else:
         out = time_optimal_scaling_with_friction(m, c, g, -limits, limits, fr, cap)
     ok = valid.all()
@@ -184,8 +185,8 @@ def _solve_time(m, c, g, fr, cap, valid, limits):
                        out.b, out.a, profile_forces(m, c, g, out.b, out.a, fr).max())
 
 
-def _solve_peak(m, c, g, fr, cap, valid, duration, weights, q_max):
-    out = minimum_peak_scaling(m, c, g, weights, q_max, duration, None, cap, fr)
+def _solve_peak(m, c, g, fr, cap, valid, duration, weights, q_max, exact):
+    out = minimum_peak_scaling(m, c, g, weights, q_max, duration, None, cap, fr, exact=exact)
     ok = valid.all()
     feasible = out.feasible & ok
     spent = jnp.where(feasible, duration_of(out.b, 1.0 / out.a.shape[0]), jnp.inf)
@@ -197,9 +198,10 @@ def _solve_peak(m, c, g, fr, cap, valid, duration, weights, q_max):
 _CHUNKS: dict = {}
 
 
-def _chunk_function(treedef, nodes: int, actuators: tuple[int, ...], friction: bool, problem: str):
+def _chunk_function(treedef, nodes: int, actuators: tuple[int, ...], friction: bool, problem: str,
+                    exact: bool):
     """The map_chunked function for one path type, problem and size (cached: one compilation)."""
-    key = (treedef, nodes, actuators, friction, problem)
+    key = (treedef, nodes, actuators, friction, problem, exact)
     if key not in _CHUNKS:
         from .paths import path_derivatives
 
@@ -208,7 +210,8 @@ def _chunk_function(treedef, nodes: int, actuators: tuple[int, ...], friction: b
 
         def one(robot, dyn, max_velocity, *problem_data):
             m, c, g, fr, rates, valid = _one_path(robot, dyn, idx, friction)
-            return solve(m, c, g, fr, velocity_cap(rates, max_velocity), valid, *problem_data)
+            return solve(m, c, g, fr, velocity_cap(rates, max_velocity), valid, *problem_data,
+                         exact=exact)
 
         def chunk(robot, *batched):
             n_leaves = treedef.num_leaves
@@ -243,7 +246,7 @@ def _per_path(name: str, values, n: int, width: int | None, allow_inf: bool = Fa
     return v
 
 
-def _run(robot, paths, actuators, nodes, velocity_limits, problem, problem_data, chunk_size,
+def _run(robot, paths, actuators, nodes, velocity_limits, problem, problem_data, exact, chunk_size,
          devices):
     from ttrs_jax.batch import map_chunked
 
@@ -262,7 +265,8 @@ def _run(robot, paths, actuators, nodes, velocity_limits, problem, problem_data,
     vel = _per_path("velocity limits", vel, n, 6, allow_inf=True)
     data = [_per_path(name, v, n, None if width == 0 else len(actuators), allow_inf)
             for name, v, width, allow_inf in problem_data(n)]
-    fn = _chunk_function(treedef, int(nodes), actuators, has_friction(robot), problem)
+    fn = _chunk_function(treedef, int(nodes), actuators, has_friction(robot), problem,
+                         resolve_exact(exact, nodes))
     if chunk_size is None:
         chunk_size = max(16, (1 << 16) // int(nodes))
     batched = [np.asarray(v) for v in leaves] + [np.minimum(vel, 1e300)] + data
@@ -271,33 +275,35 @@ def _run(robot, paths, actuators, nodes, velocity_limits, problem, problem_data,
 
 
 def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: int = 200,
-                        velocity_limits=None, *, chunk_size: int | None = None,
-                        devices=None) -> BatchTiming:
+                        velocity_limits=None, *, exact: bool | None = None,
+                        chunk_size: int | None = None, devices=None) -> BatchTiming:
     """Minimum-time, rest-to-rest time scaling of a batch of paths in one call (:class:`BatchTiming`).
 
     paths: one path pytree whose leaves have a leading axis n (e.g. n :class:`trajopt.SplinePath`
     with the same number of waypoints, stacked). force_limits: |Q_j| <= Q_max_j [N] on the
     1-based ``actuators``, [n_act] for all paths or [n, n_act] per path. velocity_limits: optional
-    |qdot_j| <= v_j [m/s] on q1..q6, [6] or [n, 6]. ``chunk_size`` paths per chunk.
+    |qdot_j| <= v_j [m/s] on q1..q6, [6] or [n, 6]. exact: as :func:`trajopt.minimize_time`
+    (:func:`trajopt.timing.resolve_exact`). ``chunk_size`` paths per chunk.
     """
     return _run(robot, paths, actuators, nodes, velocity_limits, "time",
-                lambda n: [("force limits", force_limits, 1, False)], chunk_size, devices)
+                lambda n: [("force limits", force_limits, 1, False)], exact, chunk_size, devices)
 
 
 def batch_minimize_peak(robot, paths, duration, actuators=(1, 2, 3), weights=None,
                         force_limits=None, nodes: int = 200, velocity_limits=None, *,
-                        chunk_size: int | None = None, devices=None) -> BatchPeak:
+                        exact: bool | None = None, chunk_size: int | None = None,
+                        devices=None) -> BatchPeak:
     """Rest-to-rest time scaling of a batch of paths, each over its duration, minimising
     max |Q_j| / w_j on ``actuators`` (:class:`BatchPeak`; the dual search of
     :func:`trajopt.reachability.minimum_peak_scaling` per path).
 
     paths: as :func:`batch_minimize_time`. duration: T [s], one for all or [n]. weights: w_j,
     [n_act] or [n, n_act] (default 1). force_limits: optional |Q_j| <= Q_max_j [N], [n_act] or
-    [n, n_act] (inf: none). velocity_limits: as :func:`batch_minimize_time`.
+    [n, n_act] (inf: none). velocity_limits, exact: as :func:`batch_minimize_time`.
     """
     weights = 1.0 if weights is None else weights
     limits = np.inf if force_limits is None else force_limits
     return _run(robot, paths, actuators, nodes, velocity_limits, "peak",
                 lambda n: [("duration", duration, 0, False), ("weights", weights, 1, False),
                            ("force limits", limits, 1, True)],
-                chunk_size, devices)
+                exact, chunk_size, devices)

@@ -223,12 +223,14 @@ def duration_of(b, ds):
 
 
 def time_optimal_scaling(m, c, g, lower, upper, speed_cap=None, b_start=0.0, b_end=0.0,
-                         extra_c=0.0):
+                         extra_c=0.0, *, exact: bool = False):
     """Time-optimal b, a of the force checks lower <= m a + c b + g <= upper (:class:`Reachability`).
 
     m, c, g, lower, upper: [2N + 1, n] at the points s = 0, ds/2, ..., 1 (see :func:`stage_rows`).
     speed_cap: optional [2N + 1] bound on b (velocity limits). b_start, b_end: sdot^2 at s = 0 and
-    s = 1 [1/s^2] (0: rest to rest). extra_c: see :func:`stage_rows`.
+    s = 1 [1/s^2] (0: rest to rest). extra_c: see :func:`stage_rows`. exact (static): the greedy
+    profile polished to the convex optimum (:func:`polish_profile`; 10-50x the cost, and the
+    polished profile carries no gradient: differentiate with exact False).
     """
     n_points = m.shape[0]
     ds = 1.0 / ((n_points - 1) // 2)
@@ -242,9 +244,113 @@ def time_optimal_scaling(m, c, g, lower, upper, speed_cap=None, b_start=0.0, b_e
     failed = jnp.where((failed < 0) & outside, 0, failed)
     b, a = forward_pass(rows, sets, b_start, ds)
     feasible = failed < 0
+    if exact:
+        polished, _ = polish_profile(rows, b, ds)
+        b = jnp.where(feasible, polished, b)
+        a = (b[1:] - b[:-1]) / (2 * ds)
     duration = jnp.where(feasible, duration_of(b, ds), jnp.inf)
     return Reachability(b, a, duration, feasible & jnp.isfinite(duration), failed, sets,
                         jnp.asarray(0), jnp.asarray(True))
+
+
+def _stage_terms(u, v, ds, alpha, beta, h, t):
+    """Per stage k (u = b_k, v = b_k+1; [N] each, rows [N, R]): the barrier objective's value,
+    gradient (g_u, g_v) and Hessian (h_uu, h_uv, h_vv) of t 2 ds / (sqrt u + sqrt v) -
+    sum_r log(h_r - alpha_r u - beta_r v), analytic (safe at u = 0 or v = 0, which only the
+    fixed end speeds take)."""
+    su = jnp.sqrt(jnp.maximum(u, 0.0))
+    sv = jnp.sqrt(jnp.maximum(v, 0.0))
+    S = su + sv
+    safe_s = jnp.where(S > 0, S, 1.0)
+    pu, pv = su > 0, sv > 0
+    iu = jnp.where(pu, 1.0 / jnp.where(pu, su, 1.0), 0.0)
+    iv = jnp.where(pv, 1.0 / jnp.where(pv, sv, 1.0), 0.0)
+    f = t * 2 * ds / safe_s
+    fu, fv = -t * ds * iu / safe_s**2, -t * ds * iv / safe_s**2
+    fuu = t * ds * (iu**2 / safe_s**3 + 0.5 * iu**3 / safe_s**2)
+    fvv = t * ds * (iv**2 / safe_s**3 + 0.5 * iv**3 / safe_s**2)
+    fuv = t * ds * iu * iv / safe_s**3
+    slack = h - alpha * u[:, None] - beta * v[:, None]
+    ok = slack > 0
+    inv = jnp.where(ok, 1.0 / jnp.where(ok, slack, 1.0), 0.0)
+    value = f - jnp.sum(jnp.where(ok, jnp.log(jnp.where(ok, slack, 1.0)), -jnp.inf), axis=1)
+    return (value, fu + jnp.sum(alpha * inv, axis=1), fv + jnp.sum(beta * inv, axis=1),
+            fuu + jnp.sum((alpha * inv) ** 2, axis=1), fuv + jnp.sum(alpha * beta * inv**2, axis=1),
+            fvv + jnp.sum((beta * inv) ** 2, axis=1))
+
+
+def polish_profile(rows: StageRows, b, ds, outer: int = 9, inner: int = 6):
+    """The convex optimum of the minimum-time problem of ``rows``, from a feasible profile b
+    [N + 1] (e.g. the greedy one of :func:`forward_pass`), ends fixed: (b [N + 1], improved []).
+
+    Minimises sum 2 ds / (sqrt b_k + sqrt b_k+1) over b_1 .. b_N-1 subject to the stage rows
+    (a_k = (b_k+1 - b_k) / (2 ds)) and the node bounds by a log-barrier method: Newton steps on
+    a tridiagonal system (every row couples two neighbouring nodes), fraction-to-the-boundary
+    and backtracking, the barrier weight raised 10x per outer round until the duality gap is
+    1e-10 of the duration. It starts strictly inside, at 0.999 b (a convex combination with rest),
+    and returns b unchanged (``improved`` False) where rest does not meet every row strictly
+    (a static load at a limit). The greedy profile is already optimal except near zero-inertia
+    points, where this closes its O(ds^3) gap. Not differentiated (a stop-gradient).
+    """
+    rows, b = jax.lax.stop_gradient((rows, b))
+    n = rows.upper_p.shape[0]
+    p = jnp.concatenate([rows.upper_p, rows.lower_p], axis=1)
+    q = jnp.concatenate([rows.upper_q, rows.lower_q], axis=1)
+    h = jnp.concatenate([rows.upper_h, rows.lower_h], axis=1)
+    beta = p / (2 * ds)
+    alpha = q - beta
+    # node bounds b_low <= b_k <= b_high of the interior nodes as rows of the stage they start
+    interior = jnp.arange(n) > 0
+    one = jnp.ones(n, dtype=b.dtype)
+    alpha = jnp.concatenate([alpha, jnp.stack([-one, one], axis=1) * interior[:, None]], axis=1)
+    beta = jnp.concatenate([beta, jnp.zeros((n, 2), dtype=b.dtype)], axis=1)
+    h = jnp.concatenate([h, jnp.stack([jnp.where(interior, -rows.b_low, 1.0),
+                                       jnp.where(interior, rows.b_high, 1.0)], axis=1)], axis=1)
+    n_rows = alpha.shape[1] * n
+    x0 = b.at[1:-1].multiply(1 - 1e-3)
+    slack0 = h - alpha * x0[:-1, None] - beta * x0[1:, None]
+    start_ok = jnp.all(slack0 > 0) & (n > 1)
+
+    def terms(x, t):
+        return _stage_terms(x[:-1], x[1:], ds, alpha, beta, h, t)
+
+    def objective(x, t):
+        return jnp.sum(terms(x, t)[0])
+
+    def newton(_, state):
+        x, t = state
+        _, gu, gv, huu, huv, hvv = terms(x, t)
+        grad = gv[:-1] + gu[1:]  # interior nodes 1 .. N-1
+        diag = hvv[:-1] + huu[1:]
+        off = huv[1:-1]
+        lower = jnp.concatenate([jnp.zeros(1, dtype=x.dtype), off])
+        upper = jnp.concatenate([off, jnp.zeros(1, dtype=x.dtype)])
+        step = jax.lax.linalg.tridiagonal_solve(lower, diag, upper, -grad[:, None])[:, 0]
+        dx = jnp.concatenate([jnp.zeros(1, dtype=x.dtype), step, jnp.zeros(1, dtype=x.dtype)])
+        ds_rows = -(alpha * dx[:-1, None] + beta * dx[1:, None])
+        slack = h - alpha * x[:-1, None] - beta * x[1:, None]
+        shrinking = ds_rows < 0
+        limit = jnp.where(shrinking, slack / jnp.where(shrinking, -ds_rows, 1.0), jnp.inf).min()
+        size = jnp.minimum(1.0, 0.99 * limit)
+        base = objective(x, t)
+        slope = jnp.dot(grad, step)
+
+        def worse(size):
+            return (objective(x + size * dx, t) > base + 1e-4 * size * slope) & (size > 1e-12)
+
+        size = jax.lax.while_loop(worse, lambda size: 0.5 * size, size)
+        finite = jnp.all(jnp.isfinite(step))
+        return jnp.where(finite, x + size * dx, x), t
+
+    def outer_round(_, state):
+        x, t = jax.lax.fori_loop(0, inner, newton, state)
+        return x, 10.0 * t
+
+    duration0 = duration_of(b, ds)
+    t0 = n_rows / (1e-2 * jnp.where(jnp.isfinite(duration0), duration0, 1.0))
+    x, _ = jax.lax.fori_loop(0, outer, outer_round, (x0, t0))
+    better = start_ok & jnp.all(jnp.isfinite(x)) & (duration_of(x, ds) < duration0)
+    return jnp.where(better, x, b), better
 
 
 def check_speeds(b, a, ds):
@@ -364,7 +470,7 @@ class PeakScaling(NamedTuple):
 
 def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_cap=None,
                          friction: Friction | None = None, rtol: float = 1e-9,
-                         max_rounds: int = 60) -> PeakScaling:
+                         max_rounds: int = 60, *, exact: bool = False) -> PeakScaling:
     """Rest-to-rest profile of ``duration`` [s] minimising max |Q_j| / w_j by the dual
     (:class:`PeakScaling`).
 
@@ -382,8 +488,9 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
     (inf: none). duration: [] T > 0. z_start: [] > 0, a first guess of the peak (None: the
     frictionless peak of s(t) = (1 - cos(pi t / T)) / 2, which lasts T). speed_cap,
     friction: see :func:`time_optimal_scaling` and :func:`time_optimal_scaling_with_friction`.
-    Stops when |phi| <= rtol (at least 50 machine epsilons) or the bracket is narrower than
-    rtol z.
+    exact (static): every minimum time is the convex optimum (:func:`polish_profile`; without
+    friction only). Stops when |phi| <= rtol (at least 50 machine epsilons) or the bracket is
+    narrower than rtol z.
     """
     dtype = m.dtype
     rtol = max(rtol, 50 * float(jnp.finfo(dtype).eps))  # float32: phi is known to ~1e-7
@@ -396,7 +503,7 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
     def evaluate(z):
         upper = jnp.minimum(z * weights, q_max)
         if friction is None:
-            out = time_optimal_scaling(m, c, g, -upper, upper, speed_cap)
+            out = time_optimal_scaling(m, c, g, -upper, upper, speed_cap, exact=exact)
         else:
             out = time_optimal_scaling_with_friction(m, c, g, -upper, upper, friction, speed_cap)
         ok = out.feasible & out.converged

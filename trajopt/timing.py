@@ -35,9 +35,11 @@ Two solvers of the same discretised problem (``method``):
   whose minimum time at limits z w_j is <= T. The greedy forward pass is the optimum wherever
   every stage's feasible set in (b_k, b_k+1) is closed under the componentwise maximum; near
   zero-inertia points (|c_j| > |m_j| / (2 ds)) it is not, and the duration exceeds the convex
-  optimum by O(ds^3) relative (benchmarks/results.md). Friction: fixed-point iteration on the
-  speed profile (friction linearised in b at the previous profile's speeds, the same Coulomb and
-  viscous model as above); the fixed point meets the limits with the friction of its own speeds.
+  optimum by O(ds^3) relative; below :data:`EXACT_BELOW` intervals (or with ``exact=True``) the
+  profile is therefore polished to the convex optimum by a barrier method. Friction:
+  fixed-point iteration on the speed profile (friction linearised in b at the previous
+  profile's speeds, the same Coulomb and viscous model as above); the fixed point meets the
+  limits with the friction of its own speeds.
 - "ipopt": the convex NLP above (global optimum; a local one with friction).
 """
 
@@ -465,6 +467,21 @@ METHODS = ("reachability", "ipopt")
 algorithm in JAX, :mod:`trajopt.reachability`) or "ipopt" (the convex NLP above)."""
 
 
+EXACT_BELOW = 200
+"""Below this many intervals, method "reachability" polishes its greedy profiles to the convex
+optimum by default (see :func:`resolve_exact`)."""
+
+
+def resolve_exact(exact: bool | None, nodes: int) -> bool:
+    """``exact`` of the reachability method: True polishes every greedy profile to the convex
+    optimum of the same discretised problem (:func:`trajopt.reachability.polish_profile`; equal
+    to the "ipopt" method's optimum to about 1e-9, at 10-50x the greedy cost; without friction
+    only). The greedy profile (TOPP-RA's) exceeds that optimum by O(ds^3) near zero-inertia
+    points: about 1e-5 at N = 200 but 3e-4 at N = 50. None (default): True below
+    :data:`EXACT_BELOW` intervals."""
+    return int(nodes) < EXACT_BELOW if exact is None else bool(exact)
+
+
 def _common_checks(nodes, method, velocity_limits, path_speeds):
     if int(nodes) < 2:
         raise InputError(f"nodes must be >= 2, got {nodes}")
@@ -487,7 +504,7 @@ def _common_checks(nodes, method, velocity_limits, path_speeds):
 def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2, 3),
                   weights=None, force_limits=None, nodes: int = 200, hessian: str = "exact",
                   max_iter: int = 3000, method: str = "reachability",
-                  velocity_limits=None) -> TimingSolution:
+                  velocity_limits=None, exact: bool | None = None) -> TimingSolution:
     """Rest-to-rest time scaling of ``path`` over ``duration`` [s] minimising max |Q_j| / w_j.
 
     actuators: 1-based actuator numbers whose peak is minimised. weights: w_j (default 1).
@@ -496,10 +513,11 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
     method: "reachability" (default): the smallest z with minimum time at limits min(z w_j, Q_max_j)
     <= T (minimum time falls monotonically with z), found by a safeguarded secant search in one
     jitted call (:func:`trajopt.reachability.minimum_peak_scaling`); the fastest motion at that z
-    is then slowed uniformly to last exactly T (b and a scaled by one factor, a convex combination with rest,
-    so the forces stay within the limits wherever rest is within them). "ipopt": the convex NLP
-    (``hessian``, ``max_iter`` apply to it only). velocity_limits: |qdot_j| <= v_j [m/s] on the
-    joints q1..q6 (1 or 6 values; reachability only). Raises :class:`TimingError` when the solver
+    is then slowed uniformly to last exactly T (b and a scaled by one factor, a convex
+    combination with rest, so the forces stay within the limits wherever rest is within them).
+    "ipopt": the convex NLP (``hessian``, ``max_iter`` apply to it only). velocity_limits:
+    |qdot_j| <= v_j [m/s] on the joints q1..q6 (1 or 6 values; reachability only). exact: see
+    :func:`resolve_exact`. Raises :class:`TimingError` when the solver
     fails, :class:`WorkspaceError` for a path leaving the workspace.
     """
     duration = float(check_range("duration", duration, 0.0, above=True))
@@ -511,21 +529,22 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
         return _minimize_peak_ipopt(robot, path, duration, actuators, weights, limits, nodes,
                                     hessian, max_iter)
     return _minimize_peak_reachability(robot, path, duration, actuators, weights, limits,
-                                       int(nodes), velocity_limits)
+                                       int(nodes), velocity_limits, resolve_exact(exact, nodes))
 
 
 def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3),
                   nodes: int = 200, hessian: str = "exact", max_iter: int = 3000,
                   method: str = "reachability", velocity_limits=None,
-                  path_speeds=(0.0, 0.0)) -> TimingSolution:
+                  path_speeds=(0.0, 0.0), exact: bool | None = None) -> TimingSolution:
     """Fastest time scaling of ``path`` with |Q_j| <= Q_max_j [N] on ``actuators``.
 
     The dual of :func:`minimize_peak`: with Q_max = w z* it returns the duration T of that
     problem. method: "reachability" (default, :mod:`trajopt.reachability`) or "ipopt" (the convex
     NLP; ``hessian``, ``max_iter`` apply to it only). velocity_limits: |qdot_j| <= v_j [m/s] on
     the joints q1..q6 (1 or 6 values). path_speeds: (sdot at s = 0, sdot at s = 1) [1/s], rest to
-    rest by default. The last two need "reachability". Raises :class:`TimingError` when the limits
-    admit no motion (naming the node whose controllable set is empty) or the solver fails.
+    rest by default. The last two need "reachability". exact: see :func:`resolve_exact`. Raises
+    :class:`TimingError` when the limits admit no motion (naming the node whose controllable set
+    is empty) or the solver fails.
     """
     velocity_limits, speeds = _common_checks(nodes, method, velocity_limits, path_speeds)
     actuators, limits = check_actuators(actuators, force_limits, "force limits")
@@ -534,7 +553,7 @@ def minimize_time(robot, path, force_limits, actuators: Sequence[int] = (1, 2, 3
     if method == "ipopt":
         return _minimize_time_ipopt(robot, path, limits, actuators, nodes, hessian, max_iter)
     return _minimize_time_reachability(robot, path, limits, actuators, int(nodes),
-                                       velocity_limits, speeds)
+                                       velocity_limits, speeds, resolve_exact(exact, nodes))
 
 
 # --- reachability (trajopt.reachability) -------------------------------------------------------
@@ -563,11 +582,11 @@ def reachability_data(robot, coef, actuators):
     return m[:, idx], c[:, idx], g[:, idx], friction
 
 
-def _solve_one(m, c, g, lower, upper, speed_cap, friction, b_start, b_end):
+def _solve_one(m, c, g, lower, upper, speed_cap, friction, b_start, b_end, exact=False):
     from .reachability import time_optimal_scaling, time_optimal_scaling_with_friction
 
     if friction is None:
-        return time_optimal_scaling(m, c, g, lower, upper, speed_cap, b_start, b_end)
+        return time_optimal_scaling(m, c, g, lower, upper, speed_cap, b_start, b_end, exact=exact)
     return time_optimal_scaling_with_friction(m, c, g, lower, upper, friction, speed_cap,
                                               b_start, b_end)
 
@@ -580,7 +599,8 @@ def _solvers():
 
     from .reachability import minimum_peak_scaling, profile_forces
 
-    return jax.jit(_solve_one), jax.jit(minimum_peak_scaling), jax.jit(profile_forces)
+    return (jax.jit(_solve_one, static_argnames="exact"),
+            jax.jit(minimum_peak_scaling, static_argnames="exact"), jax.jit(profile_forces))
 
 
 def _as_jax(*values):
@@ -610,14 +630,15 @@ def _stage_message(stage, nodes):
     return f"the controllable set is empty at node {stage} (s = {stage / nodes:.4g})"
 
 
-def _minimize_time_reachability(robot, path, limits, actuators, nodes, velocity_limits, speeds):
+def _minimize_time_reachability(robot, path, limits, actuators, nodes, velocity_limits, speeds,
+                                exact):
     coef = path_coefficients(robot, path, nodes)
     data = reachability_data(robot, coef, actuators)
     cap = _speed_cap(coef, velocity_limits)
     one = _solvers()[0]
     args = _as_jax(*data[:3], -limits, limits, cap, data[3], speeds[0] ** 2, speeds[1] ** 2)
     start = time.perf_counter()
-    out = one(*args)
+    out = one(*args, exact=exact)
     out.b.block_until_ready()
     elapsed = time.perf_counter() - start
     if not bool(out.feasible):
@@ -636,7 +657,7 @@ def _minimize_time_reachability(robot, path, limits, actuators, nodes, velocity_
 
 
 def _minimize_peak_reachability(robot, path, duration, actuators, weights, limits, nodes,
-                                velocity_limits):
+                                velocity_limits, exact):
     coef = path_coefficients(robot, path, nodes)
     data = reachability_data(robot, coef, actuators)
     cap = _speed_cap(coef, velocity_limits)
@@ -644,7 +665,7 @@ def _minimize_peak_reachability(robot, path, duration, actuators, weights, limit
     q_max = np.full(len(actuators), np.inf) if limits is None else limits
     args = _as_jax(*data[:3], weights, q_max, duration, None, cap, data[3])
     start = time.perf_counter()
-    out = search(*args)
+    out = search(*args, exact=exact)
     out.b.block_until_ready()
     elapsed = time.perf_counter() - start
     if not bool(out.feasible):
