@@ -92,6 +92,7 @@ nav:
           - Robust fit: api/identification.robust.md
           - Several logs: api/identification.multilog.md
           - Motor currents: api/identification.currents.md
+          - Known added payload: api/identification.known_payload.md
       - trajopt:
           - Paths: api/trajopt.paths.md
           - Path dynamics: api/trajopt.path_dynamics.md
