@@ -218,6 +218,7 @@ PLAIN = textwrap.dedent("""
     n = int(float(sys.argv[1]))
     robot = tj.paper_robot()
     poses, dots, ddots = random_samples(n)
+    tj.batch_inverse_dynamics(robot, poses, dots, ddots)  # compiles
     c0, t0 = time.process_time(), time.perf_counter()
     seconds = best_time(lambda: tj.batch_inverse_dynamics(robot, poses, dots, ddots), repeats=3, min_time=0.0)
     print(json.dumps({"N": n, "path": sys.argv[2], "took_effect": took, "devices": len(jax.devices()),
@@ -371,8 +372,8 @@ def main():
 
 def print_table(results):
     if results.get("small"):
-        print("\n| N | one call [us] best / median | chunked, same device [us] | executable alone [us] |"
-              " overhead [us] | one call [M/s] | load |")
+        print("\n| N | one call [us] best / median | chunked, same device [us] | compiled chunk alone [us] |"
+              " one call - chunk alone [us] | one call [M/s] | load |")
         print("|---|---|---|---|---|---|---|")
         for r in results["small"]:
             print(f"| {r['N']} | {r['one_call_us']:.0f} / {r['one_call_median_us']:.0f} | {r['chunked_us']:.0f} /"
