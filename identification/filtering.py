@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.signal import butter, sosfiltfilt
 
 from ttrs_jax.errors import InputError
 
@@ -48,29 +47,39 @@ def lowpass(x: np.ndarray, sample_rate: float, cutoff: float) -> np.ndarray:
     """Zero-phase Butterworth low-pass of x [N, ...] along axis 0 (``sosfiltfilt``)."""
     if not 0 < cutoff < 0.5 * sample_rate:
         raise InputError(f"cut-off {cutoff} Hz must lie in (0, {0.5 * sample_rate:g}) Hz (Nyquist)")
+    from scipy.signal import butter, sosfiltfilt  # here: scipy.signal takes long to import
+
     sos = butter(FILTER_ORDER, cutoff, btype="low", fs=sample_rate, output="sos")
     return sosfiltfilt(sos, x, axis=0)
 
 
 def central_derivatives(x: np.ndarray, step: float):
     """First and second derivatives of uniformly sampled x [N, ...] (N >= 5) along axis 0 by the
-    five-point stencils (the two samples at each end use one-sided ``np.gradient`` values)."""
-    first = np.gradient(x, step, axis=0, edge_order=2)
-    second = np.gradient(first, step, axis=0, edge_order=2)
+    five-point stencils (the two samples at each end: ``np.gradient`` (edge_order 2) of x, and
+    of that gradient, as on the whole array)."""
+    first = np.empty(np.shape(x), dtype=np.result_type(x, float))
+    second = np.empty_like(first)
     m2, m1, c, p1, p2 = x[:-4], x[1:-3], x[2:-2], x[3:-1], x[4:]
     first[2:-2] = (m2 - 8.0 * m1 + 8.0 * p1 - p2) / (12.0 * step)
     second[2:-2] = (-m2 + 16.0 * m1 - 30.0 * c + 16.0 * p1 - p2) / (12.0 * step**2)
+    for rows, keep in ((slice(None, 5), slice(None, 2)), (slice(-5, None), slice(-2, None))):
+        # np.gradient's values at the two end rows depend on the five end samples only
+        g = np.gradient(x[rows], step, axis=0, edge_order=2)
+        first[keep] = g[keep]
+        second[keep] = np.gradient(g, step, axis=0, edge_order=2)[keep]
     return first, second
 
 
-def differentiate(times: np.ndarray, positions: np.ndarray, cutoff: float | None = None):
+def differentiate(times: np.ndarray, positions: np.ndarray, cutoff: float | None = None,
+                  step: float | None = None):
     """Filtered positions, velocities and accelerations [N, k] each, from samples [N, k].
 
     Zero-phase low-pass at ``cutoff`` [Hz] (default :func:`default_cutoff`), then five-point
-    central differences at the median step. Returns ``(filtered, velocity, acceleration,
-    cutoff)``; the ends are NOT trimmed here (see :func:`trim_samples`).
+    central differences at the median step (``step`` [s]: that median, if already known).
+    Returns ``(filtered, velocity, acceleration, cutoff)``; the ends are NOT trimmed here (see
+    :func:`trim_samples`).
     """
-    step = float(np.median(np.diff(times)))
+    step = float(np.median(np.diff(times))) if step is None else float(step)
     rate = 1.0 / step
     cutoff = default_cutoff(rate) if cutoff is None else float(cutoff)
     filtered = lowpass(positions, rate, cutoff)

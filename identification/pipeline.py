@@ -312,7 +312,11 @@ def identify(
     if chunk_size > DEFAULT_CHUNK_SIZE:  # a chunk larger than the data is the data (smaller
         chunk_size = max(DEFAULT_CHUNK_SIZE, min(chunk_size, len(t)))  # ones keep one compile)
     index = states.index[::decimate]
-    t, forces = t[index], log.forces[index]
+    if index.size and index[-1] - index[0] == decimate * (index.size - 1):  # evenly spaced: views
+        rows = slice(int(index[0]), int(index[-1]) + 1, decimate)
+        t, forces = t[rows], log.forces[rows]
+    else:
+        t, forces = t[index], log.forces[index]
     q_f, qd, qdd = (x[::decimate] for x in (states.positions, states.velocities,
                                              states.accelerations))
     n = t.size
@@ -322,12 +326,21 @@ def identify(
             f"{log.source}: log too short: {n_fit} samples to fit after trimming {trim} filter "
             f"samples at each end, at least {MIN_FIT_SAMPLES} needed"
         )
+    prior = np.asarray(parameter_vector(robot), dtype=float)
+    fit_arrays = (q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit])
+    pilot = None
+    if robust == "auto":  # detection from the residuals of the least-squares pass (.robust)
+        from .robust import pilot_theta
+
+        pilot = pilot_theta(fit_arrays, robot, prior, offsets=offsets, prior_std=prior_std,
+                            chunk_size=chunk_size)
     fit, extra_fit = accumulate_kept(
         robot, t[:n_fit], q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit],
         chunk_size=chunk_size, progress=progress, source=log.source, index=index[:n_fit],
         offsets=offsets, keep=(0, 0) if n_fit < n else (0, min(n_fit, int(plot_seconds * rate / decimate))),
+        residual_theta=pilot,
     )
-    prior = np.asarray(parameter_vector(robot), dtype=float)
+    pilot_residuals = extra_fit.pop("residuals", None)
     try:
         if offsets:
             est, offset_est = estimate_with_offsets(fit, prior, prior_std)
@@ -355,11 +368,17 @@ def identify(
         offset = 0
     robust_fit = None
     if robust != "none":  # Huber IRLS with a sandwich covariance (.robust)
-        from .robust import detect, huber_fit
+        from .robust import detect, detect_residuals, huber_fit, pilot_close
 
-        fit_arrays = (q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit])
-        if robust == "huber" or detect(fit_arrays, robot, est, offset_est, chunk_size=chunk_size,
-                                       index=index[:n_fit]):
+        if robust == "huber":
+            found = True
+        elif pilot_residuals is not None and pilot_close(fit, pilot, est, offset_est):
+            found = detect_residuals(pilot_residuals, index[:n_fit])
+        else:
+            found = detect(fit_arrays, robot, est, offset_est, chunk_size=chunk_size,
+                           index=index[:n_fit])
+        del pilot_residuals
+        if found:
             est, offset_est, robust_fit, rms = huber_fit(
                 fit_arrays, robot, prior, est, offset_est, prior_std=prior_std,
                 chunk_size=chunk_size, index=index[:n_fit],

@@ -28,6 +28,7 @@ an hour of 1 kHz log never has to sit in memory as a regressor.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -245,6 +246,16 @@ def _failure(robot, times, positions, velocities, accelerations, i, source):
     return WorkspaceError(f"{source}: sample {i}{when} is {reason}")
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _chunk_sums(chunk_fn, robot, theta, positions, velocities, accelerations, forces, mask):
+    """(any bad, first bad index, gram, moment, energy, residuals) of one chunk: ``chunk_fn``'s
+    sums without its per-sample regressor and joints (which XLA then never writes out);
+    residuals [C, 6] = forces - Y theta (None when theta is None)."""
+    out = chunk_fn(robot, positions, velocities, accelerations, forces, mask)
+    res = None if theta is None else forces - jnp.einsum("cjp,p->cj", out.regressor, theta)
+    return jnp.any(out.bad), jnp.argmax(out.bad), out.gram, out.moment, out.energy, res
+
+
 def accumulate_normal_equations(
     chunk_fn: Callable[..., ChunkEquations],
     robot: tj.Robot,
@@ -255,15 +266,20 @@ def accumulate_normal_equations(
     failure: Callable[[int], Exception],
     progress: str | None = None,
     keep=None,
+    residual_theta=None,
 ) -> tuple[NormalEquations, dict]:
     """Normal equations of a segment, chunk by chunk: ``chunk_fn(robot, *chunk, mask)`` (a jitted
     function returning :class:`ChunkEquations` with ``n_parameters`` columns) on chunks of
     ``chunk_size`` samples of ``arrays`` (positions, velocities, accelerations, forces [N, 6];
     the last chunk padded, :func:`ttrs_jax.batch.host_chunks`), summed in float64 on the host.
 
-    failure(i): the exception raised for segment sample i, the first bad sample.
+    failure(i): the exception raised for segment sample i, the first bad sample. Outside the kept
+    range (float64) only the chunk's sums are computed and fetched, and the next chunk is
+    dispatched before the last one is fetched.
     progress: a progress-bar label (tqdm), or None for no bar. keep: optional (start, stop) range
-    of samples whose regressor and joints are returned in the dict (float64).
+    of samples whose regressor and joints are returned in the dict (float64). residual_theta:
+    optional parameters [n_parameters] whose residuals Q - Y theta [N, 6] of every sample are
+    returned in the dict as "residuals" (from the same pass).
     """
     n = int(np.shape(arrays[0])[0])
     dtype = robot.dtype
@@ -271,36 +287,69 @@ def accumulate_normal_equations(
     moment = np.zeros((6, n_parameters))
     energy = np.zeros(6)
     kept_y, kept_joints = [], []
+    residuals = None if residual_theta is None else np.empty((n, 6))
+    theta = None if residual_theta is None else jnp.asarray(residual_theta, dtype)
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=n, unit="sample", unit_scale=True, desc=progress, leave=False)
-    try:
-        for start, stop, chunk in host_chunks(arrays, chunk_size, dtype):
-            mask = jnp.asarray(np.arange(chunk_size) < stop - start)
-            out = chunk_fn(robot, *chunk, mask)
+
+    def dispatch(start, stop, chunk):
+        """Start one chunk's computation (asynchronous): the full :class:`ChunkEquations` where
+        its regressor is needed (the kept window; float32 host sums), else only the sums."""
+        mask = jnp.asarray(np.arange(chunk_size) < stop - start)
+        kept = keep is not None and start < keep[1] and stop > keep[0]
+        full = kept or dtype == np.float32
+        out = (chunk_fn(robot, *chunk, mask) if full
+               else _chunk_sums(chunk_fn, robot, theta, *chunk, mask))
+        return start, stop, chunk, mask, kept, full, out
+
+    def collect(start, stop, chunk, mask, kept, full, out):
+        if not full:
+            any_bad, first, *sums, res = out
+            if bool(any_bad):
+                raise failure(start + int(first))
+            if residuals is not None:
+                residuals[start:stop] = np.asarray(res, dtype=float)[: stop - start]
+        else:
             bad = np.asarray(out.bad)
             if bad.any():
                 raise failure(start + int(np.argmax(bad)))
             sums = out.gram, out.moment, out.energy
             if dtype == np.float32:  # sums in float64: see _host_normal_equations
                 sums = _host_normal_equations(out.regressor, chunk[3], mask)
-            gram += np.asarray(sums[0], dtype=float)
-            moment += np.asarray(sums[1], dtype=float)
-            energy += np.asarray(sums[2], dtype=float)
-            if keep is not None and start < keep[1] and stop > keep[0]:
-                lo, hi = max(start, keep[0]), min(stop, keep[1])
-                kept_y.append(np.asarray(out.regressor[lo - start : hi - start], dtype=float))
-                kept_joints.append(np.asarray(out.joints[lo - start : hi - start], dtype=float))
-            if bar is not None:
-                bar.update(stop - start)
+            if residuals is not None:
+                y = np.asarray(out.regressor[: stop - start], dtype=float)
+                residuals[start:stop] = (np.asarray(chunk[3][: stop - start], dtype=float)
+                                         - y @ np.asarray(residual_theta, dtype=float))
+        gram[...] += np.asarray(sums[0], dtype=float)
+        moment[...] += np.asarray(sums[1], dtype=float)
+        energy[...] += np.asarray(sums[2], dtype=float)
+        if kept:
+            lo, hi = max(start, keep[0]), min(stop, keep[1])
+            kept_y.append(np.asarray(out.regressor[lo - start : hi - start], dtype=float))
+            kept_joints.append(np.asarray(out.joints[lo - start : hi - start], dtype=float))
+        if bar is not None:
+            bar.update(stop - start)
+
+    try:
+        pending = None  # chunk k + 1 is dispatched before chunk k is fetched
+        for start, stop, chunk in host_chunks(arrays, chunk_size, dtype):
+            current = dispatch(start, stop, chunk)
+            if pending is not None:
+                collect(*pending)
+            pending = current
+        if pending is not None:
+            collect(*pending)
     finally:
         if bar is not None:
             bar.close()  # before an error is printed
     extra = {}
     if keep is not None and kept_y:
         extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
+    if residuals is not None:
+        extra["residuals"] = residuals
     return NormalEquations(gram, moment, energy, n), extra
 
 
@@ -318,6 +367,7 @@ def accumulate(
     index_offset: int = 0,
     index_stride: int = 1,
     keep=None,
+    residual_theta=None,
 ) -> tuple[NormalEquations, dict]:
     """Normal equations of a segment ([N] times, [N, 6] arrays) for the 21 lumped parameters,
     chunk by chunk (:func:`accumulate_normal_equations` of :func:`chunk_regressor`).
@@ -325,7 +375,8 @@ def accumulate(
     Raises :class:`WorkspaceError` naming the first sample (segment sample i is reported as
     ``index_offset + i * index_stride``, its number in the original log) whose
     forward kinematics does not converge or which is out of the workspace / singular.
-    ``keep``: optional (start, stop) range of samples whose Y, joints are returned in the dict.
+    ``keep``: optional (start, stop) range of samples whose Y, joints are returned in the dict;
+    ``residual_theta``: optional theta [21] whose residuals [N, 6] are returned there too.
     """
     times = np.asarray(times)
 
@@ -337,7 +388,8 @@ def accumulate(
 
     return accumulate_normal_equations(
         chunk_regressor, robot, (positions, velocities, accelerations, forces), N_PARAMETERS,
-        chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None, keep=keep)
+        chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None, keep=keep,
+        residual_theta=residual_theta)
 
 
 def _host_normal_equations(y, forces, mask):

@@ -20,6 +20,13 @@ on the base-independent columns of the weighted estimate (and the identifiable o
 honest whatever the weights: for Gaussian noise without outliers it is about 1.03x the
 Cramér-Rao bound (1 / sqrt(0.95), Huber's efficiency).
 
+Detection (``auto``) of a long log needs no pass of its own: a pilot least-squares fit on
+``PILOT_CHUNKS`` evenly spaced chunks of the fit samples (:func:`pilot_theta`) gives theta_p,
+the least-squares pass returns the residuals at theta_p, and those are tested when their sum
+of squares exceeds the least squares' by at most ``PILOT_EXCESS`` on every actuator
+(:func:`pilot_close`; the normal equations give both sums exactly); otherwise, and for short
+logs, the residuals at the least-squares estimate are computed (:func:`detect`).
+
 Outliers: a sample is listed as an outlier when |u| > T(M) on some channel, with M the number of
 residuals tested (samples times 6 channels) and
 
@@ -57,6 +64,14 @@ TOLERANCE = 1e-3
 """IRLS stops when no parameter moves by more than this fraction of its std."""
 MAD_TO_STD = 1.4826
 METHODS = ("huber", "none", "auto")
+PILOT_CHUNKS = 8
+"""Evenly spaced chunks of the fit samples whose least squares is the pilot (:func:`pilot_theta`)."""
+PILOT_MIN_CHUNKS = 3 * PILOT_CHUNKS
+"""Fit samples (in chunks) below which ``auto`` detects on a pass of its own instead."""
+PILOT_EXCESS = 1e-2
+"""Largest relative excess of the pilot's residual sum of squares over the least squares' on
+every actuator for the pilot's residuals to stand in for the least squares' (RMS difference
+of the two below 0.1 noise std)."""
 
 
 class Outlier(NamedTuple):
@@ -186,8 +201,9 @@ def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
 
 def robust_scale(residuals: np.ndarray) -> np.ndarray:
     """1.4826 MAD [6] of residuals [N, 6] (at least 1e-12 of the largest)."""
-    med = np.median(residuals, axis=0)
-    s = MAD_TO_STD * np.median(np.abs(residuals - med), axis=0)
+    columns = np.ascontiguousarray(np.transpose(residuals))  # medians over contiguous rows
+    med = np.median(columns, axis=1)
+    s = MAD_TO_STD * np.median(np.abs(columns - med[:, None]), axis=1)
     return np.maximum(s, 1e-12 * max(s.max(), 1e-300))
 
 
@@ -240,6 +256,51 @@ def detect_parts(parts, robot, est, offsets, *, chunk_size) -> bool:
     threshold = outlier_threshold(sum(r.size for r in res))
     return any(outliers_of(r, scale, p.index, threshold=threshold)
                for r, p in zip(res, parts, strict=True))
+
+
+def detect_residuals(residuals, index) -> bool:
+    """Whether residuals [N, 6] of the samples numbered index [N] show an outlier (|r| >
+    :func:`outlier_threshold` of the 6 N residuals, in robust scales)."""
+    return bool(outliers_of(residuals, robust_scale(residuals), index))
+
+
+def pilot_theta(fit_arrays, robot, prior_theta, *, offsets: bool, prior_std=None,
+                chunk_size: int):
+    """Least-squares theta [21] (with ``offsets``: [27], the lumped then the offsets) of
+    ``PILOT_CHUNKS`` evenly spaced chunks of ``chunk_size`` fit samples (positions, velocities,
+    accelerations, forces [N, 6]); None when there are fewer than ``PILOT_MIN_CHUNKS`` chunks of
+    samples or the pilot fails (a bad sample, which the least-squares pass then names; too
+    little excitation)."""
+    from ttrs_jax.errors import ExcitationError, WorkspaceError
+
+    n = int(np.shape(fit_arrays[0])[0])
+    if n < PILOT_MIN_CHUNKS * chunk_size:
+        return None
+    starts = np.round(np.linspace(0, n - chunk_size, PILOT_CHUNKS)).astype(int)
+    arrays = [np.concatenate([np.asarray(a[s:s + chunk_size]) for s in starts]) for a in fit_arrays]
+    try:
+        if offsets:
+            from .offsets import accumulate, estimate_with_offsets
+
+            normal, _ = accumulate(robot, None, *arrays, chunk_size=chunk_size)
+            est, off = estimate_with_offsets(normal, prior_theta, prior_std)
+            return _full_theta(est, off)
+        from .estimate import estimate
+        from .regressor import accumulate
+
+        normal, _ = accumulate(robot, np.zeros(len(arrays[0])), *arrays, chunk_size=chunk_size)
+        return _full_theta(estimate(normal, prior_theta, prior_std=prior_std), None)
+    except (WorkspaceError, ExcitationError, RuntimeError, np.linalg.LinAlgError):
+        return None
+
+
+def pilot_close(normal, pilot, est, offsets) -> bool:
+    """Whether the pilot theta's residual sum of squares exceeds that of the estimate ``est``
+    (and ``offsets``) by at most ``PILOT_EXCESS`` on every actuator (normal: the fit's
+    :class:`.regressor.NormalEquations`, 21 or 27 columns as the pilot)."""
+    rss = normal.residual_sum_of_squares(_full_theta(est, offsets))
+    excess = normal.residual_sum_of_squares(pilot) - rss
+    return bool(np.all(excess <= PILOT_EXCESS * np.maximum(rss, 0.0)))
 
 
 def detect(fit_arrays, robot, est, offsets, *, chunk_size, index) -> bool:

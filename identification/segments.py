@@ -29,7 +29,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import numpy as np
-from scipy.interpolate import CubicSpline
 
 from ttrs_jax.errors import InputError
 
@@ -81,10 +80,12 @@ class SegmentStates(NamedTuple):
     segments: tuple
 
 
-def gap_threshold(times: np.ndarray, max_gap: float | None, source: str = "log") -> float:
-    """The gap threshold [s]: ``max_gap`` or ``DEFAULT_GAP_STEPS`` median steps. Raises
-    :class:`InputError` unless it is finite and above the median step."""
-    median = float(np.median(np.diff(times)))
+def gap_threshold(times: np.ndarray, max_gap: float | None, source: str = "log",
+                  median_step: float | None = None) -> float:
+    """The gap threshold [s]: ``max_gap`` or ``DEFAULT_GAP_STEPS`` median steps (``median_step``
+    [s]: that of ``times``, if already known). Raises :class:`InputError` unless it is finite and
+    above the median step."""
+    median = float(np.median(np.diff(times))) if median_step is None else float(median_step)
     if max_gap is None:
         return DEFAULT_GAP_STEPS * median
     if not (np.isfinite(max_gap) and max_gap > median):
@@ -94,17 +95,19 @@ def gap_threshold(times: np.ndarray, max_gap: float | None, source: str = "log")
 
 
 def check_sampling(source: str, times: np.ndarray, max_jitter: float = DEFAULT_MAX_JITTER,
-                   max_gap: float | None = None, first_line: int = 2) -> np.ndarray:
+                   max_gap: float | None = None, first_line: int = 2,
+                   median_step: float | None = None) -> np.ndarray:
     """Check the steps of strictly increasing times [N] against the rules of the module doc and
     return the gap positions: indices k [G] such that a gap lies between samples k and k + 1.
     Raises :class:`InputError` naming the line (``first_line``: that of sample 0) of the first
-    step that is neither within h (1 +- max_jitter) nor a gap, or a bad parameter."""
+    step that is neither within h (1 +- max_jitter) nor a gap, or a bad parameter.
+    ``median_step`` [s]: the median step of ``times``, if already known."""
     if not (np.isfinite(max_jitter) and 0 < max_jitter < 1):
         raise InputError(f"jitter tolerance {max_jitter} must lie in (0, 1) (relative to the "
                          "median step)")
-    threshold = gap_threshold(times, max_gap, source)
     steps = np.diff(times)
-    median = float(np.median(steps))
+    median = float(np.median(steps)) if median_step is None else float(median_step)
+    threshold = gap_threshold(times, max_gap, source, median)
     gaps = steps > threshold
     jitter = np.where(gaps, 0.0, np.abs(steps - median) / median)
     worst = int(np.argmax(jitter))
@@ -121,6 +124,8 @@ def check_sampling(source: str, times: np.ndarray, max_jitter: float = DEFAULT_M
 def _states_on_grid(times, joints, cutoff, rate):
     """Resampled filtering of one jittered segment (module doc): (positions, velocities,
     accelerations) [N, 6] at ``times`` and the grid (first, step, size)."""
+    from scipy.interpolate import CubicSpline  # here: only jittered segments need it
+
     step = float(np.median(np.diff(times)))
     size = int(np.floor((times[-1] - times[0]) / step + 1e-9)) + 1
     grid = times[0] + step * np.arange(size)
@@ -143,26 +148,33 @@ def segment_states(times, joints, cutoff: float | None = None, *,
     """
     times = np.asarray(times, dtype=float)
     joints = np.asarray(joints, dtype=float)
-    rate = 1.0 / float(np.median(np.diff(times)))
+    all_steps = np.diff(times)
+    median = float(np.median(all_steps))
+    rate = 1.0 / median
     cutoff = default_cutoff(rate) if cutoff is None else float(cutoff)
     trim = trim_samples(rate, cutoff)
-    gaps = check_sampling(source, times, max_jitter, max_gap)
+    gaps = check_sampling(source, times, max_jitter, max_gap, median_step=median)
     bounds = np.r_[0, gaps + 1, times.size]
     segments, parts = [], []
     for start, stop in zip(bounds[:-1], bounds[1:], strict=True):
         t, q = times[start:stop], joints[start:stop]
         n = stop - start
-        steps = np.diff(t)
-        jittered = bool(steps.size and np.max(np.abs(steps / np.median(steps) - 1.0)) > UNIFORM_JITTER)
+        whole = n == times.size  # one segment: the log's steps and median step
+        steps = all_steps if whole else np.diff(t)
+        step = median if whole or not steps.size else float(np.median(steps))
+        jittered = bool(steps.size and np.max(np.abs(steps / step - 1.0)) > UNIFORM_JITTER)
         kept = np.arange(0)
         if n >= 2 * trim + MIN_SEGMENT_SAMPLES:
             if not jittered:
-                q_f, qd, qdd, _ = differentiate(t, q, cutoff)
-                kept = np.arange(trim, n - trim)
-            else:
-                (q_f, qd, qdd), step, size = _states_on_grid(t, q, cutoff, rate)
-                inside = (t >= t[0] + trim * step - 1e-12) & (t <= t[0] + (size - 1 - trim) * step + 1e-12)
-                kept = np.flatnonzero(inside)
+                q_f, qd, qdd, _ = differentiate(t, q, cutoff, step=step)
+                kept = slice(trim, n - trim)  # views, not copies
+                segments.append(Segment(int(start), int(stop), float(t[0]), float(t[-1]),
+                                        n - 2 * trim, False, source))
+                parts.append((np.arange(start + trim, stop - trim), q_f[kept], qd[kept], qdd[kept]))
+                continue
+            (q_f, qd, qdd), step, size = _states_on_grid(t, q, cutoff, rate)
+            inside = (t >= t[0] + trim * step - 1e-12) & (t <= t[0] + (size - 1 - trim) * step + 1e-12)
+            kept = np.flatnonzero(inside)
             if kept.size < MIN_SEGMENT_SAMPLES:
                 kept = np.arange(0)
         segments.append(Segment(int(start), int(stop), float(t[0]), float(t[-1]), int(kept.size),
@@ -174,5 +186,8 @@ def segment_states(times, joints, cutoff: float | None = None, *,
                          f"{2 * trim + MIN_SEGMENT_SAMPLES} samples between gaps ({trim} trimmed at "
                          f"each end at {cutoff:.4g} Hz); {len(segments)} segment(s), the longest has "
                          f"{max(s.stop - s.start for s in segments)}")
-    index, q_f, qd, qdd = (np.concatenate(a) for a in zip(*parts, strict=True))
+    if len(parts) == 1:
+        index, q_f, qd, qdd = parts[0]
+    else:
+        index, q_f, qd, qdd = (np.concatenate(a) for a in zip(*parts, strict=True))
     return SegmentStates(index, q_f, qd, qdd, cutoff, trim, tuple(segments))

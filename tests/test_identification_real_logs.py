@@ -334,6 +334,32 @@ def test_outlier_threshold_keeps_the_false_alarm_rate_of_a_whole_log():
 
 
 @pytest.mark.slow
+def test_auto_detects_from_the_pilot_residuals_of_the_least_squares_pass(clean, spiked,
+                                                                         monkeypatch):
+    """A long log's auto detection tests the residuals at a pilot fit, returned by the least-squares
+    pass (here the pilot is scaled down to the 3 s log: 2 chunks of 512 samples)."""
+    import identification.robust as robust
+
+    monkeypatch.setattr(robust, "PILOT_CHUNKS", 2)
+    monkeypatch.setattr(robust, "PILOT_MIN_CHUNKS", 4)
+    monkeypatch.setattr(robust, "PILOT_EXCESS", 1.0)
+
+    def no_pass(*args, **kwargs):
+        raise AssertionError("auto detection made a pass of its own")
+
+    monkeypatch.setattr(robust, "detect", no_pass)
+    log, _, plain = clean
+    again = identify(log, tj.paper_robot(), robust="auto", chunk_size=512)
+    assert again.robust is None
+    np.testing.assert_allclose(again.estimate.theta, plain.estimate.theta, rtol=1e-9, atol=1e-12)
+    bad, spikes = spiked
+    result = identify(bad, tj.paper_robot(), robust="auto", chunk_size=512)
+    trim = trim_samples(RATE, result.cutoff)
+    inside = {(line, c) for line, c in spikes if trim + 2 <= line < len(bad) - trim + 2}
+    assert result.robust is not None and {(o.line, o.channel) for o in result.robust.outliers} == inside
+
+
+@pytest.mark.slow
 def test_auto_robust_leaves_a_clean_ten_minute_log_least_squares(truth):
     """In a long clean log some residuals pass 5 scales by chance; auto must not call that an
     outlier (the threshold grows with the number of residuals)."""
