@@ -714,14 +714,14 @@ def single_calls(monkeypatch):
 def test_small_batches_take_one_call_and_equal_the_chunked_path(single_calls, dtype):
     """Up to SMALL_BATCH samples batch_inverse_dynamics(_detailed) takes the one-call path by
     itself; its numbers equal the chunked path's (chunks of 16 x odd, padded) and the vmap
-    reference to round-off, in the robot's dtype, with no NaN, for N = 1 (a bucket of 64
-    rows, 63 padded) up to a whole bucket."""
+    reference to round-off, in the robot's dtype, with no NaN, for N = 1 (a bucket of 80
+    rows, 79 padded) to 1000."""
     robot = _robot().astype(dtype)
     poses, dots, ddots = _samples(1000, seed=7)
     ref = np.asarray(_REFERENCE(_robot(), poses, dots, ddots).actuator_forces)
     scale = np.max(np.abs(ref))
     tol = 1e-12 * scale if dtype == jnp.float64 else 2e-6 * scale
-    for n in (1, 64, 65, 1000):  # buckets of 64, 64, 128, 1024 rows
+    for n in (1, 64, 65, 1000):  # buckets of 80, 80, 144, 1040 rows
         p, d, dd = poses[:n], dots[:n], ddots[:n]
         small = batch_inverse_dynamics(robot, p, d, dd)
         assert single_calls[-1] == n

@@ -41,7 +41,7 @@ Small batches
 -------------
 Up to :data:`SMALL_BATCH` samples (no ``devices`` given), :func:`batch_inverse_dynamics` and the
 trajectory metrics skip the chunks, the placement and the shape inference: :func:`single_call`
-pads the inputs, cast to the robot's dtype, to a power of two of rows (:func:`bucket_length`)
+pads the inputs, cast to the robot's dtype, to one of a few lengths (:func:`bucket_length`)
 and makes one jitted call on JAX's default device (same numbers as the chunked path to
 round-off).
 
@@ -618,9 +618,12 @@ def _single_call_compiled(fn, on_cpu: bool):
 
 
 def bucket_length(n: int) -> int:
-    """Rows :func:`single_call` computes for n items: the power of two at or above n, at least 64
-    (varying small n reuse a few compilations)."""
-    return max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
+    """Rows :func:`single_call` computes for n items: p + 16 for the power of two p at or above n,
+    at least 64 (80, 144, 272, ..., 4112: varying small n reuse a few compilations). Not p
+    itself: arrays of a power-of-two length lie a multiple of 4 KiB apart and alias in the L1
+    cache (:func:`chunk_length`)."""
+    power = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
+    return 16 * ((power // 16) | 1)
 
 
 def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
