@@ -118,11 +118,11 @@ BLOCKED_CHUNK_SIZE = 1 << 17
 cache, so larger chunks only amortise the per-call cost; run L in ``benchmarks/results.md``);
 rounded up to whole blocks by :func:`chunk_length`."""
 
-SMALL_BATCH = 4096
+SMALL_BATCH = 1024
 """Largest batch (samples) that :func:`batch_inverse_dynamics` and the trajectory metrics compute
 in one jitted call on the default device (:func:`map_chunked`'s ``small_batch``), without chunks,
-placement or shape inference: there, the per-call cost of that machinery exceeds the computation
-(``benchmarks/results.md``, small batches)."""
+placement or shape inference: up to here the per-call cost of that machinery is a large part of
+the call; at 4096 samples neither path was faster (``benchmarks/results.md``, small batches)."""
 
 _MIN_BUCKET = 64
 
