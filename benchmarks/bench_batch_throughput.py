@@ -27,8 +27,8 @@ before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked b
   kinematics from ttrs_jax, not timed), and bare ``pin.rnea`` per sample (``pinocchio_peer.py``).
 
 Section ``small``: microseconds per call of ``batch_inverse_dynamics`` (float64, as a user calls
-it) for N = 1 .. 4096, the one-call path it takes by itself (``batch.single_call``) against the
-chunked path on the same device (``devices=`` given), and the compiled chunk function alone on
+it) for N = 1 .. 4096: the path it takes by itself (one call, ``batch.single_call``, up to
+``batch.SMALL_BATCH``; chunked above) against the chunked path on the same device (``devices=``), and the compiled chunk function alone on
 arguments already on the device (``resident_inverse_dynamics``; the rest is the per-call overhead). Section ``default``: a plain
 script (a fresh process, no ``XLA_FLAGS``, no set-up calls) and the README's set-up
 (``use_multi_output_fusion()``, ``use_all_cpu_cores()``) at N = ``--default-size``, against the C
