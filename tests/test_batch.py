@@ -280,6 +280,7 @@ def _numpy_metrics(robot, poses, dots, ddots):
                 min_conditioning=cond, min_rod_sine=sines, singularity_margin=np.minimum(cond, sines))
 
 
+@pytest.mark.slow
 def test_trajectory_metrics_against_numpy(sampled):
     robot = _robot()
     expected = _numpy_metrics(robot, *sampled)
@@ -710,6 +711,7 @@ def single_calls(monkeypatch):
     return calls
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
 def test_small_batches_take_one_call_and_equal_the_chunked_path(single_calls, dtype):
     """Up to SMALL_BATCH samples batch_inverse_dynamics(_detailed) takes the one-call path by

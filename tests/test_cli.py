@@ -50,6 +50,7 @@ def write_pose_csv(path, t, poses, derivatives=()):
     np.savetxt(path, np.hstack(cols), delimiter=",", header=",".join(names), comments="")
 
 
+@pytest.mark.slow
 def test_csv_trajectory_with_and_without_derivative_columns(tmp_path):
     from helpers import wobble
 

@@ -96,6 +96,7 @@ def _no_temporaries(out_dir):
     assert not [p for p in out_dir.iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_in_process_equals_trajectory_metrics_and_manifest(tmp_path):
     shards = _write_shards(tmp_path / "in", 3, splines=(1,))
     out = tmp_path / "out"

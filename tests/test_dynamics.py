@@ -248,6 +248,7 @@ def test_float32_without_x64(tmp_path):
     np.testing.assert_allclose(q32, q64, atol=1e-4 * 14)
 
 
+@pytest.mark.slow
 def test_simulating_feedforward_forces_reproduces_the_trajectory():
     """Forward dynamics integrated (RK4) under the inverse-dynamics forces of a motion follows it."""
     robot = asymmetric_robot()

@@ -36,6 +36,7 @@ def test_angular_velocity_and_acceleration_match_autodiff(t):
     np.testing.assert_allclose(tj.matrix_to_euler_zyx(r), a, atol=1e-13)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ROBOTS)
 @pytest.mark.parametrize("t", TIMES)
 def test_joint_rates_match_autodiff_and_finite_differences(name, t):
@@ -134,6 +135,7 @@ def test_fk_in_the_wide_workspace_finds_an_assembly_mode(name):
     assert same.mean() > 0.95
 
 
+@pytest.mark.slow
 def test_fk_with_ik_guess_and_implicit_gradient():
     robot = asymmetric_robot()
     pose = wobble(0.3)

@@ -172,6 +172,7 @@ def test_batch_equals_a_loop_of_single_paths(robot):
         to.minimize_time(robot, paths[2], limits[2], nodes=40)
 
 
+@pytest.mark.slow
 def test_batch_minimum_peak_equals_single_paths(robot):
     """batch_minimize_peak (closed-form coefficients, per-path durations and limits) against
     minimize_peak path by path; a duration too short for its limits is reported, not raised."""

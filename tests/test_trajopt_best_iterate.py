@@ -160,6 +160,7 @@ def ttrs(monkeypatch):
     return cli.main
 
 
+@pytest.mark.slow
 def test_default_budget_returns_its_best_iterate_and_larger_budget_is_no_worse(
         larger_budget, ttrs, tmp_path, capsys):
     """The same problem through ``ttrs optimize excite`` at the default 80 iterations per round:

@@ -77,6 +77,7 @@ def test_timing_of_a_waypoint_path_and_minimum_time(ttrs, tmp_path, capsys):
     np.testing.assert_allclose([cols[c][-1] for c in ("X", "Y", "Z")], waypoints[-1, :3], atol=1e-9)
 
 
+@pytest.mark.slow
 def test_timing_with_joint_velocity_limits(ttrs, tmp_path, capsys):
     """--max-velocity: the joint speeds of the 1 kHz output (kinematics of its poses) stay
     within the limit up to the O(ds^2) between the solver's points, and the motion is slower."""
@@ -123,6 +124,7 @@ def test_failures_exit_non_zero_and_write_nothing(ttrs, tmp_path, capsys, argv, 
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_free_trajectory_command(ttrs, tmp_path, capsys):
     out = tmp_path / "free.csv"
     argv = ["optimize", "free", "--start", "0.04,-0.03,0.5,0,0,0", "--end=-0.04,0.03,0.52,0.05,0,0",

@@ -59,6 +59,7 @@ def test_smooth_condition_bounds_the_condition_number():
     assert exact <= float(smooth_log_condition(w)) <= exact + np.log(21) / 20 + 1e-12
 
 
+@pytest.mark.slow
 def test_exciting_trajectory_is_better_conditioned_and_within_limits():
     robot = tj.paper_robot()
     limits = FreeLimits(stroke_min=[-0.15] * 3 + [0.1] * 3, stroke_max=[0.15] * 3 + [0.35] * 3,
