@@ -248,6 +248,8 @@ def _per_path(name: str, values, n: int, width: int | None, allow_inf: bool = Fa
 
 def _run(robot, paths, actuators, nodes, velocity_limits, problem, problem_data, exact, chunk_size,
          devices):
+    """Check the inputs and stream ``problem`` ("time" or "peak") over the paths. problem_data:
+    (name, values, width, allow_inf) per per-path input, width 0 for [n], 1 for [n, n_act]."""
     from ttrs_jax.batch import map_chunked
 
     actuators = tuple(int(j) for j in actuators)
@@ -264,7 +266,7 @@ def _run(robot, paths, actuators, nodes, velocity_limits, problem, problem_data,
     vel = np.full(6, np.inf) if velocity_limits is None else velocity_limits
     vel = _per_path("velocity limits", vel, n, 6, allow_inf=True)
     data = [_per_path(name, v, n, None if width == 0 else len(actuators), allow_inf)
-            for name, v, width, allow_inf in problem_data(n)]
+            for name, v, width, allow_inf in problem_data]
     fn = _chunk_function(treedef, int(nodes), actuators, has_friction(robot), problem,
                          resolve_exact(exact, nodes))
     if chunk_size is None:
@@ -286,7 +288,7 @@ def batch_minimize_time(robot, paths, force_limits, actuators=(1, 2, 3), nodes: 
     (:func:`trajopt.timing.resolve_exact`). ``chunk_size`` paths per chunk.
     """
     return _run(robot, paths, actuators, nodes, velocity_limits, "time",
-                lambda n: [("force limits", force_limits, 1, False)], exact, chunk_size, devices)
+                [("force limits", force_limits, 1, False)], exact, chunk_size, devices)
 
 
 def batch_minimize_peak(robot, paths, duration, actuators=(1, 2, 3), weights=None,
@@ -304,6 +306,6 @@ def batch_minimize_peak(robot, paths, duration, actuators=(1, 2, 3), weights=Non
     weights = 1.0 if weights is None else weights
     limits = np.inf if force_limits is None else force_limits
     return _run(robot, paths, actuators, nodes, velocity_limits, "peak",
-                lambda n: [("duration", duration, 0, False), ("weights", weights, 1, False),
-                           ("force limits", limits, 1, True)],
+                [("duration", duration, 0, False), ("weights", weights, 1, False),
+                 ("force limits", limits, 1, True)],
                 exact, chunk_size, devices)

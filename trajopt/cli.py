@@ -270,6 +270,7 @@ def _batch_within_limits(robot, paths, args, actuators, weights, limits, velocit
     n, idx = len(paths), np.asarray(actuators) - 1
     used = None if limits is None else np.tile(np.asarray(limits, dtype=float), (n, 1))
     w = np.ones(len(actuators)) if weights is None else np.asarray(weights, dtype=float)
+    todo, trajectories = np.ones(n, dtype=bool), {}  # paths to sample: all, then the re-solved
     for _ in range(rounds):
         if args.duration is None:
             res = batch_minimize_time(robot, stacked, used, actuators, args.nodes, velocity)
@@ -279,11 +280,12 @@ def _batch_within_limits(robot, paths, args, actuators, weights, limits, velocit
                                       args.nodes, velocity)
             values, iterations, multiplier = res.peak, res.rounds, res.multiplier
         feasible, reasons = res.feasible.copy(), res.reasons()
-        trajectories = {}
         if args.out_dir is None:
             break
         excess = np.zeros((n, len(actuators)))
-        for i in np.flatnonzero(feasible):
+        for i in np.flatnonzero(todo & ~feasible):
+            trajectories.pop(int(i), None)
+        for i in np.flatnonzero(todo & feasible):
             sol = TimingSolution(
                 problem="time" if args.duration is None else "peak",
                 s=np.linspace(0, 1, args.nodes + 1), b=res.b[i], a=res.a[i],
@@ -299,6 +301,7 @@ def _batch_within_limits(robot, paths, args, actuators, weights, limits, velocit
         if not over.any():
             break
         used[over] -= 1.5 * np.maximum(excess[over], 0.0)
+        todo = over  # the others keep their limits, solution and trajectory
     else:
         for i in np.flatnonzero(over):
             feasible[i] = False
