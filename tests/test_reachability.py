@@ -390,3 +390,21 @@ def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
     assert lines[0] == "path,peak,feasible,reason" and lines[2].startswith("1,,0,")
     single = to.minimize_peak(tj.paper_robot(), to.spline_path(waypoints[2]), 3.0, nodes=40)
     assert float(lines[3].split(",")[1]) == pytest.approx(single.peak, rel=1e-9)
+
+
+def test_minimum_peak_profiles_respect_the_speed_cap(robot):
+    """Every profile the peak search may return (each solved z, scaled to the duration, also
+    those sped up from below the root) stays under a binding speed cap."""
+    m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 60))
+    free = reach.time_optimal_scaling(m, c, g, -jnp.asarray(LIMITS), jnp.asarray(LIMITS))
+    duration = 1.3 * float(free.duration)
+    search = jax.jit(reach.minimum_peak_scaling, static_argnames=("max_rounds",))
+    args = (m, c, g, jnp.ones(3), jnp.full(3, jnp.inf), duration, None)
+    loose = search(*args)
+    cap = jnp.full(m.shape[0], 0.8 * float(loose.b.max()))  # binds: the free profile is faster
+    for rounds in (1, 2, 60):
+        out = search(*args, cap, max_rounds=rounds)
+        points = np.append(np.stack([out.b[:-1], out.b[:-1] + out.a / 60], axis=1), out.b[-1])
+        assert bool(out.feasible) and points.max() <= float(cap[0]) * (1 + 1e-9)
+        assert float(reach.duration_of(out.b, 1 / 60)) == pytest.approx(duration, rel=1e-12)
+    assert bool(out.converged) and float(out.peak) > float(loose.peak) * (1 + 1e-3)

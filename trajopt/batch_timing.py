@@ -86,9 +86,10 @@ class BatchPeak(NamedTuple):
     peak: [n] minimum of max |Q_j| / w_j [N, or N / w] (inf where infeasible). duration: [n] the
     profile's duration [s] (the requested one where feasible). feasible, valid, first_invalid:
     as :class:`BatchTiming`. converged: [n] the search met its tolerance and the friction
-    iteration converged. rounds: [n] minimum-time solves of the search. b: [n, N + 1], a: [n, N]
-    the profiles [1/s^2]. duration_at_limits: [n] the minimum time at the force limits where the
-    search reached them [s] (inf: not reached or no motion). multiplier: [n] -d peak / d duration.
+    iteration converged. rounds: [n] rounds of the search
+    (:class:`trajopt.reachability.PeakScaling`). b: [n, N + 1], a: [n, N] the profiles [1/s^2].
+    duration_at_limits: [n] the minimum time at the force limits where the search reached them
+    [s] (inf: not reached or no motion). multiplier: [n] -d peak / d duration.
     """
 
     peak: np.ndarray
@@ -115,7 +116,7 @@ class BatchPeak(NamedTuple):
                            + (f": they need at least {t:.6g} s" if np.isfinite(t) else
                               ": they admit no motion along this path"))
             elif problem is None and not self.converged[i]:
-                problem = f"the peak search did not converge in {int(self.rounds[i])} solves"
+                problem = f"the peak search did not converge in {int(self.rounds[i])} rounds"
             out.append(problem or "ok")
         return out
 

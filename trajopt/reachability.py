@@ -453,7 +453,8 @@ class PeakScaling(NamedTuple):
     peak level whose minimum time is the duration (the dual variable). duration_at_limits: []
     the minimum time at the force limits alone [s] (inf: no motion; only evaluated when the
     search reaches them, else inf). feasible: [] bool, a profile of the duration within the
-    limits was found. converged: [] bool, z met the tolerance. rounds: [] minimum-time solves.
+    limits was found. converged: [] bool, z met the tolerance. rounds: [] calls of the
+    minimum-time solver (the first round's candidates, solved in one vmapped call, count once).
     multiplier: [] -dz/dT at the optimum (0 where the duration is slack).
     """
 
@@ -468,29 +469,40 @@ class PeakScaling(NamedTuple):
     multiplier: jax.Array
 
 
+PEAK_CANDIDATES = (0.2, 0.3, 0.42, 0.6)
+"""Where :func:`minimum_peak_scaling` solves first, in one vmapped call: z_rest + f (z_start -
+z_rest) for these f. With z_start the sine profile's peak, the optimum lies at f = 0.2 .. 0.5 for
+durations of 1 .. 2x the minimum time (and nearer 0 where the static load sets the peak)."""
+
+
 def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_cap=None,
-                         friction: Friction | None = None, rtol: float = 1e-9,
-                         max_rounds: int = 60, *, exact: bool = False) -> PeakScaling:
+                         friction: Friction | None = None, rtol: float = 1e-7,
+                         max_rounds: int = 60, *, exact: bool = False,
+                         candidates: tuple = PEAK_CANDIDATES) -> PeakScaling:
     """Rest-to-rest profile of ``duration`` [s] minimising max |Q_j| / w_j by the dual
     (:class:`PeakScaling`).
 
     Minimum time T(z) at the limits |Q_j| <= min(z w_j, q_max_j) falls monotonically with z, so
-    the optimal peak is the root of phi(z) = duration^2 / T(z)^2 - 1 (-1 where no motion exists).
-    phi is linear in z without gravity (b scales with the limits) and close to linear with it, so
-    the secant method through the two latest points (the first through the static peak, below
-    which phi = -1) finds it in a few minimum-time solves; a step outside the bracket, or one
-    that did not halve |phi|, is replaced by bisection, which also handles a jump of phi (a
-    static load sets the peak and the duration is slack). Every solved z gives a profile of
-    exactly ``duration`` by scaling b and a by (T(z) / duration)^2; the one with the smallest
-    peak within q_max is returned.
+    the optimal peak is the root of phi(z) = duration^2 / T(z)^2 - 1 (-1 where no motion exists;
+    phi is linear in z without gravity, and nearly so with it). The first round solves at
+    several z at once (``candidates``, one vmapped call: on a CPU four solves cost about 1.7
+    one); later rounds solve at the inverse quadratic interpolant of phi through the three
+    points nearest the root (a secant through z_rest, where phi = -1, while only one is known).
+    A step outside the bracket, or one that did not halve |phi|, is replaced by bisection, which
+    also handles a jump of phi (a static load sets the peak and the duration is slack). Every
+    solved z gives a profile of exactly ``duration`` by scaling b and a by (T(z) / duration)^2;
+    the one with the smallest peak within q_max (and the speed cap) is returned.
 
     m, c, g: [2N + 1, n] (see :func:`stage_rows`). weights: [n] > 0. q_max: [n] force limits
-    (inf: none). duration: [] T > 0. z_start: [] > 0, a first guess of the peak (None: the
-    frictionless peak of s(t) = (1 - cos(pi t / T)) / 2, which lasts T). speed_cap,
-    friction: see :func:`time_optimal_scaling` and :func:`time_optimal_scaling_with_friction`.
-    exact (static): every minimum time is the convex optimum (:func:`polish_profile`; without
-    friction only). Stops when |phi| <= rtol (at least 50 machine epsilons) or the bracket is
-    narrower than rtol z.
+    (inf: none). duration: [] T > 0. z_start: [] > 0, an upper estimate of the peak, e.g. that
+    of any profile of this duration (None: the frictionless peak of s(t) = (1 - cos(pi t / T)) /
+    2). speed_cap, friction: see :func:`time_optimal_scaling` and
+    :func:`time_optimal_scaling_with_friction`. exact (static): every minimum time is the convex
+    optimum (:func:`polish_profile`; without friction only). candidates (static): fractions f of
+    the first round (see :data:`PEAK_CANDIDATES`; ``(1.0,)`` solves once at z_start). Stops when
+    |phi| <= rtol, when the bracket is narrower than rtol z, or when a step that cut |phi| at
+    least tenfold is followed by a predicted step below rtol z (the secant regime, where the
+    step bounds the error); rtol is at least 50 machine epsilons.
     """
     dtype = m.dtype
     rtol = max(rtol, 50 * float(jnp.finfo(dtype).eps))  # float32: phi is known to ~1e-7
@@ -499,6 +511,9 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
     limited = jnp.isfinite(q_max)
     z_cap = jnp.where(limited, q_max / weights, jnp.inf).max()  # above it the limits are q_max
     z_cap = jnp.where(limited.any(), z_cap, jnp.inf)
+    n_nodes = (m.shape[0] - 1) // 2
+    cap_points = None if speed_cap is None else jnp.minimum(speed_cap, B_CAP)
+    inf = jnp.asarray(jnp.inf, dtype=dtype)
 
     def evaluate(z):
         upper = jnp.minimum(z * weights, q_max)
@@ -513,67 +528,104 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
         b, a = out.b * scale, out.a * scale
         forces = profile_forces(m, c, g, b, a, friction)
         within = jnp.all(forces <= q_max * (1 + 1e-9))
+        if cap_points is not None:  # a profile sped up (scale > 1) may pass the speed cap
+            points = jnp.stack([b[:-1], b[:-1] + a / n_nodes], axis=1).reshape(-1)
+            within &= jnp.all(jnp.append(points, b[-1]) <= cap_points * (1 + 1e-9))
         peak = jnp.where(ok & within, (forces / weights).max(), jnp.inf)
         return phi, t, b, a, peak
 
-    def secant(z0, f0, z1, f1):
-        den = f1 - f0
-        ok = jnp.abs(den) > 0
-        return jnp.where(ok, z1 - f1 * (z1 - z0) / jnp.where(ok, den, 1.0), jnp.nan), ok
+    def next_guess(near_z, near_f, z_cur):
+        """The interpolated root of phi and whether it is one (False: no usable points)."""
+        valid = jnp.isfinite(near_f)
+        f0, f1, f2 = near_f
+        z0, z1, z2 = near_z
+        distinct = (f0 != f1) & (f0 != f2) & (f1 != f2)
+
+        def ratio(num, den):
+            return num / jnp.where(den != 0, den, 1.0)
+
+        quadratic = (z0 * ratio(f1 * f2, (f0 - f1) * (f0 - f2))
+                     + z1 * ratio(f0 * f2, (f1 - f0) * (f1 - f2))
+                     + z2 * ratio(f0 * f1, (f2 - f0) * (f2 - f1)))
+        secant = z1 - f1 * ratio(z1 - z0, f1 - f0)
+        anchor = z_rest + (z0 - z_rest) * ratio(1.0, 1.0 + f0)  # through (z_rest, -1)
+        use_q = valid.all() & distinct
+        use_s = valid[1] & (f0 != f1)
+        guess = jnp.where(use_q, quadratic, jnp.where(use_s, secant, anchor))
+        usable = valid[0] & (use_q | use_s | (f0 > -1))
+        return jnp.where(usable & jnp.isfinite(guess), guess, z_cur), usable & jnp.isfinite(guess)
 
     def update(state, z, phi, t, b, a, peak):
-        (z_lo, z_hi, z_prev, f_prev, z_cur, f_cur, slow, best, t_cap, rounds) = state
+        (z_lo, z_hi, near_z, near_f, _, f_cur, _, best, t_cap, rounds) = state
         better = peak < best[2]
         best = jax.tree_util.tree_map(lambda new, old: jnp.where(better, new, old),
                                       (b, a, peak, z), best)
         z_lo = jnp.where(phi < 0, jnp.maximum(z_lo, z), z_lo)
         z_hi = jnp.where(phi >= 0, jnp.minimum(z_hi, z), z_hi)
         t_cap = jnp.where(z >= z_cap, t, t_cap)
-        slow = (rounds > 0) & (jnp.abs(phi) > 0.5 * jnp.abs(f_cur))
-        return (z_lo, z_hi, z_cur, f_cur, z, phi, slow, best, t_cap, rounds + 1)
+        # keep the three solved points (phi > -1) with the smallest |phi|, nearest first
+        all_z = jnp.append(near_z, z)
+        all_f = jnp.append(near_f, jnp.where(phi > -1, phi, jnp.inf))
+        order = jnp.argsort(jnp.abs(all_f))[:3]
+        return (z_lo, z_hi, all_z[order], all_f[order], z, phi, f_cur, best, t_cap, rounds + 1)
+
+    def stop(state):
+        z_lo, z_hi, near_z, near_f, z_cur, f_cur, f_prev, *_ = state
+        guess, usable = next_guess(near_z, near_f, z_cur)
+        fast = jnp.abs(f_cur) <= 0.1 * jnp.abs(f_prev)
+        settled = usable & fast & (jnp.abs(guess - z_cur) <= rtol * z_cur)
+        return (jnp.abs(f_cur) <= rtol) | (z_hi - z_lo <= rtol * z_hi) | settled
 
     def cond(state):
-        z_lo, z_hi, _, _, z_cur, f_cur, _, _, _, rounds = state
-        done = (jnp.abs(f_cur) <= rtol) | (z_hi - z_lo <= rtol * z_hi)
+        z_cur, f_cur, rounds = state[4], state[5], state[9]
         stuck = (f_cur < 0) & (z_cur >= z_cap)  # even the force limits are too slow
-        return ~done & ~stuck & (rounds < max_rounds)
+        return ~stop(state) & ~stuck & (rounds < max_rounds)
 
     def body(state):
-        z_lo, z_hi, z_prev, f_prev, z_cur, f_cur, slow, *_ = state
-        guess, ok = secant(z_prev, f_prev, z_cur, f_cur)
+        z_lo, z_hi, near_z, near_f, z_cur, f_cur, f_prev, *_ = state
+        guess, usable = next_guess(near_z, near_f, z_cur)
+        slow = jnp.abs(f_cur) > 0.5 * jnp.abs(f_prev)
         bracketed = jnp.isfinite(z_hi)
         # no feasible z yet: extrapolate upward, at least 1.25x and at most 8x per round
-        up = jnp.clip(jnp.where(ok, guess, 4 * z_cur), 1.25 * z_cur, 8 * z_cur)
-        inside = ok & (guess > z_lo) & (guess < z_hi) & ~slow
+        top = jnp.maximum(z_cur, near_z[0])
+        up = jnp.clip(jnp.where(usable, guess, 4 * top), 1.25 * top, 8 * top)
+        inside = usable & (guess > z_lo) & (guess < z_hi) & ~slow
         z = jnp.where(bracketed, jnp.where(inside, guess, 0.5 * (z_lo + z_hi)),
                       jnp.minimum(up, z_cap))
         return update(state, z, *evaluate(z))
 
-    n_nodes = (m.shape[0] - 1) // 2
     if z_start is None:
         s = jnp.linspace(0.0, 1.0, n_nodes + 1, dtype=dtype)
         b_sine = (jnp.pi / duration) ** 2 * s * (1 - s)
         a_sine = jnp.diff(b_sine) * n_nodes / 2
         z_start = (profile_forces(m, c, g, b_sine, a_sine) / weights).max()
-    # Below the static peak no motion exists (phi = -1): the secant's first anchor and the
-    # bracket's lower end.
+    # Below the static peak no motion exists (phi = -1): the bracket's lower end.
     rest = jnp.abs(per_check(g)) + (0.0 if friction is None else friction.spread)
     z_rest = (rest / weights).max()
-    z0 = jnp.minimum(jnp.maximum(jnp.asarray(z_start, dtype=dtype), 1.01 * z_rest), z_cap)
-    zero = jnp.zeros((), dtype=dtype)
-    best0 = (jnp.zeros(n_nodes + 1, dtype=dtype), jnp.zeros(n_nodes, dtype=dtype),
-             jnp.asarray(jnp.inf, dtype=dtype), zero)
-    init = (z_rest, jnp.asarray(jnp.inf, dtype=dtype), zero, -jnp.ones((), dtype=dtype), z_rest,
-            -jnp.ones((), dtype=dtype), jnp.asarray(False), best0,
-            jnp.asarray(jnp.inf, dtype=dtype), jnp.asarray(0))
-    state = update(init, z0, *evaluate(z0))
+    z_top = jnp.maximum(jnp.asarray(z_start, dtype=dtype), 1.01 * z_rest)
+    first = jnp.minimum(z_rest + jnp.asarray(candidates, dtype=dtype) * (z_top - z_rest), z_cap)
+    first = jnp.maximum(first, 1.001 * z_rest)
+    best0 = (jnp.zeros(n_nodes + 1, dtype=dtype), jnp.zeros(n_nodes, dtype=dtype), inf,
+             jnp.zeros((), dtype=dtype))
+    state = (z_rest, inf, jnp.full(3, z_rest, dtype=dtype), jnp.full(3, inf), z_rest,
+             -jnp.ones((), dtype=dtype), inf, best0, inf, jnp.asarray(0))
+    results = jax.vmap(evaluate)(first) if len(candidates) > 1 else jax.tree_util.tree_map(
+        lambda v: v[None], evaluate(first[0]))
+    for i in range(len(candidates)):
+        state = update(state, first[i], *(v[i] for v in results))
+    # The round counts once; it continues from the candidate nearest the root (none solved:
+    # upward from the largest), and "slow" compares with the second nearest.
+    z_lo, z_hi, near_z, near_f, *_, best, t_cap, _ = state
+    solved = jnp.isfinite(near_f[0])
+    state = (z_lo, z_hi, near_z, near_f, jnp.where(solved, near_z[0], first.max()),
+             jnp.where(solved, near_f[0], -1.0), near_f[1], best, t_cap, jnp.asarray(1))
     state = jax.lax.while_loop(cond, body, state)
-    z_lo, z_hi, z_prev, f_prev, z_cur, f_cur, _, best, t_cap, rounds = state
+    z_lo, z_hi, near_z, near_f, z_cur, f_cur, f_prev, best, t_cap, rounds = state
     b, a, peak, z_best = best
-    converged = (jnp.abs(f_cur) <= rtol) | (z_hi - z_lo <= rtol * z_hi)
+    converged = stop(state)
     # -dz/dT = 2 / (T dphi/dz) at the root (phi = T^2 / T(z)^2 - 1); 0 when the root is a jump
-    slope = (f_cur - f_prev) / jnp.where(z_cur != z_prev, z_cur - z_prev, 1.0)
-    active = (jnp.abs(f_cur) <= rtol) & (slope > 0) & (f_prev > -1)
+    slope = (near_f[1] - near_f[0]) / jnp.where(near_z[1] != near_z[0], near_z[1] - near_z[0], 1.0)
+    active = converged & (slope > 0) & jnp.isfinite(slope) & (near_f[0] > -1)
     multiplier = jnp.where(active, 2.0 / (duration * jnp.where(active, slope, 1.0)), 0.0)
     return PeakScaling(b, a, peak, z_best, t_cap, jnp.isfinite(peak), converged, rounds,
                        multiplier)

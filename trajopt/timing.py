@@ -76,8 +76,8 @@ class TimingSolution:
     method: "reachability" or "ipopt". target_duration: the requested T of a min-peak problem
     (None for min-time).
     For "reachability", status is "Solve_Succeeded", iterations counts the friction iterations
-    (min-time) or the minimum-time solves of the dual search (min-peak), and time_multiplier is
-    -dz/dT from the search's last secant.
+    (min-time) or the rounds of the dual search (min-peak), and time_multiplier is -dz/dT from
+    the slope of phi through the search's two points nearest the root.
     """
 
     problem: str
@@ -511,7 +511,7 @@ def minimize_peak(robot, path, duration: float, actuators: Sequence[int] = (1, 2
     force_limits: optional |Q_j| <= Q_max_j [N] on the same actuators; a duration too short for
     them raises :class:`DurationTooShort` naming the minimum duration at the nodes.
     method: "reachability" (default): the smallest z with minimum time at limits min(z w_j, Q_max_j)
-    <= T (minimum time falls monotonically with z), found by a safeguarded secant search in one
+    <= T (minimum time falls monotonically with z), found by a safeguarded root search in one
     jitted call (:func:`trajopt.reachability.minimum_peak_scaling`); the fastest motion at that z
     is then slowed uniformly to last exactly T (b and a scaled by one factor, a convex
     combination with rest, so the forces stay within the limits wherever rest is within them).
