@@ -764,6 +764,7 @@ def test_small_batch_path_is_chosen_only_where_it_applies(single_calls, monkeypa
     np.testing.assert_allclose(big[:64], small, rtol=0, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_small_trajectory_batches_take_one_call(single_calls, sampled):
     """trajectory_metrics and parametric_trajectory_metrics of 5 x 40 samples take the one-call
     path by default and agree with the chunked path (2 trajectories per chunk) and with NumPy."""

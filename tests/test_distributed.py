@@ -114,6 +114,7 @@ def test_in_process_equals_trajectory_metrics_and_manifest(tmp_path):
     _no_temporaries(out)
 
 
+@pytest.mark.slow
 def test_rerun_skips_and_recomputes_what_changed(tmp_path):
     shards = _write_shards(tmp_path / "in", 4)
     out = tmp_path / "out"

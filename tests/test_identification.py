@@ -68,6 +68,7 @@ def test_parameter_vector_round_trip(truth):
     np.testing.assert_array_equal(again.rod_length, truth.rod_length)
 
 
+@pytest.mark.slow
 def test_forces_are_linear_in_parameters_with_zero_offset(truth):
     """Q(theta) = Y theta: Q(a t1 + b t2) = a Q(t1) + b Q(t2), and Q(0) = 0 even with gravity
     (every term carries a mass or a friction coefficient); Y theta matches the pose-space

@@ -127,6 +127,7 @@ def test_minimum_peak_without_gravity_is_the_scaled_minimum_time(robot):
         assert sol.iterations <= 3
 
 
+@pytest.mark.slow
 def test_minimum_peak_search_vmaps_over_durations_and_limits(robot):
     m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 40))
     durations = jnp.asarray([3.0, 4.0, 2.0])
@@ -215,6 +216,7 @@ def test_batch_reports_a_path_out_of_the_workspace(robot):
     assert "workspace" in out.reasons()[1] and np.isfinite(out.b).all()
 
 
+@pytest.mark.slow
 def test_minimum_time_falls_with_the_limits_and_stays_in_the_controllable_sets(robot):
     m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 50))
     scales = jnp.asarray([0.8, 1.0, 1.5, 3.0])
@@ -383,7 +385,26 @@ def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
     assert cli.main(["optimize", "timing", "--paths", str(tmp_path / "none.npz"), "--max-force",
                      "8", "--out", str(out)]) == 1
     assert "none.npz" in capsys.readouterr().err
-    # minimum peak over 3 s: batched too, the same peak as one path at a time
+
+
+@pytest.mark.slow
+def test_cli_minimum_peak_of_many_paths(monkeypatch, tmp_path):
+    """``ttrs optimize timing --paths --duration``: batched, the same peak as one path at a time."""
+    import ttrs_jax.cli as cli
+    from trajopt.cli import register
+
+    class EntryPoint:
+        name = "optimize"
+
+        @staticmethod
+        def load():
+            return register
+
+    monkeypatch.setattr(cli, "entry_points", lambda group: [EntryPoint()])
+    waypoints = np.stack([_waypoints(i) for i in range(3)])
+    waypoints[1, 2, 0] = 0.6  # out of reach
+    npz, out = tmp_path / "paths.npz", tmp_path / "rows.csv"
+    np.savez(npz, waypoints=waypoints)
     assert cli.main(["optimize", "timing", "--paths", str(npz), "--duration", "3", "--nodes", "40",
                      "--out", str(out)]) == 0
     lines = out.read_text().splitlines()
@@ -398,9 +419,9 @@ def test_minimum_peak_profiles_respect_the_speed_cap(robot):
     m, c, g, _ = (jnp.asarray(v[:, :3]) for v in to.path_coefficients(robot, HELIX, 60))
     free = reach.time_optimal_scaling(m, c, g, -jnp.asarray(LIMITS), jnp.asarray(LIMITS))
     duration = 1.3 * float(free.duration)
-    search = jax.jit(reach.minimum_peak_scaling, static_argnames=("max_rounds",))
+    search = jax.jit(reach.minimum_peak_scaling)  # max_rounds traced: one compilation
     args = (m, c, g, jnp.ones(3), jnp.full(3, jnp.inf), duration, None)
-    loose = search(*args)
+    loose = search(*args, jnp.full(m.shape[0], reach.B_CAP), max_rounds=60)
     cap = jnp.full(m.shape[0], 0.8 * float(loose.b.max()))  # binds: the free profile is faster
     for rounds in (1, 2, 60):
         out = search(*args, cap, max_rounds=rounds)

@@ -199,6 +199,7 @@ def test_following_the_minimum_duration_hint_succeeds(ttrs, tmp_path, capsys):
     assert max(np.abs(cols[f"Q{j}"]).max() for j in (1, 2, 3)) <= 5.168
 
 
+@pytest.mark.slow
 def test_timing_of_a_robot_with_no_load_prints_no_percentage(ttrs, tmp_path, capsys):
     """All masses and g zero: the paper profile's peak is 0 (a percentage of it is undefined)."""
     zero = {f: 0.0 * getattr(tj.paper_robot(), f) for f in (
