@@ -348,12 +348,11 @@ def test_no_nan_in_gradients_when_infeasible_or_unlimited(robot):
         assert np.all(np.isfinite(np.asarray(grad(k))))
 
 
-def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
-    """``ttrs optimize timing --paths``: one row per path, the infeasible one with its reason, and
-    the 1 kHz trajectory of each feasible path, whose duration is the row's."""
+@pytest.fixture
+def cli(monkeypatch):
+    """ttrs_jax.cli with the optimize plugin registered (no installed entry point needed)."""
     import ttrs_jax.cli as cli
     from trajopt.cli import register
-    from ttrs_jax.io import read_csv_columns
 
     class EntryPoint:
         name = "optimize"
@@ -363,6 +362,14 @@ def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
             return register
 
     monkeypatch.setattr(cli, "entry_points", lambda group: [EntryPoint()])
+    return cli
+
+
+def test_cli_time_scales_many_paths(cli, tmp_path, capsys):
+    """``ttrs optimize timing --paths``: one row per path, the infeasible one with its reason, and
+    the 1 kHz trajectory of each feasible path, whose duration is the row's."""
+    from ttrs_jax.io import read_csv_columns
+
     waypoints = np.stack([_waypoints(i) for i in range(3)])
     waypoints[1, 2, 0] = 0.6  # out of reach
     npz, out, folder = tmp_path / "paths.npz", tmp_path / "rows.csv", tmp_path / "traj"
@@ -388,19 +395,8 @@ def test_cli_time_scales_many_paths(monkeypatch, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_cli_minimum_peak_of_many_paths(monkeypatch, tmp_path):
+def test_cli_minimum_peak_of_many_paths(cli, tmp_path):
     """``ttrs optimize timing --paths --duration``: batched, the same peak as one path at a time."""
-    import ttrs_jax.cli as cli
-    from trajopt.cli import register
-
-    class EntryPoint:
-        name = "optimize"
-
-        @staticmethod
-        def load():
-            return register
-
-    monkeypatch.setattr(cli, "entry_points", lambda group: [EntryPoint()])
     waypoints = np.stack([_waypoints(i) for i in range(3)])
     waypoints[1, 2, 0] = 0.6  # out of reach
     npz, out = tmp_path / "paths.npz", tmp_path / "rows.csv"
