@@ -471,8 +471,8 @@ class PeakScaling(NamedTuple):
 
 PEAK_CANDIDATES = (0.2, 0.3, 0.42, 0.6)
 """Where :func:`minimum_peak_scaling` solves first, in one vmapped call: z_rest + f (z_start -
-z_rest) for these f. With z_start the sine profile's peak, the optimum lies at f = 0.2 .. 0.5 for
-durations of 1 .. 2x the minimum time (and nearer 0 where the static load sets the peak)."""
+z_rest) for these f, around where the optimum lies for durations of 1 to 2x the minimum time when
+z_start is the sine profile's peak (nearer f = 0 where the static load sets the peak)."""
 
 
 def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_cap=None,
@@ -485,8 +485,8 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
     Minimum time T(z) at the limits |Q_j| <= min(z w_j, q_max_j) falls monotonically with z, so
     the optimal peak is the root of phi(z) = duration^2 / T(z)^2 - 1 (-1 where no motion exists;
     phi is linear in z without gravity, and nearly so with it). The first round solves at
-    several z at once (``candidates``, one vmapped call: on a CPU four solves cost about 1.7
-    one); later rounds solve at the inverse quadratic interpolant of phi through the three
+    several z at once (``candidates``, one vmapped call, which costs less than as many single
+    solves); later rounds solve at the inverse quadratic interpolant of phi through the three
     points nearest the root (a secant through z_rest, where phi = -1, while only one is known).
     A step outside the bracket, or one that did not halve |phi|, is replaced by bisection, which
     also handles a jump of phi (a static load sets the peak and the duration is slack). Every
