@@ -211,6 +211,18 @@ def _full_theta(est, offsets):
     return np.asarray(est.theta, dtype=float) if offsets is None else np.r_[est.theta, offsets.values]
 
 
+def _estimate(normal, prior_theta, prior_std, offsets: bool):
+    """(lumped estimate, :class:`.offsets.OffsetEstimate` or None) of normal equations with 27
+    columns (``offsets``) or 21."""
+    if offsets:
+        from .offsets import estimate_with_offsets
+
+        return estimate_with_offsets(normal, prior_theta, prior_std)
+    from .estimate import estimate
+
+    return estimate(normal, prior_theta, prior_std=prior_std), None
+
+
 def _shifted(theta, added):
     """theta with the known added payload mass [kg] on the payload column."""
     if added == 0:
@@ -273,23 +285,18 @@ def pilot_theta(fit_arrays, robot, prior_theta, *, offsets: bool, prior_std=None
     little excitation)."""
     from ttrs_jax.errors import ExcitationError, WorkspaceError
 
+    from .offsets import accumulate_kept
+
     n = int(np.shape(fit_arrays[0])[0])
     if n < PILOT_MIN_CHUNKS * chunk_size:
         return None
     starts = np.round(np.linspace(0, n - chunk_size, PILOT_CHUNKS)).astype(int)
     arrays = [np.concatenate([np.asarray(a[s:s + chunk_size]) for s in starts]) for a in fit_arrays]
+    size = len(arrays[0])
     try:
-        if offsets:
-            from .offsets import accumulate, estimate_with_offsets
-
-            normal, _ = accumulate(robot, None, *arrays, chunk_size=chunk_size)
-            est, off = estimate_with_offsets(normal, prior_theta, prior_std)
-            return _full_theta(est, off)
-        from .estimate import estimate
-        from .regressor import accumulate
-
-        normal, _ = accumulate(robot, np.zeros(len(arrays[0])), *arrays, chunk_size=chunk_size)
-        return _full_theta(estimate(normal, prior_theta, prior_std=prior_std), None)
+        normal, _ = accumulate_kept(robot, np.zeros(size), *arrays, index=np.arange(size),
+                                    offsets=offsets, chunk_size=chunk_size)
+        return _full_theta(*_estimate(normal, prior_theta, prior_std, offsets))
     except (WorkspaceError, ExcitationError, RuntimeError, np.linalg.LinAlgError):
         return None
 
@@ -330,7 +337,6 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
     the parts. Outliers are listed with their log's name; validation_rms [6] over all
     ``val_parts`` without their outliers (nan without them)."""
     from .multilog import PAYLOAD_COLUMN, add, shift_known
-    from .offsets import estimate_with_offsets
 
     use_offsets = offsets is not None
     chunk_fn = _chunk_fn(offsets)
@@ -348,12 +354,7 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
     for iterations in range(1, MAX_ITERATIONS + 1):  # noqa: B007
         scale = robust_scale(np.concatenate(res))
         normal, _, _ = passes(theta, scale)
-        if use_offsets:
-            est, offsets = estimate_with_offsets(normal, prior_theta, prior_std)
-        else:
-            from .estimate import estimate
-
-            est = estimate(normal, prior_theta, prior_std=prior_std)
+        est, offsets = _estimate(normal, prior_theta, prior_std, use_offsets)
         new = _full_theta(est, offsets)
         std = np.r_[est.std, offsets.std] if use_offsets else est.std
         moved = np.abs(new - theta) / np.where(np.isfinite(std) & (std > 0), std, np.inf)

@@ -163,24 +163,23 @@ def segment_states(times, joints, cutoff: float | None = None, *,
         steps = all_steps if whole else np.diff(t)
         step = median if whole or not steps.size else float(np.median(steps))
         jittered = bool(steps.size and np.max(np.abs(steps / step - 1.0)) > UNIFORM_JITTER)
-        kept = np.arange(0)
+        index = np.arange(0)  # raw numbers of the kept samples
         if n >= 2 * trim + MIN_SEGMENT_SAMPLES:
             if not jittered:
                 q_f, qd, qdd, _ = differentiate(t, q, cutoff, step=step)
                 kept = slice(trim, n - trim)  # views, not copies
-                segments.append(Segment(int(start), int(stop), float(t[0]), float(t[-1]),
-                                        n - 2 * trim, False, source))
-                parts.append((np.arange(start + trim, stop - trim), q_f[kept], qd[kept], qdd[kept]))
-                continue
-            (q_f, qd, qdd), step, size = _states_on_grid(t, q, cutoff, rate)
-            inside = (t >= t[0] + trim * step - 1e-12) & (t <= t[0] + (size - 1 - trim) * step + 1e-12)
-            kept = np.flatnonzero(inside)
-            if kept.size < MIN_SEGMENT_SAMPLES:
-                kept = np.arange(0)
-        segments.append(Segment(int(start), int(stop), float(t[0]), float(t[-1]), int(kept.size),
+                index = np.arange(start + trim, stop - trim)
+            else:
+                (q_f, qd, qdd), step, size = _states_on_grid(t, q, cutoff, rate)
+                inside = ((t >= t[0] + trim * step - 1e-12)
+                          & (t <= t[0] + (size - 1 - trim) * step + 1e-12))
+                kept = np.flatnonzero(inside)
+                if kept.size >= MIN_SEGMENT_SAMPLES:
+                    index = start + kept
+        segments.append(Segment(int(start), int(stop), float(t[0]), float(t[-1]), int(index.size),
                                 jittered, source))
-        if kept.size:
-            parts.append((start + kept, q_f[kept], qd[kept], qdd[kept]))
+        if index.size:
+            parts.append((index, q_f[kept], qd[kept], qdd[kept]))
     if not parts:
         raise InputError(f"{source}: no segment is long enough for the filter: each needs at least "
                          f"{2 * trim + MIN_SEGMENT_SAMPLES} samples between gaps ({trim} trimmed at "

@@ -229,8 +229,8 @@ def time_optimal_scaling(m, c, g, lower, upper, speed_cap=None, b_start=0.0, b_e
     m, c, g, lower, upper: [2N + 1, n] at the points s = 0, ds/2, ..., 1 (see :func:`stage_rows`).
     speed_cap: optional [2N + 1] bound on b (velocity limits). b_start, b_end: sdot^2 at s = 0 and
     s = 1 [1/s^2] (0: rest to rest). extra_c: see :func:`stage_rows`. exact (static): the greedy
-    profile polished to the convex optimum (:func:`polish_profile`; 10-50x the cost, and the
-    polished profile carries no gradient: differentiate with exact False).
+    profile polished to the convex optimum (:func:`polish_profile`; several times the cost, and
+    the polished profile carries no gradient: differentiate with exact False).
     """
     n_points = m.shape[0]
     ds = 1.0 / ((n_points - 1) // 2)
@@ -552,8 +552,8 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
         use_q = valid.all() & distinct
         use_s = valid[1] & (f0 != f1)
         guess = jnp.where(use_q, quadratic, jnp.where(use_s, secant, anchor))
-        usable = valid[0] & (use_q | use_s | (f0 > -1))
-        return jnp.where(usable & jnp.isfinite(guess), guess, z_cur), usable & jnp.isfinite(guess)
+        usable = valid[0] & jnp.isfinite(guess)
+        return jnp.where(usable, guess, z_cur), usable
 
     def update(state, z, phi, t, b, a, peak):
         (z_lo, z_hi, near_z, near_f, _, f_cur, _, best, t_cap, rounds) = state
@@ -609,8 +609,7 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
              jnp.zeros((), dtype=dtype))
     state = (z_rest, inf, jnp.full(3, z_rest, dtype=dtype), jnp.full(3, inf), z_rest,
              -jnp.ones((), dtype=dtype), inf, best0, inf, jnp.asarray(0))
-    results = jax.vmap(evaluate)(first) if len(candidates) > 1 else jax.tree_util.tree_map(
-        lambda v: v[None], evaluate(first[0]))
+    results = jax.vmap(evaluate)(first)
     for i in range(len(candidates)):
         state = update(state, first[i], *(v[i] for v in results))
     # The round counts once; it continues from the candidate nearest the root (none solved:

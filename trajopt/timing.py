@@ -474,11 +474,11 @@ optimum by default (see :func:`resolve_exact`)."""
 
 def resolve_exact(exact: bool | None, nodes: int) -> bool:
     """``exact`` of the reachability method: True polishes every greedy profile to the convex
-    optimum of the same discretised problem (:func:`trajopt.reachability.polish_profile`; equal
-    to the "ipopt" method's optimum to about 1e-9, at 10-50x the greedy cost; without friction
-    only). The greedy profile (TOPP-RA's) exceeds that optimum by O(ds^3) near zero-inertia
-    points: about 1e-5 at N = 200 but 3e-4 at N = 50. None (default): True below
-    :data:`EXACT_BELOW` intervals."""
+    optimum of the same discretised problem (:func:`trajopt.reachability.polish_profile`, the
+    "ipopt" method's optimum; several times the greedy cost; without friction only). The greedy
+    profile (TOPP-RA's) exceeds that optimum by O(ds^3) relative near zero-inertia points, which
+    matters at few intervals (``benchmarks/results.md``, time scaling). None (default): True
+    below :data:`EXACT_BELOW` intervals."""
     return int(nodes) < EXACT_BELOW if exact is None else bool(exact)
 
 
