@@ -57,6 +57,9 @@ def _identify(args) -> int:
     constants = _torque_constants(args)
     if args.payload_com is not None and args.payload_added is None:
         raise InputError("--payload-com needs --payload-added (the added masses)")
+    from ttrs_jax.lazy import import_in_background
+
+    import_in_background("scipy.signal")  # the filter's, while the log is read and checked
     if args.more_logs or args.payload_added is not None or args.validate is not None:
         result = _identify_several(args, robot, constants)
     else:

@@ -216,20 +216,24 @@ class Estimate:
             if ok and not rel <= POORLY_DETERMINED_RELATIVE_STD
         )
 
+    @property
+    def prediction_theta(self) -> np.ndarray:
+        """[21] whose Y theta is the model's prediction: theta with a prior; else the base
+        parameters' values on the independent columns and 0 on the dependent ones (the
+        unidentifiable parameters' file values would not reproduce the fitted combinations)."""
+        if self.prior_std is not None:
+            return np.asarray(self.theta, dtype=float)
+        theta = np.zeros(N_PARAMETERS)
+        theta[self.base.independent] = self.theta_base
+        return theta
+
     def residual_sum_of_squares(self, normal: NormalEquations) -> np.ndarray:
         """Per-actuator RSS [6] of the base model on another segment's normal equations."""
-        if self.prior_std is not None:
-            return normal.residual_sum_of_squares(self.theta)
-        b = self.base.independent
-        t = self.theta_base
-        return normal.energy - 2 * normal.moment[:, b] @ t + np.einsum(
-            "jpq,p,q->j", normal.gram[:, b][:, :, b], t, t)
+        return normal.residual_sum_of_squares(self.prediction_theta)
 
     def predicted_forces(self, regressor_samples: np.ndarray) -> np.ndarray:
         """Q [N, 6] from a regressor [N, 6, 21] with the base-parameter model."""
-        if self.prior_std is not None:
-            return regressor_samples @ self.theta
-        return regressor_samples[:, :, self.base.independent] @ self.theta_base
+        return regressor_samples @ self.prediction_theta
 
 
 def scaled_solve(h: np.ndarray, rhs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

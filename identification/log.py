@@ -63,15 +63,17 @@ class MotionLog:
 def check_joint_jumps(log: MotionLog) -> None:
     """Raise :class:`InputError` naming the line and column of the first raw joint sample that
     jumps from its predecessor faster than :data:`MAX_JOINT_STEP_SPEED`."""
-    speed = np.abs(np.diff(log.joints, axis=0)) / np.diff(log.times)[:, None]  # gaps: their own step
-    jumps = np.flatnonzero(np.any(speed > MAX_JOINT_STEP_SPEED, axis=1))
+    step = np.diff(log.times)  # gaps: their own step; |dq| > v dt: no [N, 6] division
+    jumps = np.flatnonzero(np.any(np.abs(np.diff(log.joints, axis=0))
+                                  > MAX_JOINT_STEP_SPEED * step[:, None], axis=1))
     if jumps.size:
         k = int(jumps[0])  # the jump from sample k (line k + 2) to sample k + 1
-        j = int(np.argmax(speed[k]))
+        speed = np.abs(log.joints[k + 1] - log.joints[k]) / step[k]
+        j = int(np.argmax(speed))
         raise InputError(
             f"{log.source}: line {k + 3}, sample {k + 1} (t = {log.times[k + 1]:.6g} s), column "
             f"{JOINT_COLUMNS[j]}: jumps from {log.joints[k, j]:.6g} to {log.joints[k + 1, j]:.6g} m "
-            f"in one sample ({speed[k, j]:.3g} m/s, more than {MAX_JOINT_STEP_SPEED:g} m/s): a bad "
+            f"in one sample ({speed[j]:.3g} m/s, more than {MAX_JOINT_STEP_SPEED:g} m/s): a bad "
             "sample")
 
 

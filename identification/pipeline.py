@@ -136,15 +136,18 @@ def check_joint_geometry(log: MotionLog, robot: tj.Robot) -> None:
     d = np.asarray(robot.base_angles, dtype=float)
     e = np.column_stack([np.cos(d), np.sin(d)])
     n = np.column_stack([-np.sin(d), np.cos(d)])
-    points = R * e[None] + q[:, :3, None] * n[None]  # [N, 3, 2] horizontal positions of C_i
     side = r * np.sqrt(3.0)
     slack = 1e-9 + 1e-6 * (R + l + r)
     pairs = ((0, 1), (0, 2), (1, 2))
-    bad_h = np.stack([np.linalg.norm(points[:, a] - points[:, b], axis=1) > 2 * l + side + slack
-                      for a, b in pairs], axis=1)
-    bad_v = np.stack([np.abs(q[:, 3 + a] - q[:, 3 + b]) > l + side + slack for a, b in pairs], axis=1)
-    bad = bad_h | bad_v
-    rows = np.flatnonzero(np.any(bad, axis=1))
+    reach_h, reach_v = 2 * l + side + slack, l + side + slack
+    bad_h, bad_v = [], []  # column arithmetic: no [N, 3, 2] temporaries on an hour of log
+    for a, b in pairs:
+        dx = R * (e[a, 0] - e[b, 0]) + q[:, a] * n[a, 0] - q[:, b] * n[b, 0]
+        dy = R * (e[a, 1] - e[b, 1]) + q[:, a] * n[a, 1] - q[:, b] * n[b, 1]
+        bad_h.append(dx * dx + dy * dy > reach_h * reach_h)
+        bad_v.append(np.abs(q[:, 3 + a] - q[:, 3 + b]) > reach_v)
+    bad_h, bad_v = np.stack(bad_h, axis=1), np.stack(bad_v, axis=1)
+    rows = np.flatnonzero(np.any(bad_h | bad_v, axis=1))
     if rows.size == 0:
         return
     k = int(rows[0])
@@ -337,10 +340,10 @@ def identify(
     fit, extra_fit = accumulate_kept(
         robot, t[:n_fit], q_f[:n_fit], qd[:n_fit], qdd[:n_fit], forces[:n_fit],
         chunk_size=chunk_size, progress=progress, source=log.source, index=index[:n_fit],
-        offsets=offsets, keep=(0, 0) if n_fit < n else (0, min(n_fit, int(plot_seconds * rate / decimate))),
-        residual_theta=pilot,
+        offsets=offsets, residual_theta=pilot,
     )
-    pilot_residuals = extra_fit.pop("residuals", None)
+    pilot_residuals = extra_fit.get("residuals")
+    del extra_fit
     try:
         if offsets:
             est, offset_est = estimate_with_offsets(fit, prior, prior_std)
@@ -350,22 +353,15 @@ def identify(
         raise ExcitationError(f"{log.source}: {e}") from None
     n_val = n - n_fit
     validation_rms = np.full(6, np.nan)
-    window = (0, 0)
     if n_val:
-        window = (0, min(n_val, max(1, int(plot_seconds * rate / decimate))))
-        val, extra = accumulate_kept(
+        val, _ = accumulate_kept(
             robot, t[n_fit:], q_f[n_fit:], qd[n_fit:], qdd[n_fit:], forces[n_fit:],
             chunk_size=chunk_size, progress=progress, source=log.source, index=index[n_fit:],
-            offsets=offsets, keep=window,
+            offsets=offsets,
         )
         rss = (est.residual_sum_of_squares(val) if offset_est is None
                else offset_rss(val, est.theta, offset_est))
         validation_rms = np.sqrt(np.maximum(rss, 0.0) / n_val)
-        offset = n_fit
-    else:
-        extra = extra_fit
-        window = (0, min(n_fit, int(plot_seconds * rate / decimate)))
-        offset = 0
     robust_fit = None
     if robust != "none":  # Huber IRLS with a sandwich covariance (.robust)
         from .robust import detect, detect_residuals, huber_fit, pilot_close
@@ -386,13 +382,17 @@ def identify(
                 val_index=index[n_fit:], source=log.source)
             if n_val:
                 validation_rms = rms
-    plot = {}
-    if extra:
-        sl = slice(offset + window[0], offset + window[0] + extra["regressor"].shape[0])
-        plot = {"times": t[sl], "measured": forces[sl],
-                "predicted": est.predicted_forces(extra["regressor"]) if offset_est is None
-                else extra["regressor"] @ np.r_[est.theta, offset_est.values],
-                "held_out": bool(n_val)}
+    # the plot: the first plot_seconds of the held-out segment (of the fit segment without one),
+    # predicted = measured - residual at the final estimate, through the passes' one program
+    start = n_fit if n_val else 0
+    sl = slice(start, start + min(n - start, max(1, int(plot_seconds * rate / decimate))))
+    _, window = accumulate_kept(
+        robot, t[sl], q_f[sl], qd[sl], qdd[sl], forces[sl], chunk_size=chunk_size,
+        source=log.source, index=index[sl], offsets=offsets,
+        residual_theta=(est.prediction_theta if offset_est is None
+                        else np.r_[est.theta, offset_est.values]))
+    plot = {"times": t[sl], "measured": forces[sl], "predicted": forces[sl] - window["residuals"],
+            "held_out": bool(n_val)}
     payload = None
     if payload_inertia:
         from .payload_inertia import identify_payload_inertia

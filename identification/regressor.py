@@ -250,9 +250,11 @@ def _failure(robot, times, positions, velocities, accelerations, i, source):
 def _chunk_sums(chunk_fn, robot, theta, positions, velocities, accelerations, forces, mask):
     """(any bad, first bad index, gram, moment, energy, residuals) of one chunk: ``chunk_fn``'s
     sums without its per-sample regressor and joints (which XLA then never writes out);
-    residuals [C, 6] = forces - Y theta (None when theta is None)."""
+    residuals [C, 6] = forces - Y theta. Every pass of a log goes through this one program
+    (theta zeros where no residuals are wanted): each further program costs a compilation or,
+    warm, a trace and a cache load at every run."""
     out = chunk_fn(robot, positions, velocities, accelerations, forces, mask)
-    res = None if theta is None else forces - jnp.einsum("cjp,p->cj", out.regressor, theta)
+    res = forces - jnp.einsum("cjp,p->cj", out.regressor, theta)
     return jnp.any(out.bad), jnp.argmax(out.bad), out.gram, out.moment, out.energy, res
 
 
@@ -288,7 +290,7 @@ def accumulate_normal_equations(
     energy = np.zeros(6)
     kept_y, kept_joints = [], []
     residuals = None if residual_theta is None else np.empty((n, 6))
-    theta = None if residual_theta is None else jnp.asarray(residual_theta, dtype)
+    theta = jnp.asarray(np.zeros(n_parameters) if residual_theta is None else residual_theta, dtype)
     bar = None
     if progress:
         from tqdm import tqdm

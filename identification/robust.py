@@ -201,9 +201,15 @@ def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
 
 def robust_scale(residuals: np.ndarray) -> np.ndarray:
     """1.4826 MAD [6] of residuals [N, 6] (at least 1e-12 of the largest)."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    def mad(column):
+        return np.median(np.abs(column - np.median(column)))
+
     columns = np.ascontiguousarray(np.transpose(residuals))  # medians over contiguous rows
-    med = np.median(columns, axis=1)
-    s = MAD_TO_STD * np.median(np.abs(columns - med[:, None]), axis=1)
+    with ThreadPoolExecutor(min(len(columns), os.cpu_count() or 1)) as pool:  # numpy's selection
+        s = MAD_TO_STD * np.array(list(pool.map(mad, columns)))  # releases the GIL
     return np.maximum(s, 1e-12 * max(s.max(), 1e-300))
 
 

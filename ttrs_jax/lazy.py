@@ -84,3 +84,20 @@ def lazy_exports(
 
     sys.modules[package].__class__ = _LazyPackage
     return __getattr__, __dir__, sorted(origins)
+
+
+def import_in_background(*modules: str) -> None:
+    """Start importing ``modules`` in a daemon thread, so that a slow import (scipy.signal takes
+    about as long as ``import jax``) overlaps with work that releases the GIL, such as reading a
+    file. A later ``import`` of the same module waits for it (Python's per-module import lock);
+    an import that fails here fails again, with its error, where the module is imported."""
+    import threading
+
+    def run():
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - reported by the caller's own import
+                return
+
+    threading.Thread(target=run, name="ttrs-import", daemon=True).start()
