@@ -6,6 +6,7 @@ joint states), the pose-space inverse dynamics of ttrs_jax for held-out forces.
 """
 
 import argparse
+import importlib
 import math
 
 import jax
@@ -335,3 +336,37 @@ def test_float32_identification_matches_float64(exciting):
     assert est32.base.rank == est.base.rank
     z = (est32.theta - est.theta) / est.std
     assert np.max(np.abs(z)) < 0.05, z
+
+
+def test_plot_predicts_held_out_forces_with_the_fitted_combination(helix, truth):
+    """The report's plot shows the held-out forces of the base model: on the helix the platform
+    and payload keep their file values (here 1 kg too heavy), and only the fitted combination
+    M + m predicts the gravity load (the file values alone miss it by far more than the noise)."""
+    log, _ = helix
+    theta = np.array(parameter_vector(tj.paper_robot()), dtype=float)
+    theta[PARAMETER_NAMES.index("platform")] += 1.0
+    result = identify(log, with_parameters(tj.paper_robot(), theta))
+    plot, est = result.plot, result.estimate
+    assert set(est.unidentifiable) == {"platform", "payload"}
+    assert plot["held_out"] and len(plot["times"]) == result.samples_validation
+    rms = np.sqrt(np.mean((plot["measured"] - plot["predicted"]) ** 2, axis=0))
+    np.testing.assert_allclose(rms, NOISE, rtol=0.2)
+    # what the file values of the unidentifiable masses would have predicted instead
+    _, exact = simulate_log(truth, log.times, trajectory=tj.paper_helix, force_noise=NOISE, seed=5,
+                            return_truth=True)  # the fixture's log
+    rows = np.searchsorted(log.times, plot["times"])
+    y = np.asarray(exact_regressor(truth, exact["joints"][rows], exact["qd"][rows], exact["qdd"][rows]))
+    off = np.sqrt(np.mean((y @ (est.theta - est.prediction_theta)) ** 2, axis=0))
+    assert off.max() > 10 * NOISE, off
+
+
+def test_every_pass_of_identify_runs_one_compiled_program(exciting):
+    """Pilot, fit, validation and the plot window share one chunk program (each further one
+    costs a trace and a compilation-cache load at every ``ttrs identify``)."""
+    regressor_module = importlib.import_module("identification.regressor")
+
+    log, _, _ = exciting
+    sums, full = regressor_module._chunk_sums, regressor_module.chunk_regressor
+    before = sums._cache_size(), full._cache_size()
+    identify(log, tj.paper_robot(), robust="auto", chunk_size=72)  # a chunk shape of its own
+    assert (sums._cache_size() - before[0], full._cache_size() - before[1]) == (1, 0)
