@@ -10,9 +10,10 @@ the multipliers solve the linear system of eq. (13) with a theta-free matrix, an
 Fc tanh(qd / v_s) + Fv qd. Every term carries one parameter, so Q(theta) = Y(q, qd, qdd) theta
 with no offset (gravity enters through the masses). Per sample, :func:`regressor` is the
 ``jax.jacfwd`` of :func:`ttrs_jax.inverse_dynamics_from_joints` with respect to theta (the
-reference); logs go through :func:`regressor_soa`, the same derivative of the closed-form
+reference); logs go through :func:`regressor_rows_soa`, the same derivative of the closed-form
 structure-of-arrays model (:mod:`ttrs_jax.fast_joint_space`), with the kinematics computed once
-per sample and only the theta-linear stage differentiated (equal to the reference to round-off).
+per sample and only the theta-linear stage differentiated (equal to the reference to round-off),
+each actuator's row on the 11 columns it can be nonzero in (:data:`ROW_COLUMNS`).
 
 For a log, the passive angles u1..u3 come from the direct geometric model (Newton on eq. 5,
 :func:`ttrs_jax.fast_joint_space.passive_joints_soa`, the rule of
@@ -124,17 +125,20 @@ def chunk_passive_joints(robot, actuated):
     return jax.lax.cond(jnp.all(fine[2]), lambda: (fine[0], fine[2]), fallback)
 
 
-def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
-    """Y = dQ/dtheta of a batch in structure-of-arrays form: a 6-tuple (actuators) of [..., 21]
-    arrays, and the validity flag [...]. Inputs: 9, 6 and 6 components of the batch shape (as
-    :func:`ttrs_jax.fast_joint_space.inverse_dynamics_from_joints_soa`).
+ROW_COLUMNS = tuple(tuple(range(N_MASSES)) + (N_MASSES + j, N_MASSES + 6 + j) for j in range(6))
+"""The columns of theta in which row j of Y can be nonzero: the nine masses, Coulomb j, viscous j."""
+
+
+def regressor_rows_soa(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
+    """Y = dQ/dtheta of a batch, row j on its :data:`ROW_COLUMNS` [j] only: a 6-tuple (actuators)
+    of [11, ...] arrays, and the validity flag [...]. Inputs: 9, 6 and 6 components of the batch
+    shape (as :func:`ttrs_jax.fast_joint_space.inverse_dynamics_from_joints_soa`).
 
     The joint-space kinematics and the multiplier system (theta-free) are computed and stored once;
     the nine mass columns are the forward-mode derivative of the theta-linear stage
     (:func:`ttrs_jax.fast_dynamics.generalized_forces_soa`, then
-    :func:`ttrs_jax.fast_dynamics.actuated_forces_soa`) with respect to the masses; Coulomb and
-    viscous friction of actuator j give tanh(qd_j / v_s) and qd_j in row j. Same numbers as
-    :func:`regressor`.
+    :func:`ttrs_jax.fast_dynamics.actuated_forces_soa`) with respect to the masses, one tangent
+    per mass along the leading axis; then tanh(qd_j / v_s) and qd_j (Coulomb and viscous j).
     """
     keep = jnp.isfinite(robot.rod_length)
     # Stored once (materialize): XLA's CPU backend would recompute them in every column.
@@ -147,16 +151,26 @@ def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_acceler
         with_masses = with_parameters(robot, theta.at[:N_MASSES].set(masses))
         return fd.actuated_forces_soa(system, fd.generalized_forces_soa(with_masses, chains))
 
-    mass_rows = jax.jacfwd(inertial_forces)(theta[:N_MASSES])  # 6 x [..., 9]
-    velocities = fd.actuated_velocities_soa(chains)
-    friction = fd.friction_regressor_soa(robot, velocities)
-    zero = jnp.zeros_like(velocities[0])
-    rows = []
-    for j in range(6):
-        coulomb = [friction[j][0] if k == j else zero for k in range(6)]
-        viscous = [friction[j][1] if k == j else zero for k in range(6)]
-        rows.append(jnp.concatenate([mass_rows[j], jnp.stack(coulomb + viscous, axis=-1)], axis=-1))
-    return tuple(rows), fd.validity_soa(chains, system.conditioning)
+    basis = jnp.eye(N_MASSES, dtype=theta.dtype)
+    _, mass_rows = jax.vmap(lambda t: jax.jvp(inertial_forces, (theta[:N_MASSES],), (t,)))(basis)
+    friction = fd.friction_regressor_soa(robot, fd.actuated_velocities_soa(chains))
+    rows = tuple(jnp.concatenate([mass_rows[j], jnp.stack(friction[j])], axis=0) for j in range(6))
+    return rows, fd.validity_soa(chains, system.conditioning)
+
+
+def regressor_soa(robot: tj.Robot, joints, actuated_velocities, actuated_accelerations):
+    """Y = dQ/dtheta of a batch in structure-of-arrays form: a 6-tuple (actuators) of [..., 21]
+    arrays, and the validity flag [...]; :func:`regressor_rows_soa` with the zero columns filled
+    in. Same numbers as :func:`regressor`."""
+    rows, valid = regressor_rows_soa(robot, joints, actuated_velocities, actuated_accelerations)
+    zero = jnp.zeros_like(rows[0][0])
+    full = []
+    for j, row in enumerate(rows):
+        columns = [zero] * N_PARAMETERS
+        for k, column in zip(ROW_COLUMNS[j], row, strict=True):
+            columns[k] = column
+        full.append(jnp.stack(columns, axis=-1))
+    return tuple(full), valid
 
 
 class ChunkEquations(NamedTuple):
@@ -197,6 +211,33 @@ def chunk_regressor(robot, positions, velocities, accelerations, forces, mask) -
     energy = jnp.einsum("c,cj,cj->j", w, forces, forces)
     return ChunkEquations(jnp.stack(y, axis=1), jnp.stack(joints, axis=1), mask & ~ok, gram, moment,
                           energy)
+
+
+@jax.jit
+def chunk_sums(robot, theta, positions, velocities, accelerations, forces, mask):
+    """The sums of :func:`chunk_regressor` without its per-sample regressor, from the compact rows
+    of :func:`regressor_rows_soa` (each actuator's 11 x 11 gram instead of 21 x 21, and no
+    [C, 6, 21] array written out): (any bad, first bad index, gram [6, 21, 21], moment [6, 21],
+    energy [6], residuals [C, 6] = forces - Y theta), as ``_chunk_sums`` gives them for any
+    chunk function."""
+    actuated = tuple(positions.T)
+    u, converged = chunk_passive_joints(robot, actuated)
+    rows, valid = regressor_rows_soa(robot, actuated + tuple(u), tuple(velocities.T),
+                                     tuple(accelerations.T))
+    ok = converged & valid
+    w = jnp.where(mask & ok, 1.0, 0.0).astype(positions.dtype)
+    gram = jnp.zeros((6, N_PARAMETERS, N_PARAMETERS), positions.dtype)
+    moment = jnp.zeros((6, N_PARAMETERS), positions.dtype)
+    residuals = []
+    for j, row in enumerate(rows):
+        columns = np.asarray(ROW_COLUMNS[j])
+        weighted = row * w
+        gram = gram.at[j, columns[:, None], columns[None, :]].set(weighted @ row.T)
+        moment = moment.at[j, columns].set(weighted @ forces[:, j])
+        residuals.append(forces[:, j] - theta[columns] @ row)
+    bad = mask & ~ok
+    return (jnp.any(bad), jnp.argmax(bad), gram, moment, jnp.einsum("c,cj,cj->j", w, forces, forces),
+            jnp.stack(residuals, axis=1))
 
 
 @dataclasses.dataclass
@@ -269,6 +310,7 @@ def accumulate_normal_equations(
     progress: str | None = None,
     keep=None,
     residual_theta=None,
+    sums_fn: Callable | None = None,
 ) -> tuple[NormalEquations, dict]:
     """Normal equations of a segment, chunk by chunk: ``chunk_fn(robot, *chunk, mask)`` (a jitted
     function returning :class:`ChunkEquations` with ``n_parameters`` columns) on chunks of
@@ -281,10 +323,14 @@ def accumulate_normal_equations(
     progress: a progress-bar label (tqdm), or None for no bar. keep: optional (start, stop) range
     of samples whose regressor and joints are returned in the dict (float64). residual_theta:
     optional parameters [n_parameters] whose residuals Q - Y theta [N, 6] of every sample are
-    returned in the dict as "residuals" (from the same pass).
+    returned in the dict as "residuals" (from the same pass). sums_fn: optional jitted
+    ``(robot, theta, *chunk, mask)`` giving what ``_chunk_sums`` gives for ``chunk_fn``, faster
+    (:func:`chunk_sums` for :func:`chunk_regressor`).
     """
     n = int(np.shape(arrays[0])[0])
     dtype = robot.dtype
+    if sums_fn is None:
+        sums_fn = functools.partial(_chunk_sums, chunk_fn)
     gram = np.zeros((6, n_parameters, n_parameters))
     moment = np.zeros((6, n_parameters))
     energy = np.zeros(6)
@@ -304,7 +350,7 @@ def accumulate_normal_equations(
         kept = keep is not None and start < keep[1] and stop > keep[0]
         full = kept or dtype == np.float32
         out = (chunk_fn(robot, *chunk, mask) if full
-               else _chunk_sums(chunk_fn, robot, theta, *chunk, mask))
+               else sums_fn(robot, theta, *chunk, mask))
         return start, stop, chunk, mask, kept, full, out
 
     def collect(start, stop, chunk, mask, kept, full, out):
@@ -391,7 +437,7 @@ def accumulate(
     return accumulate_normal_equations(
         chunk_regressor, robot, (positions, velocities, accelerations, forces), N_PARAMETERS,
         chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None, keep=keep,
-        residual_theta=residual_theta)
+        residual_theta=residual_theta, sums_fn=chunk_sums)
 
 
 def _host_normal_equations(y, forces, mask):

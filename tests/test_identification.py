@@ -366,7 +366,29 @@ def test_every_pass_of_identify_runs_one_compiled_program(exciting):
     regressor_module = importlib.import_module("identification.regressor")
 
     log, _, _ = exciting
-    sums, full = regressor_module._chunk_sums, regressor_module.chunk_regressor
-    before = sums._cache_size(), full._cache_size()
+    programs = (regressor_module.chunk_sums, regressor_module._chunk_sums,
+                regressor_module.chunk_regressor)
+    before = [p._cache_size() for p in programs]
     identify(log, tj.paper_robot(), robust="auto", chunk_size=72)  # a chunk shape of its own
-    assert (sums._cache_size() - before[0], full._cache_size() - before[1]) == (1, 0)
+    assert [p._cache_size() - b for p, b in zip(programs, before, strict=True)] == [1, 0, 0]
+
+
+def test_compact_row_sums_equal_the_full_regressor_sums(exciting):
+    """chunk_sums (each actuator's row on its 11 columns) gives the sums of the full [C, 6, 21]
+    regressor of chunk_regressor, padded samples masked out."""
+    regressor_module = importlib.import_module("identification.regressor")
+    log, exact, _ = exciting
+    size = 200
+    q, qd, qdd = (jnp.asarray(exact[k][:size, :6]) for k in ("joints", "qd", "qdd"))
+    forces = jnp.asarray(log.forces[:size])
+    mask = jnp.asarray(np.arange(size) < size - 17)
+    robot = tj.paper_robot()
+    theta = jnp.asarray(parameter_vector(robot))
+    full = regressor_module.chunk_regressor(robot, q, qd, qdd, forces, mask)
+    any_bad, _, gram, moment, energy, residuals = regressor_module.chunk_sums(
+        robot, theta, q, qd, qdd, forces, mask)
+    assert not bool(any_bad)
+    for got, want in ((gram, full.gram), (moment, full.moment), (energy, full.energy)):
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * float(jnp.abs(want).max()))
+    np.testing.assert_allclose(residuals, forces - jnp.einsum("cjp,p->cj", full.regressor, theta),
+                               atol=1e-10)
