@@ -44,13 +44,23 @@ def trim_samples(sample_rate: float, cutoff: float) -> int:
 
 
 def lowpass(x: np.ndarray, sample_rate: float, cutoff: float) -> np.ndarray:
-    """Zero-phase Butterworth low-pass of x [N, ...] along axis 0 (``sosfiltfilt``)."""
+    """Zero-phase Butterworth low-pass of x [N, ...] along axis 0 (``sosfiltfilt``; the columns
+    of a long [N, k] array in two halves on two threads, which scipy's filter loop allows by
+    releasing the GIL)."""
     if not 0 < cutoff < 0.5 * sample_rate:
         raise InputError(f"cut-off {cutoff} Hz must lie in (0, {0.5 * sample_rate:g}) Hz (Nyquist)")
     from scipy.signal import butter, sosfiltfilt  # here: scipy.signal takes long to import
 
     sos = butter(FILTER_ORDER, cutoff, btype="low", fs=sample_rate, output="sos")
-    return sosfiltfilt(sos, x, axis=0)
+    if np.ndim(x) != 2 or np.shape(x)[1] < 2 or np.shape(x)[0] < 100_000:
+        return sosfiltfilt(sos, x, axis=0)
+    from concurrent.futures import ThreadPoolExecutor
+
+    half = np.shape(x)[1] // 2
+    with ThreadPoolExecutor(2) as pool:
+        parts = list(pool.map(lambda columns: sosfiltfilt(sos, x[:, columns], axis=0),
+                              (slice(0, half), slice(half, None))))
+    return np.concatenate(parts, axis=1)
 
 
 def central_derivatives(x: np.ndarray, step: float):
@@ -60,8 +70,21 @@ def central_derivatives(x: np.ndarray, step: float):
     first = np.empty(np.shape(x), dtype=np.result_type(x, float))
     second = np.empty_like(first)
     m2, m1, c, p1, p2 = x[:-4], x[1:-3], x[2:-2], x[3:-1], x[4:]
-    first[2:-2] = (m2 - 8.0 * m1 + 8.0 * p1 - p2) / (12.0 * step)
-    second[2:-2] = (-m2 + 16.0 * m1 - 30.0 * c + 16.0 * p1 - p2) / (12.0 * step**2)
+    # (8 (p1 - m1) - (p2 - m2)) / 12 h and (16 (p1 + m1) - (p2 + m2) - 30 c) / 12 h^2, computed in
+    # place: two temporaries instead of eight on an hour of log
+    near, far, inner = first[2:-2], second[2:-2], np.empty_like(c, dtype=first.dtype)
+    np.subtract(p1, m1, out=near)
+    near *= 8.0
+    np.subtract(p2, m2, out=inner)
+    near -= inner
+    near *= 1.0 / (12.0 * step)
+    np.add(p1, m1, out=far)
+    far *= 16.0
+    np.add(p2, m2, out=inner)
+    far -= inner
+    np.multiply(c, 30.0, out=inner)
+    far -= inner
+    far *= 1.0 / (12.0 * step**2)
     for rows, keep in ((slice(None, 5), slice(None, 2)), (slice(-5, None), slice(-2, None))):
         # np.gradient's values at the two end rows depend on the five end samples only
         g = np.gradient(x[rows], step, axis=0, edge_order=2)

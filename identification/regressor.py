@@ -40,6 +40,7 @@ import numpy as np
 import ttrs_jax as tj
 import ttrs_jax.fast_dynamics as fd
 from ttrs_jax.batch import host_chunks
+from ttrs_jax.compile_cache import exported_program
 from ttrs_jax.errors import WorkspaceError
 from ttrs_jax.fast_joint_space import chains_from_joints_soa, passive_joints_soa
 from ttrs_jax.parameters import N_PARAMETERS, parameter_vector, with_parameters
@@ -240,6 +241,9 @@ def chunk_sums(robot, theta, positions, velocities, accelerations, forces, mask)
             jnp.stack(residuals, axis=1))
 
 
+_CHUNK_SUMS = exported_program(chunk_sums)  # the ttrs command's warm runs skip its tracing
+
+
 @dataclasses.dataclass
 class NormalEquations:
     """Per-actuator normal equations of a segment (float64): gram [6, 21, 21] = sum Y_j^T Y_j,
@@ -437,7 +441,7 @@ def accumulate(
     return accumulate_normal_equations(
         chunk_regressor, robot, (positions, velocities, accelerations, forces), N_PARAMETERS,
         chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None, keep=keep,
-        residual_theta=residual_theta, sums_fn=chunk_sums)
+        residual_theta=residual_theta, sums_fn=_CHUNK_SUMS)
 
 
 def _host_normal_equations(y, forces, mask):

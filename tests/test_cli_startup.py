@@ -24,7 +24,9 @@ from ttrs_jax.compile_cache import (
     cache_dir,
     cache_disabled,
     enable_compilation_cache,
+    exported_program,
     padded_length,
+    use_exported_programs,
 )
 from ttrs_jax.lazy import exported_from, lazy_exports
 
@@ -239,3 +241,47 @@ def test_padded_lengths():
         assert mantissa << (m.bit_length() - 4) == m
     assert lengths == sorted(lengths)
     assert len(set(lengths)) < 60  # a few dozen programs cover every N up to 20,000
+
+
+def test_exported_programs_are_written_once_and_loaded_without_tracing(tmp_path):
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    traces = []
+
+    def fresh():
+        """The same function as a new object, as in the next run (no in-process trace cache)."""
+
+        @jax.jit
+        def scaled(tree, x):
+            traces.append(x.shape)
+            return {"sum": tree["a"] * x.sum(), "x": x * tree["b"]}
+
+        return exported_program(scaled)
+
+    def expected(tree, x):
+        return {"sum": float(tree["a"]) * x.sum(), "x": x * np.asarray(tree["b"])}
+
+    tree, x = {"a": jnp.asarray(2.0), "b": jnp.arange(3.0)}, np.linspace(1.0, 2.0, 3)
+    folder = tmp_path / "exported"
+    assert fresh()(tree, x)["sum"] == 2.0 * x.sum() and not folder.exists()  # off: fn itself
+    traces.clear()
+    try:
+        use_exported_programs(folder)
+        first = fresh()(tree, x)  # exported: traced once, written
+        (written,) = folder.iterdir()
+        again = fresh()(tree, x)  # loaded: not traced
+        assert traces == [(3,)]
+        for out in (first, again):
+            for key, want in expected(tree, x).items():
+                np.testing.assert_array_equal(out[key], want)
+        fresh()({"a": tree["a"], "b": jnp.ones(4)}, np.ones(4))  # new shapes: a new file
+        assert traces == [(3,), (4,)] and len(list(folder.iterdir())) == 2
+        written.write_bytes(b"not a program")  # a damaged file is exported again
+        np.testing.assert_array_equal(fresh()(tree, x)["x"], expected(tree, x)["x"])
+        assert traces == [(3,), (4,), (3,)] and written.stat().st_size > 100
+        fresh()(tree, x)
+        assert len(traces) == 3  # and loaded again
+    finally:
+        use_exported_programs(None)

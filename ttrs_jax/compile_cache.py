@@ -9,13 +9,17 @@ by another version or with other flags is never loaded, only left to age out.
 Folder: ``$TTRS_CACHE_DIR`` if set, else ``$XDG_CACHE_HOME/ttrs_jax``, else the platform's user
 cache folder (``~/.cache/ttrs_jax`` on Linux, ``~/Library/Caches/ttrs_jax`` on macOS,
 ``%LOCALAPPDATA%\\ttrs_jax`` on Windows). Off with ``ttrs --no-cache`` or ``TTRS_NO_CACHE=1``.
+The hottest programs (:func:`exported_program`) are also kept as serialized ``jax.export``
+programs in the ``exported`` subfolder, so that a warm run skips their tracing and lowering too.
 Standard library only at import.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 NO_CACHE_ENV = "TTRS_NO_CACHE"
@@ -66,7 +70,101 @@ def enable_compilation_cache(no_cache_flag: bool = False) -> Path | None:
     # On CPU most programs compile in well under JAX's default 1 s threshold; cache them all.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    use_exported_programs(folder / "exported")
     return folder
+
+
+_EXPORT_FOLDER: list[Path | None] = [None]
+
+
+def use_exported_programs(folder: Path | None) -> None:
+    """Keep :func:`exported_program` programs in ``folder`` (None: off, the default; the ``ttrs``
+    command turns it on with the compilation cache). Created on the first write."""
+    _EXPORT_FOLDER[0] = None if folder is None else Path(folder)
+
+
+def exported_program(fn: Callable) -> Callable:
+    """``fn`` (a ``jax.jit`` function of arrays and pytrees of arrays, no static arguments) run,
+    while :func:`use_exported_programs` has a folder, from a serialized ``jax.export`` program:
+    written on the first call with new argument shapes, loaded on later runs, which then skip
+    tracing and lowering ``fn`` (its XLA executable still comes from the compilation cache).
+
+    A program's file is keyed on fn's module and name, the arguments' tree, shapes and dtypes, the
+    backend and device count, the jax and jaxlib versions and a digest of the sources of ttrs_jax,
+    identification and trajopt: any change of code or versions writes a new file, and a stale one
+    is never loaded. Without a folder, or where exporting or loading fails, it is ``fn`` itself.
+    """
+    programs: dict = {}
+
+    @functools.wraps(fn)
+    def run(*args):
+        folder = _EXPORT_FOLDER[0]
+        if folder is None:
+            return fn(*args)
+        import jax
+
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        specs = tuple(jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x))
+                      for x in leaves)
+        key = (folder, treedef, specs)
+        if key not in programs:
+            programs[key] = _load_or_export(fn, folder, treedef, specs)
+        call = programs[key]
+        return fn(*args) if call is None else call(*leaves)
+
+    return run
+
+
+def _load_or_export(fn, folder: Path, treedef, specs):
+    """The jitted ``call`` of fn's exported program for these flat argument specs (loaded from
+    ``folder``, else exported and written atomically), or None where that fails."""
+    import hashlib
+
+    import jax
+    import jaxlib
+
+    described = repr((fn.__module__, fn.__qualname__, str(treedef),
+                      [(s.shape, str(s.dtype)) for s in specs], jax.default_backend(),
+                      jax.device_count(), jax.__version__, jaxlib.__version__, _source_digest()))
+    path = folder / f"{fn.__name__}-{hashlib.sha256(described.encode()).hexdigest()[:32]}.jaxexport"
+    try:
+        exported = jax.export.deserialize(bytearray(path.read_bytes()))
+    except Exception:  # noqa: BLE001 - missing, unreadable or corrupt: export it (again)
+        exported = None
+    if exported is None:
+        def flat(*leaves):
+            return fn(*jax.tree_util.tree_unflatten(treedef, leaves))
+
+        try:
+            exported = jax.export.export(jax.jit(flat))(*specs)
+            data = exported.serialize()
+        except Exception:  # noqa: BLE001 - not exportable here (or no flatbuffers): run fn
+            return None
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            part = path.with_name(f"{path.name}.{os.getpid()}.part")
+            part.write_bytes(data)
+            os.replace(part, path)
+        except OSError:  # a read-only cache: use the program without keeping it
+            pass
+    return jax.jit(exported.call)
+
+
+@functools.lru_cache(maxsize=1)
+def _source_digest() -> str:
+    """sha256 of the Python sources of ttrs_jax, identification and trajopt (file names and
+    contents, in sorted order)."""
+    import hashlib
+    import importlib.util
+
+    digest = hashlib.sha256()
+    for package in ("ttrs_jax", "identification", "trajopt"):
+        spec = importlib.util.find_spec(package)
+        for root in (spec.submodule_search_locations or []) if spec else []:
+            for path in sorted(Path(root).rglob("*.py")):
+                digest.update(str(path.relative_to(root)).encode())
+                digest.update(path.read_bytes())
+    return digest.hexdigest()
 
 
 def padded_length(n: int, minimum: int = 256) -> int:
