@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import io
+import mmap
 import os
 import re
 import tempfile
@@ -217,12 +218,12 @@ def read_csv_columns(path: str | os.PathLike, required: Sequence[str]) -> dict[s
     return read_table_columns(path, required)
 
 
-def _csv_header(data: bytes) -> list[str] | None:
-    """The column names (stripped) on the first line of a CSV file's bytes, a UTF-8 byte-order
-    mark skipped; None when that line is blank, not UTF-8 or spans lines (an odd number of
-    quotes)."""
+def _csv_header(data) -> list[str] | None:
+    """The column names (stripped) on the first line of a CSV file's bytes (or its mmap), a UTF-8
+    byte-order mark skipped; None when that line is blank, not UTF-8 or spans lines (an odd
+    number of quotes)."""
     ends = [i for i in (data.find(b"\n"), data.find(b"\r")) if i >= 0]
-    line = data[:min(ends)] if ends else data
+    line = data[:min(ends) if ends else len(data)]  # bytes, also from an mmap
     if line.count(b'"') % 2:
         return None
     try:
@@ -249,9 +250,10 @@ def _read_csv_arrow(path: Path, required: Sequence[str],
         import pyarrow.csv as pcsv
     except ModuleNotFoundError:
         return None
-    try:
-        data = path.read_bytes()
-    except OSError:
+    try:  # mapped, not read: a copy of a large log costs as much as a third of Arrow's parse
+        with open(path, "rb") as file:
+            data = mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ)
+    except (OSError, ValueError):  # ValueError: an empty file, which cannot be mapped
         return None
     names = _csv_header(data)
     if names is None:
@@ -282,7 +284,7 @@ def _read_csv_arrow(path: Path, required: Sequence[str],
             return None
         values = _writable(column.to_numpy())
         if name in checked and not np.isfinite(values).all():
-            return _raise_not_finite(path, data, table.num_rows, name, values)
+            return _raise_not_finite(path, bytes(data), table.num_rows, name, values)
         columns[name] = values
     return columns
 
