@@ -295,9 +295,9 @@ def _failure(robot, times, positions, velocities, accelerations, i, source):
 def _chunk_sums(chunk_fn, robot, theta, positions, velocities, accelerations, forces, mask):
     """(any bad, first bad index, gram, moment, energy, residuals) of one chunk: ``chunk_fn``'s
     sums without its per-sample regressor and joints (which XLA then never writes out);
-    residuals [C, 6] = forces - Y theta. Every pass of a log goes through this one program
-    (theta zeros where no residuals are wanted): each further program costs a compilation or,
-    warm, a trace and a cache load at every run."""
+    residuals [C, 6] = forces - Y theta, always (theta zeros where none are wanted), so that
+    every pass of a log runs one program: each further one costs a compilation or, warm, a trace
+    and a cache load at every run (:func:`chunk_sums` is the same for :func:`chunk_regressor`)."""
     out = chunk_fn(robot, positions, velocities, accelerations, forces, mask)
     res = forces - jnp.einsum("cjp,p->cj", out.regressor, theta)
     return jnp.any(out.bad), jnp.argmax(out.bad), out.gram, out.moment, out.energy, res
