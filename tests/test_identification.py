@@ -373,6 +373,8 @@ def test_every_pass_of_identify_runs_one_compiled_program(exciting):
     assert [p._cache_size() - b for p, b in zip(programs, before, strict=True)] == [1, 0, 0]
 
 
+@pytest.mark.slow  # default siblings: test_soa_regressor_equals_autodiff_regressor (the rows) and
+# the estimates' std and Cramer-Rao tests above (the sums path)
 def test_compact_row_sums_equal_the_full_regressor_sums(exciting):
     """chunk_sums (each actuator's row on its 11 columns) gives the sums of the full [C, 6, 21]
     regressor of chunk_regressor, padded samples masked out."""
