@@ -66,21 +66,20 @@ def chunk_equations(robot, positions, velocities, accelerations, forces, mask) -
 
 
 def accumulate(robot, times, positions, velocities, accelerations, forces, *, chunk_size: int,
-               progress: bool = False, failure=None, keep=None,
+               progress: bool = False, failure=None,
                residual_theta=None) -> tuple[NormalEquations, dict]:
     """Normal equations with 27 columns (21 lumped parameters, 6 offsets) of a segment ([N, 6]
     arrays; times [N] unused, for the signature of :func:`.regressor.accumulate`), summed in
     float64 on the host (:func:`.regressor.accumulate_normal_equations`). failure(i): the
-    exception raised for the first bad sample i. keep: optional (start, stop) range of samples
-    whose regressor [K, 6, 27] and joints are returned in the dict; residual_theta: optional
-    [27] whose residuals [N, 6] are returned there too. progress: unused (no bar)."""
+    exception raised for the first bad sample i. residual_theta: optional [27] whose residuals
+    [N, 6] are returned in the dict. progress: unused (no bar)."""
     del times, progress
     if failure is None:
         def failure(i):
             return RuntimeError(f"bad sample {i}")
     return accumulate_normal_equations(chunk_equations, robot, (positions, velocities, accelerations, forces),
                                        N_PARAMETERS + N_OFFSETS, chunk_size=chunk_size, failure=failure,
-                                       keep=keep, residual_theta=residual_theta)
+                                       residual_theta=residual_theta)
 
 
 def profile_offsets(normal: NormalEquations, which=None) -> NormalEquations:
@@ -183,11 +182,11 @@ def residual_sum_of_squares(normal: NormalEquations, theta, offsets: OffsetEstim
 
 def accumulate_kept(robot, times, positions, velocities, accelerations, forces, *, index,
                     offsets: bool, chunk_size: int, progress: bool = False, source: str = "log",
-                    keep=None, residual_theta=None) -> tuple[NormalEquations, dict]:
+                    residual_theta=None) -> tuple[NormalEquations, dict]:
     """Normal equations of kept samples ([N] times, [N, 6] arrays) whose raw sample numbers are
     ``index`` [N]: 21 columns (:func:`.regressor.accumulate`) or, with ``offsets``, 27
     (:func:`accumulate`). The :class:`WorkspaceError` for a bad sample names its raw number.
-    keep, residual_theta: as in :func:`.regressor.accumulate_normal_equations`."""
+    residual_theta: as in :func:`.regressor.accumulate_normal_equations`."""
     import re
 
     from ttrs_jax.errors import WorkspaceError
@@ -212,10 +211,10 @@ def accumulate_kept(robot, times, positions, velocities, accelerations, forces, 
     try:
         if offsets:
             return accumulate(robot, times, positions, velocities, accelerations, forces,
-                              chunk_size=chunk_size, progress=progress, failure=failure, keep=keep,
+                              chunk_size=chunk_size, progress=progress, failure=failure,
                               residual_theta=residual_theta)
         return lumped_accumulate(robot, times, positions, velocities, accelerations, forces,
-                                 chunk_size=chunk_size, progress=progress, source=source, keep=keep,
+                                 chunk_size=chunk_size, progress=progress, source=source,
                                  residual_theta=residual_theta)
     except WorkspaceError as e:
         raise renumbered(e) from None

@@ -312,7 +312,6 @@ def accumulate_normal_equations(
     chunk_size: int,
     failure: Callable[[int], Exception],
     progress: str | None = None,
-    keep=None,
     residual_theta=None,
     sums_fn: Callable | None = None,
 ) -> tuple[NormalEquations, dict]:
@@ -321,11 +320,10 @@ def accumulate_normal_equations(
     ``chunk_size`` samples of ``arrays`` (positions, velocities, accelerations, forces [N, 6];
     the last chunk padded, :func:`ttrs_jax.batch.host_chunks`), summed in float64 on the host.
 
-    failure(i): the exception raised for segment sample i, the first bad sample. Outside the kept
-    range (float64) only the chunk's sums are computed and fetched, and the next chunk is
-    dispatched before the last one is fetched.
-    progress: a progress-bar label (tqdm), or None for no bar. keep: optional (start, stop) range
-    of samples whose regressor and joints are returned in the dict (float64). residual_theta:
+    failure(i): the exception raised for segment sample i, the first bad sample. In float64 only
+    the chunk's sums are computed and fetched, and the next chunk is dispatched before the last
+    one is fetched.
+    progress: a progress-bar label (tqdm), or None for no bar. residual_theta:
     optional parameters [n_parameters] whose residuals Q - Y theta [N, 6] of every sample are
     returned in the dict as "residuals" (from the same pass). sums_fn: optional jitted
     ``(robot, theta, *chunk, mask)`` giving what ``_chunk_sums`` gives for ``chunk_fn``, faster
@@ -338,7 +336,6 @@ def accumulate_normal_equations(
     gram = np.zeros((6, n_parameters, n_parameters))
     moment = np.zeros((6, n_parameters))
     energy = np.zeros(6)
-    kept_y, kept_joints = [], []
     residuals = None if residual_theta is None else np.empty((n, 6))
     theta = jnp.asarray(np.zeros(n_parameters) if residual_theta is None else residual_theta, dtype)
     bar = None
@@ -348,16 +345,15 @@ def accumulate_normal_equations(
         bar = tqdm(total=n, unit="sample", unit_scale=True, desc=progress, leave=False)
 
     def dispatch(start, stop, chunk):
-        """Start one chunk's computation (asynchronous): the full :class:`ChunkEquations` where
-        its regressor is needed (the kept window; float32 host sums), else only the sums."""
+        """Start one chunk's computation (asynchronous): the full :class:`ChunkEquations` in
+        float32 (its sums are made on the host in float64), else only the sums."""
         mask = jnp.asarray(np.arange(chunk_size) < stop - start)
-        kept = keep is not None and start < keep[1] and stop > keep[0]
-        full = kept or dtype == np.float32
+        full = dtype == np.float32
         out = (chunk_fn(robot, *chunk, mask) if full
                else sums_fn(robot, theta, *chunk, mask))
-        return start, stop, chunk, mask, kept, full, out
+        return start, stop, chunk, mask, full, out
 
-    def collect(start, stop, chunk, mask, kept, full, out):
+    def collect(start, stop, chunk, mask, full, out):
         if not full:
             any_bad, first, *sums, res = out
             if bool(any_bad):
@@ -368,9 +364,7 @@ def accumulate_normal_equations(
             bad = np.asarray(out.bad)
             if bad.any():
                 raise failure(start + int(np.argmax(bad)))
-            sums = out.gram, out.moment, out.energy
-            if dtype == np.float32:  # sums in float64: see _host_normal_equations
-                sums = _host_normal_equations(out.regressor, chunk[3], mask)
+            sums = _host_normal_equations(out.regressor, chunk[3], mask)  # float64: see there
             if residuals is not None:
                 y = np.asarray(out.regressor[: stop - start], dtype=float)
                 residuals[start:stop] = (np.asarray(chunk[3][: stop - start], dtype=float)
@@ -378,10 +372,6 @@ def accumulate_normal_equations(
         gram[...] += np.asarray(sums[0], dtype=float)
         moment[...] += np.asarray(sums[1], dtype=float)
         energy[...] += np.asarray(sums[2], dtype=float)
-        if kept:
-            lo, hi = max(start, keep[0]), min(stop, keep[1])
-            kept_y.append(np.asarray(out.regressor[lo - start : hi - start], dtype=float))
-            kept_joints.append(np.asarray(out.joints[lo - start : hi - start], dtype=float))
         if bar is not None:
             bar.update(stop - start)
 
@@ -397,12 +387,8 @@ def accumulate_normal_equations(
     finally:
         if bar is not None:
             bar.close()  # before an error is printed
-    extra = {}
-    if keep is not None and kept_y:
-        extra = {"regressor": np.concatenate(kept_y), "joints": np.concatenate(kept_joints)}
-    if residuals is not None:
-        extra["residuals"] = residuals
-    return NormalEquations(gram, moment, energy, n), extra
+    return NormalEquations(gram, moment, energy, n), (
+        {} if residuals is None else {"residuals": residuals})
 
 
 def accumulate(
@@ -418,7 +404,6 @@ def accumulate(
     source: str = "log",
     index_offset: int = 0,
     index_stride: int = 1,
-    keep=None,
     residual_theta=None,
 ) -> tuple[NormalEquations, dict]:
     """Normal equations of a segment ([N] times, [N, 6] arrays) for the 21 lumped parameters,
@@ -427,8 +412,7 @@ def accumulate(
     Raises :class:`WorkspaceError` naming the first sample (segment sample i is reported as
     ``index_offset + i * index_stride``, its number in the original log) whose
     forward kinematics does not converge or which is out of the workspace / singular.
-    ``keep``: optional (start, stop) range of samples whose Y, joints are returned in the dict;
-    ``residual_theta``: optional theta [21] whose residuals [N, 6] are returned there too.
+    ``residual_theta``: optional theta [21] whose residuals [N, 6] are returned in the dict.
     """
     times = np.asarray(times)
 
@@ -440,7 +424,7 @@ def accumulate(
 
     return accumulate_normal_equations(
         chunk_regressor, robot, (positions, velocities, accelerations, forces), N_PARAMETERS,
-        chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None, keep=keep,
+        chunk_size=chunk_size, failure=failure, progress="regressor" if progress else None,
         residual_theta=residual_theta, sums_fn=_CHUNK_SUMS)
 
 

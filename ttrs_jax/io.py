@@ -250,7 +250,7 @@ def _read_csv_arrow(path: Path, required: Sequence[str],
         import pyarrow.csv as pcsv
     except ModuleNotFoundError:
         return None
-    try:  # mapped, not read: a copy of a large log costs as much as a third of Arrow's parse
+    try:  # mapped, not read: Arrow parses the file's pages without a copy of a large log
         with open(path, "rb") as file:
             data = mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ)
     except (OSError, ValueError):  # ValueError: an empty file, which cannot be mapped

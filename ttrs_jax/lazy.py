@@ -87,10 +87,10 @@ def lazy_exports(
 
 
 def import_in_background(*modules: str) -> None:
-    """Start importing ``modules`` in a daemon thread, so that a slow import (scipy.signal takes
-    about as long as ``import jax``) overlaps with work that releases the GIL, such as reading a
-    file. A later ``import`` of the same module waits for it (Python's per-module import lock);
-    an import that fails here fails again, with its error, where the module is imported."""
+    """Start importing ``modules`` in a daemon thread, so that a slow import (scipy.signal)
+    overlaps with work that releases the GIL, such as reading a file. A later ``import`` of the
+    same module waits for it (Python's per-module import lock); an import that fails here fails
+    again, with its error, where the module is imported."""
     import threading
 
     def run():
