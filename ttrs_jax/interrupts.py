@@ -8,7 +8,9 @@ cannot hide it: :func:`received` still names the signal, and the CLI reports "in
 instead of the solver's failure. Inside :func:`deferred` (cleanup code) a signal is only
 recorded. While the main thread runs JAX's Python code (which native code may have called, and
 where an exception would abort the process), the signal is sent again every 50 ms until it lands
-in plain Python. Exit status: 130 for SIGINT, 143 for SIGTERM (128 + the signal number).
+in plain Python; so it is when it was raised where Python cannot propagate an exception (a weakref
+callback, ``__del__``), and that exception is not printed. Exit status: 130 for SIGINT, 143 for
+SIGTERM (128 + the signal number).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 
@@ -109,6 +112,20 @@ def deferred() -> Iterator[None]:
         raise Interrupted(_state["signal"])
 
 
+def _unraisable_hook(hook):
+    """``sys.unraisablehook`` that drops our :class:`Interrupted` (Python could not propagate it:
+    raised in a weakref callback or ``__del__``, e.g. importlib's module-lock clean-up) and sends
+    the signal again; other exceptions go to ``hook``."""
+
+    def quiet(info):
+        if isinstance(info.exc_value, Interrupted):
+            _send_later(info.exc_value.signum, _RETRY_SECONDS)
+        else:
+            hook(info)
+
+    return quiet
+
+
 @contextlib.contextmanager
 def handle_signals() -> Iterator[None]:
     """SIGINT and SIGTERM raise :class:`Interrupted` inside the block (main thread only; the
@@ -118,10 +135,12 @@ def handle_signals() -> Iterator[None]:
         return
     _state.update(signal=None, pending=False, active=True)
     previous = {s: signal.signal(s, _handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    hook, sys.unraisablehook = sys.unraisablehook, _unraisable_hook(sys.unraisablehook)
     try:
         yield
     finally:
         _state["active"] = False
+        sys.unraisablehook = hook
         for s, h in previous.items():
             signal.signal(s, h)
 
@@ -156,8 +175,6 @@ class _InterruptNoticeFilter:
 @contextlib.contextmanager
 def quiet_interrupt_notices() -> Iterator[None]:
     """Within the block, ``sys.stderr`` drops libraries' own notices of a caught interrupt."""
-    import sys
-
     stream = sys.stderr
     sys.stderr = proxy = _InterruptNoticeFilter(stream)
     try:
