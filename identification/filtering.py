@@ -28,6 +28,8 @@ import numpy as np
 
 from ttrs_jax.errors import InputError
 
+from .rowblocks import map_row_blocks
+
 FILTER_ORDER = 4
 MAX_DEFAULT_CUTOFF_HZ = 50.0
 
@@ -69,22 +71,27 @@ def central_derivatives(x: np.ndarray, step: float):
     of that gradient, as on the whole array)."""
     first = np.empty(np.shape(x), dtype=np.result_type(x, float))
     second = np.empty_like(first)
-    m2, m1, c, p1, p2 = x[:-4], x[1:-3], x[2:-2], x[3:-1], x[4:]
-    # (8 (p1 - m1) - (p2 - m2)) / 12 h and (16 (p1 + m1) - (p2 + m2) - 30 c) / 12 h^2, computed in
-    # place: two temporaries instead of eight on an hour of log
-    near, far, inner = first[2:-2], second[2:-2], np.empty_like(c, dtype=first.dtype)
-    np.subtract(p1, m1, out=near)
-    near *= 8.0
-    np.subtract(p2, m2, out=inner)
-    near -= inner
-    near *= 1.0 / (12.0 * step)
-    np.add(p1, m1, out=far)
-    far *= 16.0
-    np.add(p2, m2, out=inner)
-    far -= inner
-    np.multiply(c, 30.0, out=inner)
-    far -= inner
-    far *= 1.0 / (12.0 * step**2)
+    near_scale, far_scale = 1.0 / (12.0 * step), 1.0 / (12.0 * step**2)
+
+    def interior(lo, hi):
+        # (8 (p1 - m1) - (p2 - m2)) / 12 h and (16 (p1 + m1) - (p2 + m2) - 30 c) / 12 h^2, in
+        # place on rows lo..hi-1 (:mod:`.rowblocks`)
+        m2, m1, c, p1, p2 = (x[lo + k:hi + k] for k in (-2, -1, 0, 1, 2))
+        near, far, inner = first[lo:hi], second[lo:hi], np.empty_like(c, dtype=first.dtype)
+        np.subtract(p1, m1, out=near)
+        near *= 8.0
+        np.subtract(p2, m2, out=inner)
+        near -= inner
+        near *= near_scale
+        np.add(p1, m1, out=far)
+        far *= 16.0
+        np.add(p2, m2, out=inner)
+        far -= inner
+        np.multiply(c, 30.0, out=inner)
+        far -= inner
+        far *= far_scale
+
+    map_row_blocks(interior, len(first) - 2, start=2)
     for rows, keep in ((slice(None, 5), slice(None, 2)), (slice(-5, None), slice(-2, None))):
         # np.gradient's values at the two end rows depend on the five end samples only
         g = np.gradient(x[rows], step, axis=0, edge_order=2)

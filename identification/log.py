@@ -24,6 +24,8 @@ from ttrs_jax.errors import InputError
 from ttrs_jax.io import check_times, is_parquet, npz_member, read_table_columns
 from ttrs_jax.limits import MAX_FORCE, MAX_POSITION
 
+from .rowblocks import map_row_blocks
+
 REQUIRED_COLUMNS = ("t",) + JOINT_COLUMNS + FORCE_COLUMNS
 
 MIN_SAMPLES = 200
@@ -63,12 +65,18 @@ class MotionLog:
 def check_joint_jumps(log: MotionLog) -> None:
     """Raise :class:`InputError` naming the line and column of the first raw joint sample that
     jumps from its predecessor faster than :data:`MAX_JOINT_STEP_SPEED`."""
-    step = np.diff(log.times)  # gaps: their own step; |dq| > v dt: no [N, 6] division
-    jumps = np.flatnonzero(np.any(np.abs(np.diff(log.joints, axis=0))
-                                  > MAX_JOINT_STEP_SPEED * step[:, None], axis=1))
-    if jumps.size:
-        k = int(jumps[0])  # the jump from sample k (line k + 2) to sample k + 1
-        speed = np.abs(log.joints[k + 1] - log.joints[k]) / step[k]
+    t, q = log.times, log.joints
+
+    def first_jump(lo, hi):  # steps k = lo..hi-1 (gaps: their own step; |dq| > v dt)
+        reach = MAX_JOINT_STEP_SPEED * (t[lo + 1:hi + 1] - t[lo:hi])
+        dq = np.abs(q[lo + 1:hi + 1] - q[lo:hi])
+        jumps = np.flatnonzero(np.any(dq > reach[:, None], axis=1))
+        return lo + int(jumps[0]) if jumps.size else None
+
+    jumps = [k for k in map_row_blocks(first_jump, len(t) - 1) if k is not None]
+    if jumps:
+        k = jumps[0]  # the jump from sample k (line k + 2) to sample k + 1
+        speed = np.abs(q[k + 1] - q[k]) / (t[k + 1] - t[k])
         j = int(np.argmax(speed))
         raise InputError(
             f"{log.source}: line {k + 3}, sample {k + 1} (t = {log.times[k + 1]:.6g} s), column "
@@ -132,6 +140,40 @@ def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return read_table_columns(path, REQUIRED_COLUMNS, optional=POSE_COLUMNS)
 
 
+_COLUMN_LIMITS = {**dict.fromkeys(JOINT_COLUMNS, MAX_POSITION), **dict.fromkeys(FORCE_COLUMNS, MAX_FORCE)}
+
+
+def _finite_and_within_limits(arrays: dict[str, np.ndarray], n: int) -> bool:
+    """Whether every column has n values, all finite, joints and forces within their limits (one
+    pass in row blocks; the message comes from :func:`_raise_first_bad_value`)."""
+    if any(a.size != n for a in arrays.values()):
+        return False
+    limits = [(a, _COLUMN_LIMITS.get(c, np.finfo(float).max)) for c, a in arrays.items()]
+
+    def clean(lo, hi):  # |nan| <= x and |inf| <= x are False
+        return all(bool(np.all(np.abs(a[lo:hi]) <= limit)) for a, limit in limits)
+
+    return all(map_row_blocks(clean, n))
+
+
+def _raise_first_bad_value(arrays: dict[str, np.ndarray], names: list, n: int, source: str) -> None:
+    """Raise :class:`InputError` for the first column (in ``names`` order) of another length than
+    t or with a NaN/inf, else the first joint or force column beyond its limit."""
+    for c in names:
+        if arrays[c].size != n:
+            raise InputError(f"{source}: column {c} has {arrays[c].size} values, t has {n}")
+        bad = np.flatnonzero(~np.isfinite(arrays[c]))
+        if bad.size:
+            raise InputError(f"{source}: line {bad[0] + 2}, column {c}: value is {arrays[c][bad[0]]}")
+    for cols, limit, what in ((JOINT_COLUMNS, MAX_POSITION, "m: not a joint position of this robot"),
+                              (FORCE_COLUMNS, MAX_FORCE, "N: not an actuator force")):
+        for c in cols:
+            big = np.flatnonzero(np.abs(arrays[c]) > limit)
+            if big.size:
+                raise InputError(f"{source}: line {big[0] + 2}, column {c}: {arrays[c][big[0]]:.6g} "
+                                 f"is beyond {limit:g} {what}")
+
+
 def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
                      max_jitter: float | None = None, max_gap: float | None = None) -> MotionLog:
     """Check a {column: array} table and build a :class:`MotionLog`.
@@ -160,19 +202,8 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
     names = list(REQUIRED_COLUMNS) + (list(POSE_COLUMNS) if has_pose else [])
     arrays = {c: np.asarray(columns[c], dtype=float).reshape(-1) for c in names}
     n = arrays["t"].size
-    for c in names:
-        if arrays[c].size != n:
-            raise InputError(f"{source}: column {c} has {arrays[c].size} values, t has {n}")
-        bad = np.flatnonzero(~np.isfinite(arrays[c]))
-        if bad.size:
-            raise InputError(f"{source}: line {bad[0] + 2}, column {c}: value is {arrays[c][bad[0]]}")
-    for cols, limit, what in ((JOINT_COLUMNS, MAX_POSITION, "m: not a joint position of this robot"),
-                              (FORCE_COLUMNS, MAX_FORCE, "N: not an actuator force")):
-        for c in cols:
-            big = np.flatnonzero(np.abs(arrays[c]) > limit)
-            if big.size:
-                raise InputError(f"{source}: line {big[0] + 2}, column {c}: {arrays[c][big[0]]:.6g} "
-                                 f"is beyond {limit:g} {what}")
+    if not _finite_and_within_limits(arrays, n):  # then the first error, column by column:
+        _raise_first_bad_value(arrays, names, n, source)
     t = arrays["t"]
     if n < MIN_SAMPLES:
         raise InputError(f"{source}: log too short: {n} samples, at least {MIN_SAMPLES} needed")
@@ -191,8 +222,18 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
     from .segments import DEFAULT_MAX_JITTER, check_sampling
 
     # jitter up to max_jitter and gaps (steps above max_gap) are accepted (.segments)
-    check_sampling(source, t, DEFAULT_MAX_JITTER if max_jitter is None else max_jitter, max_gap)
-    stack = lambda cols: np.column_stack([arrays[c] for c in cols])  # noqa: E731
+    check_sampling(source, t, DEFAULT_MAX_JITTER if max_jitter is None else max_jitter, max_gap,
+                   median_step=median)
+
+    def stack(cols):  # [n, k] C-contiguous, filled in row blocks
+        out = np.empty((n, len(cols)))
+
+        def fill(lo, hi):
+            np.stack([arrays[c][lo:hi] for c in cols], axis=1, out=out[lo:hi])
+
+        map_row_blocks(fill, n)
+        return out
+
     return MotionLog(
         times=t,
         joints=stack(JOINT_COLUMNS),

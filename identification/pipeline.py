@@ -36,6 +36,7 @@ from .log import MotionLog, check_joint_jumps
 from .offsets import accumulate_kept, estimate_with_offsets
 from .offsets import residual_sum_of_squares as offset_rss
 from .regressor import DEFAULT_CHUNK_SIZE
+from .rowblocks import map_row_blocks
 from .segments import DEFAULT_MAX_JITTER, segment_states
 
 MIN_FIT_SAMPLES = 100
@@ -140,23 +141,32 @@ def check_joint_geometry(log: MotionLog, robot: tj.Robot) -> None:
     slack = 1e-9 + 1e-6 * (R + l + r)
     pairs = ((0, 1), (0, 2), (1, 2))
     reach_h, reach_v = 2 * l + side + slack, l + side + slack
-    bad_h, bad_v = [], []  # column arithmetic: no [N, 3, 2] temporaries on an hour of log
-    for a, b in pairs:
-        dx = R * (e[a, 0] - e[b, 0]) + q[:, a] * n[a, 0] - q[:, b] * n[b, 0]
-        dy = R * (e[a, 1] - e[b, 1]) + q[:, a] * n[a, 1] - q[:, b] * n[b, 1]
-        bad_h.append(dx * dx + dy * dy > reach_h * reach_h)
-        bad_v.append(np.abs(q[:, 3 + a] - q[:, 3 + b]) > reach_v)
-    bad_h, bad_v = np.stack(bad_h, axis=1), np.stack(bad_v, axis=1)
-    rows = np.flatnonzero(np.any(bad_h | bad_v, axis=1))
-    if rows.size == 0:
+
+    def violations(rows):  # (horizontal, vertical) [m, 3] of the pairs of q[rows]
+        bad_h, bad_v = [], []
+        for a, b in pairs:
+            dx = R * (e[a, 0] - e[b, 0]) + q[rows, a] * n[a, 0] - q[rows, b] * n[b, 0]
+            dy = R * (e[a, 1] - e[b, 1]) + q[rows, a] * n[a, 1] - q[rows, b] * n[b, 1]
+            bad_h.append(dx * dx + dy * dy > reach_h * reach_h)
+            bad_v.append(np.abs(q[rows, 3 + a] - q[rows, 3 + b]) > reach_v)
+        return np.stack(bad_h, axis=1), np.stack(bad_v, axis=1)
+
+    def first_and_count(lo, hi):
+        bad = np.flatnonzero(np.any(np.logical_or(*violations(slice(lo, hi))), axis=1))
+        return (lo + int(bad[0]) if bad.size else None), bad.size
+
+    found = map_row_blocks(first_and_count, len(q))  # row blocks: no [N, 3] temporaries
+    count = sum(c for _, c in found)
+    if count == 0:
         return
-    k = int(rows[0])
+    k = next(first for first, _ in found if first is not None)
+    bad_h, bad_v = (v[0] for v in violations(slice(k, k + 1)))
     # blame the joint in the most broken pairs (a single wrong joint breaks both of its pairs)
     votes = np.zeros(6)
     for p, (a, b) in enumerate(pairs):
-        if bad_h[k, p]:
+        if bad_h[p]:
             votes[[a, b]] += 1
-        if bad_v[k, p]:
+        if bad_v[p]:
             votes[[3 + a, 3 + b]] += 1
     median = np.median(q, axis=0)
     votes += 1e-3 * np.abs(q[k] - median) / (np.abs(median) + l)  # ties: the farthest from usual
@@ -165,7 +175,7 @@ def check_joint_geometry(log: MotionLog, robot: tj.Robot) -> None:
         f"{log.source}: line {k + 2}, sample {k} (t = {log.times[k]:.6g} s), column q{j + 1} = "
         f"{q[k, j]:.6g} m: out of reach: no assembly of the robot has these joints (q1..q6 = "
         f"{np.round(q[k], 6).tolist()}; rods of {l:g} m cannot reach a platform of radius "
-        f"{r:g} m); {rows.size} such line(s) in all")
+        f"{r:g} m); {count} such line(s) in all")
 
 
 SHORT_LOG_FILTER_LENGTHS = 10

@@ -43,16 +43,19 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ttrs_jax.batch import host_chunks
+from ttrs_jax.batch import host_chunks, usable_cores
 from ttrs_jax.checks import FORCE_COLUMNS
 from ttrs_jax.errors import InputError
 from ttrs_jax.parameters import N_PARAMETERS
+
+from .rowblocks import map_row_blocks
 
 HUBER_K = 1.345
 OUTLIER_THRESHOLD = 5.0
@@ -201,15 +204,15 @@ def _pass(chunk_fn, robot, arrays, theta, scale, chunk_size):
 
 def robust_scale(residuals: np.ndarray) -> np.ndarray:
     """1.4826 MAD [6] of residuals [N, 6] (at least 1e-12 of the largest)."""
-    import os
-    from concurrent.futures import ThreadPoolExecutor
 
-    def mad(column):
-        return np.median(np.abs(column - np.median(column)))
+    def mad(j):  # numpy's selection releases the GIL; it reorders the column's own copy
+        column = np.array(residuals[:, j])
+        np.subtract(column, np.median(column, overwrite_input=True), out=column)
+        return np.median(np.abs(column, out=column), overwrite_input=True)
 
-    columns = np.ascontiguousarray(np.transpose(residuals))  # medians over contiguous rows
-    with ThreadPoolExecutor(min(len(columns), os.cpu_count() or 1)) as pool:  # numpy's selection
-        s = MAD_TO_STD * np.array(list(pool.map(mad, columns)))  # releases the GIL
+    columns = range(np.shape(residuals)[1])
+    with ThreadPoolExecutor(min(len(columns), usable_cores())) as pool:
+        s = MAD_TO_STD * np.array(list(pool.map(mad, columns)))
     return np.maximum(s, 1e-12 * max(s.max(), 1e-300))
 
 
@@ -246,10 +249,14 @@ def outliers_of(residuals, scale, index, source: str = "", threshold: float | No
     residuals)."""
     if threshold is None:
         threshold = outlier_threshold(np.size(residuals))
-    u = residuals / scale
-    rows, cols = np.nonzero(np.abs(u) > threshold)
+    def found(lo, hi):  # (rows, columns) of the outliers among rows lo..hi-1
+        rows, cols = np.nonzero(np.abs(residuals[lo:hi] / scale) > threshold)
+        return lo + rows, cols
+
+    hits = [(i, j) for rows, cols in map_row_blocks(found, len(residuals))
+            for i, j in zip(rows.tolist(), cols.tolist(), strict=True)]
     return [Outlier(int(index[i]) + 2, int(index[i]), FORCE_COLUMNS[j], float(residuals[i, j]),
-                    float(u[i, j]), source) for i, j in zip(rows, cols, strict=True)]
+                    float(residuals[i, j] / scale[j]), source) for i, j in hits]
 
 
 def _chunk_fn(offsets):

@@ -104,11 +104,20 @@ def exported_program(fn: Callable) -> Callable:
         import jax
 
         leaves, treedef = jax.tree_util.tree_flatten(args)
-        specs = tuple(jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x))
-                      for x in leaves)
-        key = (folder, treedef, specs)
+        try:  # arrays: their shapes and dtypes (and the x64 flag) name the program, cheaply
+            key = (folder, treedef, jax.config.jax_enable_x64,
+                   tuple((x.shape, x.dtype) for x in leaves))
+        except AttributeError:  # a Python number: the specs below
+            key = None
         if key not in programs:
-            programs[key] = _load_or_export(fn, folder, treedef, specs)
+            specs = tuple(jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x))
+                          for x in leaves)
+            exact = (folder, treedef, specs)
+            if exact not in programs:
+                programs[exact] = _load_or_export(fn, folder, treedef, specs)
+            if key is None:
+                key = exact
+            programs[key] = programs[exact]
         call = programs[key]
         return fn(*args) if call is None else call(*leaves)
 
