@@ -1,7 +1,8 @@
 # ruff: noqa: E501  (benchmark script: long table lines)
 """Wall time of whole ``ttrs`` processes, cold and warm (issue 16).
 
-    python benchmarks/bench_cli.py [--repeats 5] [--log-minutes 60] [--commands help simulate optimize identify]
+    python benchmarks/bench_cli.py [--repeats 5] [--log-minutes 60] [--log-format csv|parquet]
+                                   [--commands help simulate optimize identify]
 
 Each command runs as a fresh process (the ``ttrs`` console script beside the Python running this),
 stdout discarded. *cold*: every run gets a new, empty compilation-cache folder (``TTRS_CACHE_DIR``),
@@ -11,10 +12,10 @@ the range of ``--repeats`` runs are printed as a Markdown table, with the machin
 
 The identification log (``--log-minutes`` at 1 kHz, columns ``t,q1..q6,Q1..Q6``) is simulated with
 :func:`identification.simulate_log` on :func:`identification.true_test_robot` and written as CSV
-before anything is timed; the robot file is the paper's robot. ``--commands`` picks rows; a row's
-numbers go to stderr as soon as it is done. With the defaults the script runs 11 processes per
-command; on 2 busy cores (load 10-17) it took 35 minutes, most of it identify and writing the
-470 MB log (``--log-minutes 10`` for a quicker run).
+(``--log-format parquet``: Parquet, the same values) before anything is timed; the robot file is
+the paper's robot. ``--commands`` picks rows; a row's numbers go to stderr as soon as it is done.
+With the defaults the script runs 11 processes per command; on 2 busy cores (load 10-17) it took
+35 minutes, most of it identify and writing the 470 MB log (``--log-minutes 10`` for a quicker run).
 """
 
 from __future__ import annotations
@@ -84,6 +85,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per row (default 5)")
     parser.add_argument("--log-minutes", type=float, default=60.0, help="identify's log length (default 60)")
+    parser.add_argument("--log-format", choices=["csv", "parquet"], default="csv",
+                        help="identify's log file format (default csv)")
     parser.add_argument("--commands", nargs="+", default=["help", "simulate", "optimize", "identify"],
                         choices=["help", "simulate", "optimize", "identify"])
     args = parser.parse_args()
@@ -92,7 +95,7 @@ def main() -> None:
 
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        log, robot = tmp / "log.csv", tmp / "robot.toml"
+        log, robot = tmp / f"log.{args.log_format}", tmp / "robot.toml"
         samples = None
         if "identify" in args.commands:
             from ttrs_jax import paper_robot, save_robot
@@ -100,7 +103,7 @@ def main() -> None:
             save_robot(paper_robot(), robot)
             t0 = time.perf_counter()
             samples = write_log(log, args.log_minutes)
-            print(f"log: {samples:,} samples, {log.stat().st_size / 1e6:.0f} MB CSV, "
+            print(f"log: {samples:,} samples, {log.stat().st_size / 1e6:.0f} MB {args.log_format}, "
                   f"written in {time.perf_counter() - t0:.1f} s (not timed)", file=sys.stderr)
         table = commands(log, robot, tmp)
         load_before = os.getloadavg()
@@ -127,11 +130,11 @@ def main() -> None:
           f"jax {machine['jax']}; load average (1/5/15 min) {load_before[0]:.1f}/{load_before[1]:.1f}/"
           f"{load_before[2]:.1f} before, {load_after[0]:.1f}/{load_after[1]:.1f}/{load_after[2]:.1f} after; "
           f"median (min-max) of {args.repeats} whole processes [s]"
-          + (f"; identify log {samples:,} samples at 1 kHz (CSV)" if samples else "") + "\n")
+          + (f"; identify log {samples:,} samples at 1 kHz ({args.log_format})" if samples else "") + "\n")
     print("| command | cold: empty cache | warm: cache filled |")
     print("|---|---|---|")
     for name, argv, cold, warm in rows:
-        shown = " ".join(argv if name != "identify" else ["identify", "LOG.csv", "--robot", "robot.toml", "--out", "identified.toml"])
+        shown = " ".join(argv if name != "identify" else ["identify", f"LOG.{args.log_format}", "--robot", "robot.toml", "--out", "identified.toml"])
         print(f"| `ttrs {shown}` | {cold} | {warm} |")
 
 

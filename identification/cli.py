@@ -15,6 +15,7 @@ def _identify(args) -> int:
 
     import ttrs_jax as tj
     from ttrs_jax.checks import check_range
+    from ttrs_jax.interrupts import received
     from ttrs_jax.io import InputError, atomic_output, check_output_folder
     from ttrs_jax.parameters import PARAMETER_NAMES, PARAMETER_UNITS
 
@@ -63,21 +64,26 @@ def _identify(args) -> int:
     if args.more_logs or args.payload_added is not None or args.validate is not None:
         result = _identify_several(args, robot, constants)
     else:
-        log = _read(args, args.log, constants)
-        progress = not args.no_progress and len(log) > 100_000
-        chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
-        if args.chunk_size is not None:  # a chunk larger than the data is the data
-            from ttrs_jax.limits import check_size
+        prepared = _prepare_chunk_program(args, robot)
+        try:
+            log = _read(args, args.log, constants)
+            progress = not args.no_progress and len(log) > 100_000
+            chunk_size = DEFAULT_CHUNK_SIZE if args.chunk_size is None else args.chunk_size
+            if args.chunk_size is not None:  # a chunk larger than the data is the data
+                from ttrs_jax.limits import check_size
 
-            chunk_size = min(chunk_size, len(log))
-            check_size(f"--chunk-size {args.chunk_size}", chunk_size, CHUNK_BYTES_PER_SAMPLE)
-        result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
-                          decimate=args.decimate, chunk_size=chunk_size, progress=progress,
-                          mass_prior=args.mass_prior, mass_prior_floor=floor,
-                          check_pose_columns=not args.ignore_pose,
-                          payload_inertia=args.payload_inertia, payload_radius=args.payload_radius,
-                          max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
-                          robust=args.robust)
+                chunk_size = min(chunk_size, len(log))
+                check_size(f"--chunk-size {args.chunk_size}", chunk_size, CHUNK_BYTES_PER_SAMPLE)
+            result = identify(log, robot, cutoff=args.cutoff, holdout=args.holdout,
+                              decimate=args.decimate, chunk_size=chunk_size, progress=progress,
+                              mass_prior=args.mass_prior, mass_prior_floor=floor,
+                              check_pose_columns=not args.ignore_pose,
+                              payload_inertia=args.payload_inertia, payload_radius=args.payload_radius,
+                              max_jitter=args.max_jitter, max_gap=args.max_gap, offsets=args.offsets,
+                              robust=args.robust)
+        finally:  # no compilation left running when the process exits (unless interrupted)
+            if prepared is not None and received() is None:
+                prepared.join()
     if constants is not None and constants.values is not None:  # given, not identified
         import dataclasses
 
@@ -131,6 +137,28 @@ def _identify(args) -> int:
         if path:
             print(f"wrote {path}")
     return 0
+
+
+def _prepare_chunk_program(args, robot):
+    """A started thread that loads or compiles the least-squares passes' chunk program while the
+    log is read and checked (:func:`.regressor.prepare_chunk_sums`; the passes wait for it instead
+    of compiling it again), or None where the passes run another program (offsets, a chunk size
+    of the user's)."""
+    if args.offsets or args.chunk_size is not None:
+        return None
+    import threading
+
+    from .regressor import prepare_chunk_sums
+
+    def run():
+        try:
+            prepare_chunk_sums(robot)
+        except Exception:  # noqa: BLE001 - the passes then compile it and report what fails
+            pass
+
+    thread = threading.Thread(target=run, name="ttrs-prepare", daemon=True)
+    thread.start()
+    return thread
 
 
 def _file_constants(args):

@@ -244,6 +244,19 @@ def chunk_sums(robot, theta, positions, velocities, accelerations, forces, mask)
 _CHUNK_SUMS = exported_program(chunk_sums)  # the ttrs command's warm runs skip its tracing
 
 
+def prepare_chunk_sums(robot: tj.Robot, chunk_size: int = DEFAULT_CHUNK_SIZE) -> None:
+    """Load or compile the chunk program of :func:`accumulate`'s float64 passes for ``robot``
+    and ``chunk_size``, by running it on a chunk of zeros (the result is dropped): ``ttrs identify``
+    does it on a thread while it reads the log. Nothing for a float32 robot (its passes run
+    :func:`chunk_regressor`)."""
+    if robot.dtype != np.float64:
+        return
+    zeros = np.zeros((chunk_size, 6))
+    theta = jnp.zeros(N_PARAMETERS, robot.dtype)
+    jax.block_until_ready(_CHUNK_SUMS(robot, theta, zeros, zeros, zeros, zeros,
+                                      jnp.zeros(chunk_size, bool)))
+
+
 @dataclasses.dataclass
 class NormalEquations:
     """Per-actuator normal equations of a segment (float64): gram [6, 21, 21] = sum Y_j^T Y_j,

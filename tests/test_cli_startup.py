@@ -285,3 +285,44 @@ def test_exported_programs_are_written_once_and_loaded_without_tracing(tmp_path)
         assert len(traces) == 3  # and loaded again
     finally:
         use_exported_programs(None)
+
+
+@pytest.mark.parametrize("exported", [False, True])
+def test_a_first_call_being_made_on_another_thread_is_waited_for(tmp_path, exported):
+    """``ttrs identify`` loads its chunk program on a thread while it reads the log: a pass that
+    starts meanwhile must wait for that thread's first call, not export, lower and compile the
+    program again (JAX itself shares only the trace of the jitted function)."""
+    import threading
+    import time
+
+    import jax
+    import numpy as np
+    from jax import monitoring
+
+    @jax.jit
+    def slow(x):
+        time.sleep(0.5)  # tracing takes a while
+        return 2.0 * x
+
+    program = exported_program(slow)
+    lowered = []
+
+    def count(event, duration, **kwargs):
+        if event == "/jax/core/compile/jaxpr_to_mlir_module_duration":
+            lowered.append(event)
+
+    monitoring.register_event_duration_secs_listener(count)
+    try:
+        use_exported_programs(tmp_path if exported else None)
+        np.testing.assert_array_equal(program(np.ones(4)), 2.0 * np.ones(4))  # one thread
+        alone, lowered[:] = len(lowered), []
+        x = np.arange(3.0)
+        thread = threading.Thread(target=program, args=(x,))
+        thread.start()
+        time.sleep(0.1)  # the thread is tracing
+        np.testing.assert_array_equal(program(x), 2.0 * x)
+        thread.join()
+        assert len(lowered) == alone >= 1
+    finally:
+        use_exported_programs(None)
+        monitoring.unregister_event_duration_listener(count)

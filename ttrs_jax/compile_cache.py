@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import os
 import sys
+import threading
 from collections.abc import Callable
 from pathlib import Path
 
@@ -93,35 +94,51 @@ def exported_program(fn: Callable) -> Callable:
     backend and device count, the jax and jaxlib versions and a digest of the sources of ttrs_jax,
     identification and trajopt: any change of code or versions writes a new file, and a stale one
     is never loaded. Without a folder, or where exporting or loading fails, it is ``fn`` itself.
+    One thread at a time makes the first call for new shapes (it loads or compiles the program):
+    a thread that prepares a program ahead (``ttrs identify`` does while it reads the log) is
+    waited for, not duplicated.
     """
     programs: dict = {}
+    first_calls = threading.Lock()
 
     @functools.wraps(fn)
     def run(*args):
-        folder = _EXPORT_FOLDER[0]
-        if folder is None:
-            return fn(*args)
         import jax
 
+        folder = _EXPORT_FOLDER[0]
         leaves, treedef = jax.tree_util.tree_flatten(args)
         try:  # arrays: their shapes and dtypes (and the x64 flag) name the program, cheaply
             key = (folder, treedef, jax.config.jax_enable_x64,
                    tuple((x.shape, x.dtype) for x in leaves))
-        except AttributeError:  # a Python number: the specs below
-            key = None
-        if key not in programs:
-            specs = tuple(jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x))
-                          for x in leaves)
-            exact = (folder, treedef, specs)
-            if exact not in programs:
-                programs[exact] = _load_or_export(fn, folder, treedef, specs)
-            if key is None:
-                key = exact
-            programs[key] = programs[exact]
-        call = programs[key]
-        return fn(*args) if call is None else call(*leaves)
+        except AttributeError:  # a Python number: jax's own types
+            key = (folder, treedef, jax.config.jax_enable_x64,
+                   tuple((jax.numpy.shape(x), jax.numpy.result_type(x)) for x in leaves))
+        call = programs.get(key)
+        if call is None:
+            with first_calls:
+                call = programs.get(key)
+                if call is None:
+                    call = _program(fn, folder, treedef, leaves)
+                    out = call(*leaves)  # the first call: tracing or loading, and compiling
+                    programs[key] = call
+                    return out
+        return call(*leaves)
 
     return run
+
+
+def _program(fn, folder: Path | None, treedef, leaves) -> Callable:
+    """fn as a function of the flat arguments: its exported program (:func:`_load_or_export`) when
+    there is a folder and that works, else fn itself."""
+    import jax
+
+    if folder is not None:
+        specs = tuple(jax.ShapeDtypeStruct(jax.numpy.shape(x), jax.numpy.result_type(x))
+                      for x in leaves)
+        call = _load_or_export(fn, folder, treedef, specs)
+        if call is not None:
+            return call
+    return lambda *flat: fn(*jax.tree_util.tree_unflatten(treedef, flat))
 
 
 def _load_or_export(fn, folder: Path, treedef, specs):
