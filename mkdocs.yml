@@ -93,6 +93,7 @@ nav:
           - Several logs: api/identification.multilog.md
           - Motor currents: api/identification.currents.md
           - Known added payload: api/identification.known_payload.md
+          - Row blocks of long logs: api/identification.rowblocks.md
       - trajopt:
           - Paths: api/trajopt.paths.md
           - Path dynamics: api/trajopt.path_dynamics.md

@@ -249,6 +249,7 @@ def outliers_of(residuals, scale, index, source: str = "", threshold: float | No
     residuals)."""
     if threshold is None:
         threshold = outlier_threshold(np.size(residuals))
+
     def found(lo, hi):  # (rows, columns) of the outliers among rows lo..hi-1
         rows, cols = np.nonzero(np.abs(residuals[lo:hi] / scale) > threshold)
         return lo + rows, cols

@@ -99,7 +99,7 @@ def exported_program(fn: Callable) -> Callable:
     waited for, not duplicated.
     """
     programs: dict = {}
-    first_calls = threading.Lock()
+    first_calls = threading.RLock()  # reentrant: a program may call another
 
     @functools.wraps(fn)
     def run(*args):
