@@ -140,7 +140,10 @@ def read_columns(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return read_table_columns(path, REQUIRED_COLUMNS, optional=POSE_COLUMNS)
 
 
-_COLUMN_LIMITS = {**dict.fromkeys(JOINT_COLUMNS, MAX_POSITION), **dict.fromkeys(FORCE_COLUMNS, MAX_FORCE)}
+_LIMITS = ((JOINT_COLUMNS, MAX_POSITION, "m: not a joint position of this robot"),
+           (FORCE_COLUMNS, MAX_FORCE, "N: not an actuator force"))
+"""(columns, largest |value|, what a larger value is not) of the sane-range checks."""
+_COLUMN_LIMITS = {c: limit for cols, limit, _ in _LIMITS for c in cols}
 
 
 def _finite_and_within_limits(arrays: dict[str, np.ndarray], n: int) -> bool:
@@ -165,8 +168,7 @@ def _raise_first_bad_value(arrays: dict[str, np.ndarray], names: list, n: int, s
         bad = np.flatnonzero(~np.isfinite(arrays[c]))
         if bad.size:
             raise InputError(f"{source}: line {bad[0] + 2}, column {c}: value is {arrays[c][bad[0]]}")
-    for cols, limit, what in ((JOINT_COLUMNS, MAX_POSITION, "m: not a joint position of this robot"),
-                              (FORCE_COLUMNS, MAX_FORCE, "N: not an actuator force")):
+    for cols, limit, what in _LIMITS:
         for c in cols:
             big = np.flatnonzero(np.abs(arrays[c]) > limit)
             if big.size:

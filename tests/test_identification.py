@@ -362,14 +362,16 @@ def test_plot_predicts_held_out_forces_with_the_fitted_combination(helix, truth)
 
 def test_every_pass_of_identify_runs_one_compiled_program(exciting):
     """Pilot, fit, validation and the plot window share one chunk program (each further one
-    costs a trace and a compilation-cache load at every ``ttrs identify``)."""
+    costs a trace and a compilation-cache load at every ``ttrs identify``), the one that
+    ``prepare_chunk_sums`` loads ahead (``ttrs identify`` does while it reads the log)."""
     regressor_module = importlib.import_module("identification.regressor")
 
     log, _, _ = exciting
     programs = (regressor_module.chunk_sums, regressor_module._chunk_sums,
                 regressor_module.chunk_regressor)
     before = [p._cache_size() for p in programs]
-    identify(log, tj.paper_robot(), robust="auto", chunk_size=72)  # a chunk shape of its own
+    regressor_module.prepare_chunk_sums(tj.paper_robot(), chunk_size=72)  # a chunk shape of its own
+    identify(log, tj.paper_robot(), robust="auto", chunk_size=72)
     assert [p._cache_size() - b for p, b in zip(programs, before, strict=True)] == [1, 0, 0]
 
 
