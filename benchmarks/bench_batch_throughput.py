@@ -28,8 +28,9 @@ before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked b
 
 Section ``small``: microseconds per call of ``batch_inverse_dynamics`` (float64, as a user calls
 it) for N = 1 .. 4096: the path it takes by itself (one call, ``batch.single_call``, up to
-``batch.SMALL_BATCH``; chunked above) against the chunked path on the same device (``devices=``), and the compiled chunk function alone on
-arguments already on the device (``resident_inverse_dynamics``; the rest is the per-call overhead). Section ``default``: a plain
+``batch.SMALL_BATCH``; chunked above), the one call's program alone on arguments already on the
+device (``batch.single_call_executable``; the rest is the per-call overhead), the chunked path on
+the same device (``devices=``) and its compiled chunk alone (``resident_inverse_dynamics``). Section ``default``: a plain
 script (a fresh process, no ``XLA_FLAGS``, no set-up calls) and the README's set-up
 (``use_multi_output_fusion()``, ``use_all_cpu_cores()``) at N = ``--default-size``, against the C
 loop on all cores in the same run.
@@ -196,6 +197,11 @@ def small_batches(sizes=(1, 100, 1000, 4096)):
             lambda: batch_inverse_dynamics(robot, poses, dots, ddots, devices=device), calls)
         run = resident_inverse_dynamics(robot, poses, dots, ddots, devices=device)  # one chunk, placed
         row["executable_us"], row["executable_median_us"] = per_call_us(lambda: jax.block_until_ready(run()), calls)
+        program, program_args = batch.single_call_executable(  # the one call's program, arguments placed
+            batch.forces_function(), (poses, dots, ddots), (robot,), dtype=robot.dtype)
+        program_args = jax.device_put(program_args)
+        row["program_us"], row["program_median_us"] = per_call_us(
+            lambda: jax.block_until_ready(program(*program_args)), calls)
         row["one_call_Msps"] = n / row["one_call_us"]
         row["max_abs_diff"] = float(np.max(np.abs(batch_inverse_dynamics(robot, poses, dots, ddots)
                                                   - batch_inverse_dynamics(robot, poses, dots, ddots, devices=device))))
@@ -372,13 +378,14 @@ def main():
 
 def print_table(results):
     if results.get("small"):
-        print("\n| N | one call [us] best / median | chunked, same device [us] | compiled chunk alone [us] |"
-              " one call - chunk alone [us] | one call [M/s] | load |")
-        print("|---|---|---|---|---|---|---|")
+        print("\n| N | one call [us] best / median | its program alone [us] | one call - program [us] |"
+              " chunked, same device [us] | compiled chunk alone [us] | one call [M/s] | load |")
+        print("|---|---|---|---|---|---|---|---|")
         for r in results["small"]:
-            print(f"| {r['N']} | {r['one_call_us']:.0f} / {r['one_call_median_us']:.0f} | {r['chunked_us']:.0f} /"
+            print(f"| {r['N']} | {r['one_call_us']:.0f} / {r['one_call_median_us']:.0f} | {r['program_us']:.0f} /"
+                  f" {r['program_median_us']:.0f} | {r['one_call_us'] - r['program_us']:.0f} | {r['chunked_us']:.0f} /"
                   f" {r['chunked_median_us']:.0f} | {r['executable_us']:.0f} / {r['executable_median_us']:.0f} |"
-                  f" {r['one_call_us'] - r['executable_us']:.0f} | {r['one_call_Msps']:.2f} | {r['loadavg']:.1f} |")
+                  f" {r['one_call_Msps']:.2f} | {r['loadavg']:.1f} |")
     if results.get("default"):
         print("\n| path | N | devices | multi-output fusion | jax f64 [M/s] | cores | casadi C all cores [M/s] |"
               " jax / C | load |")

@@ -764,6 +764,70 @@ def test_small_batch_path_is_chosen_only_where_it_applies(single_calls, monkeypa
     np.testing.assert_allclose(big[:64], small, rtol=0, atol=1e-10)
 
 
+def test_small_batch_buckets_count_samples():
+    """single_call pads single samples to p + 16 rows (p the power of two at or above N, at least
+    64) and trajectories of T samples to the power of two at or above their count that holds 64
+    samples, so that a single long trajectory is not padded to 80 of them."""
+    from ttrs_jax.batch import bucket_length
+
+    assert [bucket_length(n) for n in (1, 64, 65, 100, 1000, 1024)] == [80, 80, 144, 144, 1040, 1040]
+    assert [bucket_length(n, 50) for n in (1, 2, 3, 10, 16, 17)] == [2, 2, 4, 16, 16, 32]
+    assert [bucket_length(n, 1000) for n in (1, 5)] == [1, 8]
+    for n in range(1, 300):
+        for samples in (1, 3, 40, 1000):
+            rows = bucket_length(n, samples)
+            assert rows >= n and rows * samples >= 64
+
+
+def test_single_call_packs_arrays_of_any_shape_and_dtype():
+    """single_call packs the batched arrays into one host buffer per dtype (floating ones cast
+    to ``dtype``, others kept) and unpacks them inside the jitted call: every array arrives with
+    its own shape, dtype and values, whatever their order."""
+    from ttrs_jax.batch import single_call
+
+    rng = np.random.default_rng(3)
+    n = 7
+    cube, counts, flat = rng.normal(size=(n, 2, 3)), np.arange(n, dtype=np.int32), rng.normal(size=n)
+
+    def fn(scale, cube, counts, flat):
+        assert cube.shape[1:] == (2, 3) and cube.dtype == jnp.float32 and counts.dtype == jnp.int32
+        return {"total": scale * cube.sum(axis=(1, 2)) + counts + flat,
+                "repeated": jnp.broadcast_to(counts[:, None], (counts.shape[0], 4))}
+
+    out = single_call(fn, (cube, counts, flat), (jnp.float32(2.0),), dtype=np.float32)
+    total, repeated = out["total"], out["repeated"]
+    np.testing.assert_allclose(total, 2.0 * cube.sum(axis=(1, 2)) + counts + flat, rtol=1e-5)
+    assert total.dtype == np.float32 and repeated.dtype == np.int32
+    np.testing.assert_array_equal(repeated, np.repeat(counts[:, None], 4, axis=1))
+
+
+def test_small_batch_program_is_not_split_over_threads(monkeypatch):
+    """On a CPU, single_call's executable is compiled with SINGLE_CALL_CPU_OPTIONS: none of the
+    loops of batch_inverse_dynamics' closed-form model (100 samples, 144 rows) is split into tasks for XLA's thread
+    pool. The same program with XLA's defaults has split loops (given two cores or more, else
+    XLA splits nothing), and both give the same forces."""
+    import re
+
+    from ttrs_jax import batch
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("XLA's CPU compiler only")
+    forces = batch.forces_function()
+
+    def split_loops(compiled):
+        return re.findall(r'"outer_dimension_partitions":\["?[2-9]', compiled.as_text())
+
+    robot, samples = _robot(), _samples(100, seed=4)
+    compiled, args = batch.single_call_executable(forces, samples, (robot,))
+    assert split_loops(compiled) == []
+    monkeypatch.setattr(batch, "SINGLE_CALL_CPU_OPTIONS", {})
+    defaults, default_args = batch.single_call_executable(forces, samples, (robot,))
+    if len(os.sched_getaffinity(0)) >= 2:
+        assert len(split_loops(defaults)) > 0
+    np.testing.assert_allclose(np.asarray(compiled(*args)), np.asarray(defaults(*default_args)),
+                               rtol=1e-13, atol=1e-12)
+
+
 @pytest.mark.slow
 def test_small_trajectory_batches_take_one_call(single_calls, sampled):
     """trajectory_metrics and parametric_trajectory_metrics of 5 x 40 samples take the one-call

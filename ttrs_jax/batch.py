@@ -26,7 +26,7 @@ slower.
 Without these calls nothing is needed either: one CPU device runs XLA's independent loops on its
 thread pool (1.4-1.8 of 2 cores). Neither setting can be made for the library's executables alone:
 multi-output fusion is a key of XLA's ``xla_backend_extra_options`` map, which ``jax.jit``'s
-``compiler_options`` cannot set (they take scalar ``DebugOptions`` fields only), and the device
+``compiler_options`` cannot set (they set no map field of ``DebugOptions``), and the device
 count is fixed when the backend starts (``benchmarks/results.md``, fast by default). The device
 count can also be set before Python starts::
 
@@ -43,7 +43,9 @@ Up to :data:`SMALL_BATCH` samples (no ``devices`` given), :func:`batch_inverse_d
 trajectory metrics skip the chunks, the placement and the shape inference: :func:`single_call`
 pads the inputs, cast to the robot's dtype, to one of a few lengths (:func:`bucket_length`)
 and makes one jitted call on JAX's default device (same numbers as the chunked path to
-round-off).
+round-off). On CPUs that executable is compiled with :data:`SINGLE_CALL_CPU_OPTIONS` too: its
+loops are not split over XLA's thread pool, whose hand-offs cost more than they gain at these
+sizes.
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
 with float64 to about 3e-7 of the largest force (``tests/test_batch.py`` checks 1e-6). The inputs
@@ -52,6 +54,8 @@ are cast to the robot's dtype (:attr:`ttrs_jax.Robot.dtype`).
 
 from __future__ import annotations
 
+import functools
+import math
 import os
 import re
 from collections.abc import Callable, Sequence
@@ -210,6 +214,12 @@ executables; no global flag is touched). XLA's CPU backend otherwise asks LLVM f
 vectors; 512 bits pay off on AVX-512 CPUs (``benchmarks/results.md``, runs E-G), and LLVM caps
 it at the widest vectors the CPU has, so it is harmless elsewhere. Set to ``{}`` before the first
 call to get XLA's defaults."""
+
+SINGLE_CALL_CPU_OPTIONS: dict[str, Any] = {"xla_disable_hlo_passes": "cpu-parallel-task-assigner"}
+"""XLA options added to :data:`CPU_COMPILER_OPTIONS` for :func:`single_call`'s executables only:
+without the pass that splits a loop into tasks for XLA's intra-op thread pool, a small batch
+runs on the calling thread alone (``benchmarks/results.md``, small batches). The chunked path
+keeps the pass: there the split uses every core of a CPU device."""
 
 _COMPILED: dict[Any, Any] = {}
 _SHAPES: dict[Any, Any] = {}
@@ -604,49 +614,104 @@ def resident_chunks(fn: Callable, batched: Sequence[Any], replicated: Sequence[A
 _SINGLE: dict[Any, Any] = {}
 
 
-def _single_call_compiled(fn, on_cpu: bool):
-    """``jax.jit`` of ``_columns_stacked(fn)`` for :func:`single_call` (default device), cached."""
+def _single_call_compiled(fn, on_cpu: bool, layout: tuple):
+    """``jax.jit`` of ``_columns_stacked(fn)`` for :func:`single_call` (default device), taking
+    the batched arrays packed as ``layout`` says (:func:`_packed`), after the replicated ones;
+    cached."""
     import jax
 
-    options = dict(CPU_COMPILER_OPTIONS) if on_cpu else {}
-    key = (fn, on_cpu, tuple(sorted(options.items())))
+    options = {**SINGLE_CALL_CPU_OPTIONS, **CPU_COMPILER_OPTIONS} if on_cpu else {}
+    key = (fn, on_cpu, layout, tuple(sorted(options.items())))
     jitted = _SINGLE.get(key)
     if jitted is None:
-        jitted = _SINGLE[key] = jax.jit(_columns_stacked(fn, store=on_cpu),
-                                        compiler_options=options or None)
+        stacked = _columns_stacked(fn, store=on_cpu)
+        n_buffers = 1 + max(group for group, *_ in layout)
+
+        def unpacked(keep, *args):
+            buffers = args[len(args) - n_buffers:]
+            batched = [buffers[group][:, start:stop].reshape(buffers[group].shape[:1] + shape)
+                       for group, start, stop, shape in layout]
+            return stacked(keep, *args[:len(args) - n_buffers], *batched)
+
+        jitted = _SINGLE[key] = jax.jit(unpacked, compiler_options=options or None)
     return jitted
 
 
-def bucket_length(n: int) -> int:
-    """Rows :func:`single_call` computes for n items: p + 16 for the power of two p at or above n,
-    at least 64 (80, 144, 272, ..., 4112: varying small n reuse a few compilations). Not p
-    itself: arrays of a power-of-two length lie a multiple of 4 KiB apart and alias in the L1
-    cache (:func:`chunk_length`)."""
-    power = max(_MIN_BUCKET, 1 << max(0, int(n - 1).bit_length()))
-    return 16 * ((power // 16) | 1)
+def _packed(arrays, dtypes, length: int) -> tuple[list, tuple]:
+    """``arrays`` (leading length n) cast to ``dtypes`` and packed side by side, as [length, k]
+    columns, into one host buffer per dtype, rows past n repeating row n - 1 (one transfer per
+    buffer instead of one per array); and their layout: (buffer, first column, end column,
+    trailing shape) per array."""
+    n = arrays[0].shape[0]
+    groups = list(dict.fromkeys(dtypes))
+    ends = [0] * len(groups)
+    layout = []
+    for a, t in zip(arrays, dtypes, strict=True):
+        group, width = groups.index(t), math.prod(a.shape[1:])
+        layout.append((group, ends[group], ends[group] + width, tuple(a.shape[1:])))
+        ends[group] += width
+    buffers = [np.empty((length, width), t) for t, width in zip(groups, ends, strict=True)]
+    for a, (group, start, stop, _) in zip(arrays, layout, strict=True):
+        buffers[group][:n, start:stop] = a.reshape(n, stop - start)
+    for buffer in buffers:
+        buffer[n:] = buffer[n - 1]
+    return buffers, tuple(layout)
+
+
+@functools.cache
+def _device_true():
+    """The runtime ``keep`` of :func:`_columns_stacked`, an uncommitted JAX array (a host scalar
+    would be copied to the device at every call)."""
+    import jax
+
+    return jax.device_put(np.True_)
+
+
+def bucket_length(n: int, item_samples: int = 1) -> int:
+    """Rows :func:`single_call` computes for n items of ``item_samples`` samples each (varying
+    small n reuse a few compilations): the power of two p at or above n that holds at least 64
+    samples; for single samples p + 16 instead (80, 144, 272, ..., 4112), since arrays of a
+    power-of-two length lie a multiple of 4 KiB apart and alias in the L1 cache
+    (:func:`chunk_length`)."""
+    power = 1 << max(0, int(n - 1).bit_length())
+    while power * item_samples < _MIN_BUCKET:
+        power *= 2
+    return 16 * ((power // 16) | 1) if item_samples == 1 else power
 
 
 def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
-                dtype: Any = None):
+                dtype: Any = None, item_samples: int = 1):
     """``fn(*replicated, *batched)`` in one jitted call on JAX's default device: the small-batch
     path of :func:`map_chunked` (same function contract, same outputs). The batched arrays, cast
-    to ``dtype`` (floating ones; default: keep), are padded to :func:`bucket_length` rows by
-    repeating the last item; the padded rows are dropped. ``replicated`` is passed to the jitted
-    function as it is (JAX arrays stay where they are)."""
+    to ``dtype`` (floating ones; default: keep), are padded to :func:`bucket_length` rows (of
+    ``item_samples`` samples each) by repeating the last item; the padded rows are dropped.
+    ``replicated`` is passed to the jitted function as it is (JAX arrays stay where they are)."""
+    import jax
+
+    jitted, args, n = _single_call_prepared(fn, batched, replicated, dtype, item_samples)
+    return jax.tree_util.tree_map(lambda x: np.array(np.asarray(x)[:n]), jitted(*args))
+
+
+def single_call_executable(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
+                           dtype: Any = None, item_samples: int = 1) -> tuple[Any, tuple]:
+    """The program :func:`single_call` runs for these arguments, compiled
+    (``jax.stages.Compiled``: ``as_text()``, ``cost_analysis()``), and its arguments (the padded
+    outputs are ``compiled(*args)``): to inspect or time it alone."""
+    jitted, args, _ = _single_call_prepared(fn, batched, replicated, dtype, item_samples)
+    return jitted.lower(*args).compile(), args
+
+
+def _single_call_prepared(fn, batched, replicated, dtype, item_samples) -> tuple[Any, tuple, int]:
+    """:func:`single_call`'s jitted function, its arguments (``batched`` packed and padded on the
+    host, :func:`_packed`) and N."""
     import jax
 
     n = int(np.shape(batched[0])[0])
-    length = bucket_length(n)
-    arrays = []
-    for b in batched:
-        a = np.asarray(b[0:n])  # sliced first, as the chunks are: lazy arrays load on indexing
-        a = a.astype(_chunk_dtype(a, dtype), copy=False)
-        if length > n:
-            a = np.concatenate([a, np.broadcast_to(a[-1:], (length - n,) + a.shape[1:])])
-        arrays.append(a)
-    on_cpu = jax.default_backend() == "cpu"
-    out = _single_call_compiled(fn, on_cpu)(np.True_, *replicated, *arrays)
-    return jax.tree_util.tree_map(lambda x: np.array(np.asarray(x)[:n]), out)
+    arrays = [np.asarray(b[0:n]) for b in batched]  # sliced first: lazy arrays load on indexing
+    length = bucket_length(n, item_samples)
+    buffers, layout = _packed(arrays, [_chunk_dtype(a, dtype) for a in arrays], length)
+    jitted = _single_call_compiled(fn, jax.default_backend() == "cpu", layout)
+    return jitted, (_device_true(), *replicated, *buffers), n
 
 
 def map_chunked(
@@ -660,6 +725,7 @@ def map_chunked(
     progress: Callable[[int], None] | None = None,
     block_size: int | None = None,
     small_batch: int | None = None,
+    item_samples: int = 1,
 ):
     """``fn(*replicated, *batched_chunk)`` over chunks of the leading axis of ``batched``, streamed
     through all local devices; returns the outputs (a pytree) as NumPy arrays of leading length N.
@@ -685,16 +751,19 @@ def map_chunked(
     block_size: on CPU devices with multi-output fusion (:func:`use_multi_output_fusion`), each
       device computes its share of a chunk in blocks of this many items (:func:`in_blocks`), whose
       intermediates stay in cache; ignored otherwise (without that fusion, blocks are slower).
-    small_batch: batches of at most this many items (``devices`` left at its default, at most
-      ``chunk_size`` items: one chunk anyway) are computed by :func:`single_call` instead (one
-      jitted call on the default device; same outputs). Default: never.
+    small_batch: batches of at most this many samples (N x ``item_samples``; ``devices`` left at
+      its default, at most ``chunk_size`` items: one chunk anyway) are computed by
+      :func:`single_call` instead (one jitted call on the default device; same outputs).
+      Default: never.
+    item_samples: samples per item (e.g. a trajectory's), for ``small_batch`` and the rows
+      :func:`single_call` pads to.
     """
     import jax
 
     if small_batch and devices is None:
         checked, n = _checked_batch(batched)
-        if n <= small_batch and (chunk_size is None or chunk_size >= n):
-            out = single_call(fn, checked, replicated, dtype=dtype)
+        if n * item_samples <= small_batch and (chunk_size is None or chunk_size >= n):
+            out = single_call(fn, checked, replicated, dtype=dtype, item_samples=item_samples)
             if progress is not None:
                 progress(n)
             return out
@@ -796,6 +865,20 @@ _BLOCK_SIZES = {"fast": DEFAULT_BLOCK_SIZE, "reference": None}
 _FORCES = {name: _forces_only(f) for name, f in _METHODS.items()}
 
 
+def forces_function(method: str = "fast") -> Callable:
+    """The function :func:`batch_inverse_dynamics` maps over a batch with ``method``:
+    ``(robot, poses, pose_dots, pose_ddots)`` [chunk, 6] each -> the actuator forces (a tuple of
+    columns, :func:`map_chunked`'s contract). The same object every time, so that
+    :func:`single_call_executable` or :func:`map_chunked` of it reuse the compiled programs."""
+    _check_method(method)
+    return _FORCES[method]
+
+
+def _check_method(method: str):
+    if method not in _METHODS:
+        raise InputError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
+
+
 def _check_inputs(poses, pose_dots, pose_ddots):
     for name, a in (("poses", poses), ("pose_dots", pose_dots), ("pose_ddots", pose_ddots)):
         if len(np.shape(a)) != 2 or np.shape(a)[1] != 6:
@@ -808,8 +891,7 @@ def _run_method(runner, chunk_fns, robot, poses, pose_dots, pose_ddots, method, 
     """``runner`` (:func:`map_chunked` or :func:`resident_chunks`) of ``chunk_fns[method]`` on
     the checked pose inputs, in the robot's dtype, with the method's block size."""
     _check_inputs(poses, pose_dots, pose_ddots)
-    if method not in _METHODS:
-        raise InputError(f"method must be one of {', '.join(_METHODS)}, got {method!r}")
+    _check_method(method)
     return runner(chunk_fns[method], (poses, pose_dots, pose_ddots), (robot,),
                   dtype=robot.dtype, block_size=_BLOCK_SIZES[method], **options)
 

@@ -69,7 +69,8 @@ class Robot:
     def dtype(self) -> np.dtype:
         """The dtype the robot computes in (that of its leaves, e.g. float64 or float32; also
         under ``jit``)."""
-        return np.dtype(jnp.result_type(self.rod_length))
+        leaf = self.rod_length
+        return np.dtype(leaf.dtype if hasattr(leaf, "dtype") else jnp.result_type(leaf))
 
     def astype(self, dtype: Any) -> Robot:
         """A copy with every leaf cast to ``dtype`` (e.g. ``jnp.float32``)."""

@@ -143,7 +143,7 @@ def trajectory_metrics(robot, poses, pose_dots, pose_ddots, *, chunk_size: int |
         chunk_size=_trajectories_per_chunk(chunk_size, *np.shape(poses)[:2], devices), devices=devices,
         dtype=robot.dtype, progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, np.shape(poses)[1]),
-        small_batch=SMALL_BATCH // np.shape(poses)[1],
+        small_batch=SMALL_BATCH, item_samples=np.shape(poses)[1],
     )
 
 
@@ -190,7 +190,7 @@ def parametric_trajectory_metrics(robot, trajectory: Callable, times, params, *,
         chunk_size=_trajectories_per_chunk(chunk_size, params.shape[0], times.size, devices), devices=devices,
         progress=progress,
         block_size=_traj_chunk(DEFAULT_BLOCK_SIZE, times.size),
-        small_batch=SMALL_BATCH // times.size,
+        small_batch=SMALL_BATCH, item_samples=times.size,
     )
 
 
