@@ -766,17 +766,14 @@ def test_small_batch_path_is_chosen_only_where_it_applies(single_calls, monkeypa
 
 def test_small_batch_buckets_count_samples():
     """single_call pads single samples to p + 16 rows (p the power of two at or above N, at least
-    64) and trajectories of T samples to the power of two at or above their count that holds 64
-    samples, so that a single long trajectory is not padded to 80 of them."""
+    64) and trajectories of T samples to the power of two at or above their count, at least the
+    ceil(4096 / T) that hold 4096 samples, so that a single long trajectory is not padded to 80."""
     from ttrs_jax.batch import bucket_length
 
     assert [bucket_length(n) for n in (1, 64, 65, 100, 1000, 1024)] == [80, 80, 144, 144, 1040, 1040]
-    assert [bucket_length(n, 50) for n in (1, 2, 3, 10, 16, 17)] == [2, 2, 4, 16, 16, 32]
-    assert [bucket_length(n, 1000) for n in (1, 5)] == [1, 8]
-    for n in range(1, 300):
-        for samples in (1, 3, 40, 1000):
-            rows = bucket_length(n, samples)
-            assert rows >= n and rows * samples >= 64
+    assert [bucket_length(n, 50) for n in (1, 10, 82, 83, 128, 129)] == [82, 82, 82, 128, 128, 256]
+    assert [bucket_length(n, 1000) for n in (1, 5, 6, 9)] == [5, 5, 8, 16]
+    assert bucket_length(1, 5000) == 1
 
 
 def test_single_call_packs_arrays_of_any_shape_and_dtype():
@@ -802,10 +799,11 @@ def test_single_call_packs_arrays_of_any_shape_and_dtype():
 
 
 def test_small_batch_program_is_not_split_over_threads(monkeypatch):
-    """On a CPU, single_call's executable is compiled with SINGLE_CALL_CPU_OPTIONS: none of the
-    loops of batch_inverse_dynamics' closed-form model (100 samples, 144 rows) is split into tasks for XLA's thread
-    pool. The same program with XLA's defaults has split loops (given two cores or more, else
-    XLA splits nothing), and both give the same forces."""
+    """On a CPU, single_call's executables of fewer than 4096 samples are compiled with
+    SINGLE_CALL_CPU_OPTIONS: none of the loops of batch_inverse_dynamics' closed-form model
+    (100 samples, 144 rows) is split into tasks for XLA's thread pool. The same program with
+    XLA's defaults, and the one of 5000 samples, have split loops (given two cores or more, else
+    XLA splits nothing), and the forces are the same."""
     import re
 
     from ttrs_jax import batch
@@ -820,10 +818,11 @@ def test_small_batch_program_is_not_split_over_threads(monkeypatch):
     robot, samples = _robot(), _samples(100, seed=4)
     compiled, args = batch.single_call_executable(forces, samples, (robot,))
     assert split_loops(compiled) == []
+    larger, _ = batch.single_call_executable(forces, _samples(5000, seed=5), (robot,))
     monkeypatch.setattr(batch, "SINGLE_CALL_CPU_OPTIONS", {})
     defaults, default_args = batch.single_call_executable(forces, samples, (robot,))
     if len(os.sched_getaffinity(0)) >= 2:
-        assert len(split_loops(defaults)) > 0
+        assert len(split_loops(defaults)) > 0 and len(split_loops(larger)) > 0
     np.testing.assert_allclose(np.asarray(compiled(*args)), np.asarray(defaults(*default_args)),
                                rtol=1e-13, atol=1e-12)
 

@@ -43,9 +43,9 @@ Up to :data:`SMALL_BATCH` samples (no ``devices`` given), :func:`batch_inverse_d
 trajectory metrics skip the chunks, the placement and the shape inference: :func:`single_call`
 pads the inputs, cast to the robot's dtype, to one of a few lengths (:func:`bucket_length`)
 and makes one jitted call on JAX's default device (same numbers as the chunked path to
-round-off). On CPUs that executable is compiled with :data:`SINGLE_CALL_CPU_OPTIONS` too: its
-loops are not split over XLA's thread pool, whose hand-offs cost more than they gain at these
-sizes.
+round-off). On CPUs a program of fewer than 4096 samples is compiled with
+:data:`SINGLE_CALL_CPU_OPTIONS` too: its loops are not split over XLA's thread pool, whose
+hand-offs cost more than they gain at these sizes.
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
 with float64 to about 3e-7 of the largest force (``tests/test_batch.py`` checks 1e-6). The inputs
@@ -129,6 +129,8 @@ placement or shape inference: up to here the per-call cost of that machinery is 
 the call; at 4096 samples neither path was faster (``benchmarks/results.md``, small batches)."""
 
 _MIN_BUCKET = 64
+_MIN_ITEMS_BUCKET_SAMPLES = 4096  # fewest samples of a trajectory bucket: XLA:CPU compiles smaller
+# programs slower, and from here on its thread-pool split pays (benchmarks/results.md, S16-6)
 
 
 def usable_cores() -> int:
@@ -216,10 +218,11 @@ it at the widest vectors the CPU has, so it is harmless elsewhere. Set to ``{}``
 call to get XLA's defaults."""
 
 SINGLE_CALL_CPU_OPTIONS: dict[str, Any] = {"xla_disable_hlo_passes": "cpu-parallel-task-assigner"}
-"""XLA options added to :data:`CPU_COMPILER_OPTIONS` for :func:`single_call`'s executables only:
-without the pass that splits a loop into tasks for XLA's intra-op thread pool, a small batch
-runs on the calling thread alone (``benchmarks/results.md``, small batches). The chunked path
-keeps the pass: there the split uses every core of a CPU device."""
+"""XLA options added to :data:`CPU_COMPILER_OPTIONS` for :func:`single_call`'s executables of
+fewer than 4096 samples (the single-sample buckets; trajectory buckets hold more) only: without
+the pass that splits a loop into tasks for XLA's intra-op thread pool, a small batch runs on the
+calling thread alone (``benchmarks/results.md``, small batches). Larger programs keep the pass:
+there the split uses every core of a CPU device."""
 
 _COMPILED: dict[Any, Any] = {}
 _SHAPES: dict[Any, Any] = {}
@@ -614,13 +617,15 @@ def resident_chunks(fn: Callable, batched: Sequence[Any], replicated: Sequence[A
 _SINGLE: dict[Any, Any] = {}
 
 
-def _single_call_compiled(fn, on_cpu: bool, layout: tuple):
+def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
     """``jax.jit`` of ``_columns_stacked(fn)`` for :func:`single_call` (default device), taking
-    the batched arrays packed as ``layout`` says (:func:`_packed`), after the replicated ones;
-    cached."""
+    the batched arrays packed as ``layout`` says (:func:`_packed`), after the replicated ones,
+    with :data:`SINGLE_CALL_CPU_OPTIONS` if ``small``; cached."""
     import jax
 
-    options = {**SINGLE_CALL_CPU_OPTIONS, **CPU_COMPILER_OPTIONS} if on_cpu else {}
+    options = {}
+    if on_cpu:
+        options = {**SINGLE_CALL_CPU_OPTIONS, **CPU_COMPILER_OPTIONS} if small else dict(CPU_COMPILER_OPTIONS)
     key = (fn, on_cpu, layout, tuple(sorted(options.items())))
     jitted = _SINGLE.get(key)
     if jitted is None:
@@ -669,14 +674,16 @@ def _device_true():
 
 def bucket_length(n: int, item_samples: int = 1) -> int:
     """Rows :func:`single_call` computes for n items of ``item_samples`` samples each (varying
-    small n reuse a few compilations): the power of two p at or above n that holds at least 64
-    samples; for single samples p + 16 instead (80, 144, 272, ..., 4112), since arrays of a
-    power-of-two length lie a multiple of 4 KiB apart and alias in the L1 cache
-    (:func:`chunk_length`)."""
+    small n reuse a few compilations). Single samples: p + 16 for the power of two p at or above
+    n, at least 64 (80, 144, 272, ..., 4112), since arrays of a power-of-two length lie a
+    multiple of 4 KiB apart and alias in the L1 cache (:func:`chunk_length`). Items of several
+    samples (trajectories): the power of two at or above n, at least the fewest items that hold
+    4096 samples (XLA compiles smaller programs slower)."""
     power = 1 << max(0, int(n - 1).bit_length())
-    while power * item_samples < _MIN_BUCKET:
-        power *= 2
-    return 16 * ((power // 16) | 1) if item_samples == 1 else power
+    if item_samples == 1:
+        return 16 * ((max(power, _MIN_BUCKET) // 16) | 1)
+    fewest = -(-_MIN_ITEMS_BUCKET_SAMPLES // item_samples)
+    return fewest if n <= fewest else power
 
 
 def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
@@ -710,7 +717,8 @@ def _single_call_prepared(fn, batched, replicated, dtype, item_samples) -> tuple
     arrays = [np.asarray(b[0:n]) for b in batched]  # sliced first: lazy arrays load on indexing
     length = bucket_length(n, item_samples)
     buffers, layout = _packed(arrays, [_chunk_dtype(a, dtype) for a in arrays], length)
-    jitted = _single_call_compiled(fn, jax.default_backend() == "cpu", layout)
+    small = length * item_samples < _MIN_ITEMS_BUCKET_SAMPLES
+    jitted = _single_call_compiled(fn, jax.default_backend() == "cpu", layout, small)
     return jitted, (_device_true(), *replicated, *buffers), n
 
 
