@@ -813,7 +813,7 @@ def test_small_batch_program_is_not_split_over_threads(monkeypatch):
     forces = batch.forces_function()
 
     def split_loops(compiled):
-        return re.findall(r'"outer_dimension_partitions":\["?[2-9]', compiled.as_text())
+        return re.findall(r'"outer_dimension_partitions":\["?\d', compiled.as_text())
 
     robot, samples = _robot(), _samples(100, seed=4)
     compiled, args = batch.single_call_executable(forces, samples, (robot,))
@@ -821,7 +821,7 @@ def test_small_batch_program_is_not_split_over_threads(monkeypatch):
     larger, _ = batch.single_call_executable(forces, _samples(5000, seed=5), (robot,))
     monkeypatch.setattr(batch, "SINGLE_CALL_CPU_OPTIONS", {})
     defaults, default_args = batch.single_call_executable(forces, samples, (robot,))
-    if len(os.sched_getaffinity(0)) >= 2:
+    if batch.usable_cores() >= 2:
         assert len(split_loops(defaults)) > 0 and len(split_loops(larger)) > 0
     np.testing.assert_allclose(np.asarray(compiled(*args)), np.asarray(defaults(*default_args)),
                                rtol=1e-13, atol=1e-12)

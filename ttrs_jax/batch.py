@@ -623,9 +623,7 @@ def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
     with :data:`SINGLE_CALL_CPU_OPTIONS` if ``small``; cached."""
     import jax
 
-    options = {}
-    if on_cpu:
-        options = {**SINGLE_CALL_CPU_OPTIONS, **CPU_COMPILER_OPTIONS} if small else dict(CPU_COMPILER_OPTIONS)
+    options = {**(SINGLE_CALL_CPU_OPTIONS if small else {}), **CPU_COMPILER_OPTIONS} if on_cpu else {}
     key = (fn, on_cpu, layout, tuple(sorted(options.items())))
     jitted = _SINGLE.get(key)
     if jitted is None:
