@@ -507,7 +507,7 @@ def _aligned_empty(shape, dtype) -> np.ndarray:
 
 def _chunk_dtype(b, dtype) -> np.dtype:
     """The dtype of ``b``'s chunks: ``dtype`` for floating ``b`` when given, else ``b``'s."""
-    return np.dtype(dtype) if dtype is not None and np.issubdtype(b.dtype, np.floating) else np.dtype(b.dtype)
+    return np.dtype(dtype) if dtype is not None and b.dtype.kind == "f" else np.dtype(b.dtype)
 
 
 def _chunk_rows(b, shares: Shares, share_length: int, dtype=None):
@@ -622,6 +622,7 @@ def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
     the batched arrays packed as ``layout`` says (:func:`_packed`), after the replicated ones,
     with :data:`SINGLE_CALL_CPU_OPTIONS` if ``small``; cached."""
     import jax
+    import jax.numpy as jnp
 
     options = {**(SINGLE_CALL_CPU_OPTIONS if small else {}), **CPU_COMPILER_OPTIONS} if on_cpu else {}
     key = (fn, on_cpu, layout, tuple(sorted(options.items())))
@@ -632,7 +633,8 @@ def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
 
         def unpacked(keep, *args):
             buffers = args[len(args) - n_buffers:]
-            batched = [buffers[group][:, start:stop].reshape(buffers[group].shape[:1] + shape)
+            batched = [jnp.moveaxis(buffers[group][start:stop].reshape((stop - start, -1) + shape[:-1]),
+                                    0, -1).reshape((-1,) + shape)
                        for group, start, stop, shape in layout]
             return stacked(keep, *args[:len(args) - n_buffers], *batched)
 
@@ -640,25 +642,38 @@ def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
     return jitted
 
 
+@functools.cache
+def _packing(trailing: tuple) -> tuple[tuple, tuple, tuple]:
+    """For arrays of ``trailing`` ((trailing shape, dtype) each): the buffers of :func:`_packed`,
+    as (dtype, values per item) and rows each, and the layout."""
+    groups, rows, layout = [], [], []
+    for shape, t in trailing:
+        key = (t, math.prod(shape[:-1]))
+        if key not in groups:
+            groups.append(key)
+            rows.append(0)
+        group, width = groups.index(key), shape[-1] if shape else 1
+        layout.append((group, rows[group], rows[group] + width, shape))
+        rows[group] += width
+    return tuple(groups), tuple(rows), tuple(layout)
+
+
 def _packed(arrays, dtypes, length: int) -> tuple[list, tuple]:
-    """``arrays`` (leading length n) cast to ``dtypes`` and packed side by side, as [length, k]
-    columns, into one host buffer per dtype, rows past n repeating row n - 1 (one transfer per
-    buffer instead of one per array); and their layout: (buffer, first column, end column,
+    """``arrays`` (leading length n) cast to ``dtypes`` and packed component-major into one host
+    buffer per dtype and item size (one transfer each instead of one per array): an array of
+    items [m..., k] fills k rows of its buffer [rows, length * m] (its last axis across rows,
+    items and their samples along them, as the SoA code reads them); columns past n items
+    repeat item n - 1. Returns the buffers and the layout: (buffer, first row, end row,
     trailing shape) per array."""
     n = arrays[0].shape[0]
-    groups = list(dict.fromkeys(dtypes))
-    ends = [0] * len(groups)
-    layout = []
-    for a, t in zip(arrays, dtypes, strict=True):
-        group, width = groups.index(t), math.prod(a.shape[1:])
-        layout.append((group, ends[group], ends[group] + width, tuple(a.shape[1:])))
-        ends[group] += width
-    buffers = [np.empty((length, width), t) for t, width in zip(groups, ends, strict=True)]
+    groups, rows, layout = _packing(tuple((a.shape[1:], t) for a, t in zip(arrays, dtypes, strict=True)))
+    buffers = [np.empty((k, length * m), t) for (t, m), k in zip(groups, rows, strict=True)]
     for a, (group, start, stop, _) in zip(arrays, layout, strict=True):
-        buffers[group][:n, start:stop] = a.reshape(n, stop - start)
-    for buffer in buffers:
-        buffer[n:] = buffer[n - 1]
-    return buffers, tuple(layout)
+        buffers[group][start:stop, :n * groups[group][1]] = a.reshape(-1, stop - start).T
+    for buffer, k in zip(buffers, rows, strict=True):
+        items = buffer.reshape(k, length, -1)
+        items[:, n:] = items[:, n - 1:n]
+    return buffers, layout
 
 
 @functools.cache
@@ -694,7 +709,10 @@ def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] 
     import jax
 
     jitted, args, n = _single_call_prepared(fn, batched, replicated, dtype, item_samples)
-    return jax.tree_util.tree_map(lambda x: np.array(np.asarray(x)[:n]), jitted(*args))
+    out = jitted(*args)
+    if isinstance(out, jax.Array):  # one array (the forces): skips tree_map's cost
+        return np.array(np.asarray(out)[:n])
+    return jax.tree_util.tree_map(lambda x: np.array(np.asarray(x)[:n]), out)
 
 
 def single_call_executable(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
