@@ -778,20 +778,23 @@ def test_small_batch_buckets_count_samples():
 
 def test_single_call_packs_arrays_of_any_shape_and_dtype():
     """single_call packs the batched arrays into one host buffer per dtype and item size
-    (floating ones cast to ``dtype``, others kept) and unpacks them inside the jitted call: every
-    array arrives with its own shape, dtype and values in order, whatever the arrays' order."""
+    (floating ones cast to ``dtype``, others kept; items may be empty) and unpacks them inside the
+    jitted call: every array arrives with its own shape, dtype and values in order, whatever the
+    arrays' order."""
     from ttrs_jax.batch import single_call
 
     rng = np.random.default_rng(3)
     n = 7
     cube, counts, flat = rng.normal(size=(n, 2, 3)), np.arange(n, dtype=np.int32), rng.normal(size=n)
+    empty = np.zeros((n, 3, 0))
 
-    def fn(scale, cube, counts, flat):
+    def fn(scale, cube, counts, flat, empty):
         assert cube.shape[1:] == (2, 3) and cube.dtype == jnp.float32 and counts.dtype == jnp.int32
+        assert empty.shape[1:] == (3, 0)
         return {"total": scale * cube.sum(axis=(1, 2)) + counts + flat, "cube": cube,
                 "repeated": jnp.broadcast_to(counts[:, None], (counts.shape[0], 4))}
 
-    out = single_call(fn, (cube, counts, flat), (jnp.float32(2.0),), dtype=np.float32)
+    out = single_call(fn, (cube, counts, flat, empty), (jnp.float32(2.0),), dtype=np.float32)
     total, repeated = out["total"], out["repeated"]
     np.testing.assert_array_equal(out["cube"], cube.astype(np.float32))
     np.testing.assert_allclose(total, 2.0 * cube.sum(axis=(1, 2)) + counts + flat, rtol=1e-5)

@@ -622,7 +622,6 @@ def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
     the batched arrays packed as ``layout`` says (:func:`_packed`), after the replicated ones,
     with :data:`SINGLE_CALL_CPU_OPTIONS` if ``small``; cached."""
     import jax
-    import jax.numpy as jnp
 
     options = {**(SINGLE_CALL_CPU_OPTIONS if small else {}), **CPU_COMPILER_OPTIONS} if on_cpu else {}
     key = (fn, on_cpu, layout, tuple(sorted(options.items())))
@@ -633,13 +632,18 @@ def _single_call_compiled(fn, on_cpu: bool, layout: tuple, small: bool):
 
         def unpacked(keep, *args):
             buffers = args[len(args) - n_buffers:]
-            batched = [jnp.moveaxis(buffers[group][start:stop].reshape((stop - start, -1) + shape[:-1]),
-                                    0, -1).reshape((-1,) + shape)
-                       for group, start, stop, shape in layout]
+            batched = [_unpacked(buffers[group][start:stop], shape) for group, start, stop, shape in layout]
             return stacked(keep, *args[:len(args) - n_buffers], *batched)
 
         jitted = _SINGLE[key] = jax.jit(unpacked, compiler_options=options or None)
     return jitted
+
+
+def _unpacked(rows, shape: tuple):
+    """The items [length, *shape] that :func:`_packed` put in ``rows`` [k, length, m] (traced)."""
+    import jax.numpy as jnp
+
+    return jnp.moveaxis(rows.reshape(rows.shape[:2] + shape[:-1]), 0, -1).reshape(rows.shape[1:2] + shape)
 
 
 @functools.cache
@@ -661,18 +665,17 @@ def _packing(trailing: tuple) -> tuple[tuple, tuple, tuple]:
 def _packed(arrays, dtypes, length: int) -> tuple[list, tuple]:
     """``arrays`` (leading length n) cast to ``dtypes`` and packed component-major into one host
     buffer per dtype and item size (one transfer each instead of one per array): an array of
-    items [m..., k] fills k rows of its buffer [rows, length * m] (its last axis across rows,
-    items and their samples along them, as the SoA code reads them); columns past n items
-    repeat item n - 1. Returns the buffers and the layout: (buffer, first row, end row,
-    trailing shape) per array."""
+    items [m..., k] fills k rows of its buffer [rows, length, m] (its last axis across rows,
+    items and their samples along them, as the SoA code reads them); items past n repeat item
+    n - 1. Returns the buffers and the layout: (buffer, first row, end row, trailing shape) per
+    array."""
     n = arrays[0].shape[0]
     groups, rows, layout = _packing(tuple((a.shape[1:], t) for a, t in zip(arrays, dtypes, strict=True)))
-    buffers = [np.empty((k, length * m), t) for (t, m), k in zip(groups, rows, strict=True)]
+    buffers = [np.empty((k, length, m), t) for (t, m), k in zip(groups, rows, strict=True)]
     for a, (group, start, stop, _) in zip(arrays, layout, strict=True):
-        buffers[group][start:stop, :n * groups[group][1]] = a.reshape(-1, stop - start).T
-    for buffer, k in zip(buffers, rows, strict=True):
-        items = buffer.reshape(k, length, -1)
-        items[:, n:] = items[:, n - 1:n]
+        buffers[group][start:stop, :n] = a.reshape(n, groups[group][1], stop - start).transpose(2, 0, 1)
+    for buffer in buffers:
+        buffer[:, n:] = buffer[:, n - 1:n]
     return buffers, layout
 
 
