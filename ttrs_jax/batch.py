@@ -648,8 +648,8 @@ def _unpacked(rows, shape: tuple):
 
 @functools.cache
 def _packing(trailing: tuple) -> tuple[tuple, tuple, tuple]:
-    """For arrays of ``trailing`` ((trailing shape, dtype) each): the buffers of :func:`_packed`,
-    as (dtype, values per item) and rows each, and the layout."""
+    """For arrays of ``trailing`` ((trailing shape, dtype) each): the (dtype, values per item m)
+    and the row count of each buffer of :func:`_packed`, and its layout."""
     groups, rows, layout = [], [], []
     for shape, t in trailing:
         key = (t, math.prod(shape[:-1]))
