@@ -193,6 +193,37 @@ def test_map_chunked_progress_and_memmap(tmp_path):
     assert done == [304, 304, 304, 88]  # chunks of 300 are 16 x 19 items (chunk_length)
 
 
+class _LazyArray:
+    """An array-like as a lazy loader provides it: shape, a dtype given as a scalar type, and
+    values on indexing."""
+
+    def __init__(self, values):
+        self.values, self.shape, self.dtype = values, values.shape, values.dtype.type
+
+    def __getitem__(self, index):
+        return self.values[index]
+
+    def __array__(self, dtype=None, copy=None):
+        return np.asarray(self.values, dtype)
+
+
+@pytest.mark.parametrize("chunk_size", [None, 16])
+def test_map_chunked_takes_array_likes_and_casts_them(chunk_size):
+    """Array-likes whose dtype is a scalar type are cast to ``dtype`` on both paths (one call,
+    chunks)."""
+    x = np.arange(200.0).reshape(100, 2)
+    out = map_chunked(lambda a: 2 * a, (_LazyArray(x),), dtype=np.float32, chunk_size=chunk_size,
+                      small_batch=1024)
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out, 2 * x)
+
+
+def test_single_call_of_an_empty_batch_is_empty():
+    from ttrs_jax.batch import single_call
+
+    assert single_call(lambda a: 2 * a, (np.zeros((0, 2)),)).shape == (0, 2)
+
+
 def test_complex_columns_are_two_real_columns():
     """A complex array in a tuple of columns comes back as its real and imaginary parts, in
     place (the pairwise packing of fast_dynamics.pack_pairs); pack/unpack round trip."""

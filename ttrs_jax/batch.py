@@ -507,7 +507,7 @@ def _aligned_empty(shape, dtype) -> np.ndarray:
 
 def _chunk_dtype(b, dtype) -> np.dtype:
     """The dtype of ``b``'s chunks: ``dtype`` for floating ``b`` when given, else ``b``'s."""
-    return np.dtype(dtype) if dtype is not None and b.dtype.kind == "f" else np.dtype(b.dtype)
+    return np.dtype(dtype) if dtype is not None and np.dtype(b.dtype).kind == "f" else np.dtype(b.dtype)
 
 
 def _chunk_rows(b, shares: Shares, share_length: int, dtype=None):
@@ -674,7 +674,7 @@ def _packed(arrays, dtypes, length: int) -> tuple[list, tuple]:
     buffers = [np.empty((k, length, m), t) for (t, m), k in zip(groups, rows, strict=True)]
     for a, (group, start, stop, _) in zip(arrays, layout, strict=True):
         buffers[group][start:stop, :n] = a.reshape(n, groups[group][1], stop - start).transpose(2, 0, 1)
-    for buffer in buffers:
+    for buffer in buffers if n else ():
         buffer[:, n:] = buffer[:, n - 1:n]
     return buffers, layout
 
