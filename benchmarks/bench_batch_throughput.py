@@ -27,10 +27,13 @@ before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked b
   kinematics from ttrs_jax, not timed), and bare ``pin.rnea`` per sample (``pinocchio_peer.py``).
 
 Section ``small``: microseconds per call of ``batch_inverse_dynamics`` (float64, as a user calls
-it) for N = 1 .. 4096: the path it takes by itself (one call, ``batch.single_call``, up to
+it; with the script's multi-output fusion unless ``--xla-default``, which gives a plain
+script's numbers) for N = 1 .. 4096: the path it takes by itself (one call, ``batch.single_call``, up to
 ``batch.SMALL_BATCH``; chunked above), the one call's program alone on arguments already on the
 device (``batch.single_call_executable``; the rest is the per-call overhead), the chunked path on
-the same device (``devices=``) and its compiled chunk alone (``resident_inverse_dynamics``). Section ``default``: a plain
+the same device (``devices=``) and its compiled chunk alone (``resident_inverse_dynamics``); and
+of ``trajectory_metrics`` for a few trajectories, its one call against the chunked path on the
+same device. Section ``default``: a plain
 script (a fresh process, no ``XLA_FLAGS``, no set-up calls) and the README's set-up
 (``use_multi_output_fusion()``, ``use_all_cpu_cores()``) at N = ``--default-size``, against the C
 loop on all cores in the same run.
@@ -211,6 +214,29 @@ def small_batches(sizes=(1, 100, 1000, 4096)):
     return rows
 
 
+def small_trajectory_batches(shapes=((1, 1000), (1, 200), (3, 300), (10, 50))):
+    """Per-call time of trajectory_metrics for a few trajectories (float64, as a user calls it):
+    the one-call path it takes by itself against the chunked path on the same device."""
+    robot = tj.paper_robot()
+    device = jax.devices()[:1]
+    rows = []
+    for n_traj, n_samples in shapes:
+        poses, dots, ddots = (a.reshape(n_traj, n_samples, 6) for a in random_samples(n_traj * n_samples))
+        row = {"trajectories": n_traj, "samples": n_samples,
+               "one_call_rows": tj.batch.bucket_length(n_traj, n_samples)}
+        row["one_call_us"], row["one_call_median_us"] = per_call_us(
+            lambda: tj.trajectory_metrics(robot, poses, dots, ddots), 50)
+        row["chunked_us"], row["chunked_median_us"] = per_call_us(
+            lambda: tj.trajectory_metrics(robot, poses, dots, ddots, devices=device), 50)
+        one = tj.trajectory_metrics(robot, poses, dots, ddots).peak_force
+        row["max_abs_diff"] = float(np.max(np.abs(one - tj.trajectory_metrics(robot, poses, dots, ddots,
+                                                                              devices=device).peak_force)))
+        row["loadavg"] = os.getloadavg()[0]
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    return rows
+
+
 PLAIN = textwrap.dedent("""
     import json, os, sys, time
     import numpy as np
@@ -362,6 +388,7 @@ def main():
                                            args.max_pinocchio_size, args.max_numpy_size)
     if "small" not in skip:
         results["small"] = small_batches()
+        results["small_trajectories"] = small_trajectory_batches()
     if "default" not in skip:
         results["default"] = default_path(int(args.default_size), "peers" not in skip)
     if "chunks" not in skip:
@@ -386,6 +413,14 @@ def print_table(results):
                   f" {r['program_median_us']:.0f} | {r['one_call_us'] - r['program_us']:.0f} | {r['chunked_us']:.0f} /"
                   f" {r['chunked_median_us']:.0f} | {r['executable_us']:.0f} / {r['executable_median_us']:.0f} |"
                   f" {r['one_call_Msps']:.2f} | {r['loadavg']:.1f} |")
+    if results.get("small_trajectories"):
+        print("\n| trajectories x samples | one call: trajectories computed | one call [us] best / median |"
+              " chunked, same device [us] best / median | chunked / one call | load |")
+        print("|---|---|---|---|---|---|")
+        for r in results["small_trajectories"]:
+            print(f"| {r['trajectories']} x {r['samples']} | {r['one_call_rows']} | {r['one_call_us']:.0f} /"
+                  f" {r['one_call_median_us']:.0f} | {r['chunked_us']:.0f} / {r['chunked_median_us']:.0f} |"
+                  f" {r['chunked_median_us'] / r['one_call_median_us']:.2f} | {r['loadavg']:.1f} |")
     if results.get("default"):
         print("\n| path | N | devices | multi-output fusion | jax f64 [M/s] | cores | casadi C all cores [M/s] |"
               " jax / C | load |")
