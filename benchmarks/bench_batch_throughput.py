@@ -222,8 +222,7 @@ def small_trajectory_batches(shapes=((1, 1000), (1, 200), (3, 300), (10, 50))):
     rows = []
     for n_traj, n_samples in shapes:
         poses, dots, ddots = (a.reshape(n_traj, n_samples, 6) for a in random_samples(n_traj * n_samples))
-        row = {"trajectories": n_traj, "samples": n_samples,
-               "one_call_rows": tj.batch.bucket_length(n_traj, n_samples)}
+        row = {"trajectories": n_traj, "samples": n_samples}
         row["one_call_us"], row["one_call_median_us"] = per_call_us(
             lambda: tj.trajectory_metrics(robot, poses, dots, ddots), 50)
         row["chunked_us"], row["chunked_median_us"] = per_call_us(
@@ -414,11 +413,11 @@ def print_table(results):
                   f" {r['chunked_median_us']:.0f} | {r['executable_us']:.0f} / {r['executable_median_us']:.0f} |"
                   f" {r['one_call_Msps']:.2f} | {r['loadavg']:.1f} |")
     if results.get("small_trajectories"):
-        print("\n| trajectories x samples | one call: trajectories computed | one call [us] best / median |"
+        print("\n| trajectories x samples | one call [us] best / median |"
               " chunked, same device [us] best / median | chunked / one call | load |")
-        print("|---|---|---|---|---|---|")
+        print("|---|---|---|---|---|")
         for r in results["small_trajectories"]:
-            print(f"| {r['trajectories']} x {r['samples']} | {r['one_call_rows']} | {r['one_call_us']:.0f} /"
+            print(f"| {r['trajectories']} x {r['samples']} | {r['one_call_us']:.0f} /"
                   f" {r['one_call_median_us']:.0f} | {r['chunked_us']:.0f} / {r['chunked_median_us']:.0f} |"
                   f" {r['chunked_median_us'] / r['one_call_median_us']:.2f} | {r['loadavg']:.1f} |")
     if results.get("default"):

@@ -805,6 +805,26 @@ def test_small_batch_buckets_count_samples():
     assert [bucket_length(n, 50) for n in (1, 10, 82, 83, 128, 129)] == [82, 82, 82, 128, 128, 256]
     assert [bucket_length(n, 1000) for n in (1, 5, 6, 9)] == [5, 5, 8, 16]
     assert bucket_length(1, 5000) == 1
+    assert [bucket_length(n, 50, min_samples=1) for n in (1, 10, 16, 17)] == [1, 16, 16, 32]
+
+
+def test_trajectory_buckets_under_multi_output_fusion(monkeypatch):
+    """With multi-output fusion (CPU), single_call pads trajectories to the power of two at or
+    above their count only, without the 4096-sample floor."""
+    from ttrs_jax import batch
+
+    if jax.default_backend() != "cpu":
+        pytest.skip("XLA's CPU compiler only")
+    trajectories = np.zeros((10, 50, 6))
+
+    def padded_trajectories():
+        _, args = batch.single_call_executable(lambda a: a.sum(axis=(1, 2)), (trajectories,), item_samples=50)
+        return args[-1].shape[1]
+
+    monkeypatch.setattr(batch, "multi_output_fusion_active", lambda: False)
+    assert padded_trajectories() == 82
+    monkeypatch.setattr(batch, "multi_output_fusion_active", lambda: True)
+    assert padded_trajectories() == 16
 
 
 def test_single_call_packs_arrays_of_any_shape_and_dtype():

@@ -688,17 +688,18 @@ def _device_true():
     return jax.device_put(np.True_)
 
 
-def bucket_length(n: int, item_samples: int = 1) -> int:
+def bucket_length(n: int, item_samples: int = 1, min_samples: int = _MIN_ITEMS_BUCKET_SAMPLES) -> int:
     """Rows :func:`single_call` computes for n items of ``item_samples`` samples each (varying
     small n reuse a few compilations). Single samples: p + 16 for the power of two p at or above
     n, at least 64 (80, 144, 272, ..., 4112), since arrays of a power-of-two length lie a
     multiple of 4 KiB apart and alias in the L1 cache (:func:`chunk_length`). Items of several
     samples (trajectories): the power of two at or above n, at least the fewest items that hold
-    4096 samples (XLA compiles smaller programs slower)."""
+    ``min_samples`` samples (default 4096: without multi-output fusion XLA:CPU compiles smaller
+    programs slower)."""
     power = 1 << max(0, int(n - 1).bit_length())
     if item_samples == 1:
         return 16 * ((max(power, _MIN_BUCKET) // 16) | 1)
-    fewest = -(-_MIN_ITEMS_BUCKET_SAMPLES // item_samples)
+    fewest = -(-min_samples // item_samples)
     return fewest if n <= fewest else power
 
 
@@ -734,10 +735,13 @@ def _single_call_prepared(fn, batched, replicated, dtype, item_samples) -> tuple
 
     n = int(np.shape(batched[0])[0])
     arrays = [np.asarray(b[0:n]) for b in batched]  # sliced first: lazy arrays load on indexing
-    length = bucket_length(n, item_samples)
+    on_cpu = jax.default_backend() == "cpu"
+    # With multi-output fusion, small trajectory programs compile no slower (benchmarks/results.md).
+    fused = item_samples > 1 and on_cpu and multi_output_fusion_active()
+    length = bucket_length(n, item_samples, 1 if fused else _MIN_ITEMS_BUCKET_SAMPLES)
     buffers, layout = _packed(arrays, [_chunk_dtype(a, dtype) for a in arrays], length)
     small = length * item_samples < _MIN_ITEMS_BUCKET_SAMPLES
-    jitted = _single_call_compiled(fn, jax.default_backend() == "cpu", layout, small)
+    jitted = _single_call_compiled(fn, on_cpu, layout, small)
     return jitted, (_device_true(), *replicated, *buffers), n
 
 
