@@ -219,10 +219,11 @@ call to get XLA's defaults."""
 
 SINGLE_CALL_CPU_OPTIONS: dict[str, Any] = {"xla_disable_hlo_passes": "cpu-parallel-task-assigner"}
 """XLA options added to :data:`CPU_COMPILER_OPTIONS` for :func:`single_call`'s executables of
-fewer than 4096 samples (the single-sample buckets; trajectory buckets hold more) only: without
-the pass that splits a loop into tasks for XLA's intra-op thread pool, a small batch runs on the
-calling thread alone (``benchmarks/results.md``, small batches). Larger programs keep the pass:
-there the split uses every core of a CPU device."""
+fewer than 4096 samples only (the single-sample buckets; trajectory buckets only with
+multi-output fusion, :func:`bucket_length`): without the pass that splits a loop into tasks for
+XLA's intra-op thread pool, a small batch runs on the calling thread alone
+(``benchmarks/results.md``, small batches). Larger programs keep the pass: there the split uses
+every core of a CPU device."""
 
 _COMPILED: dict[Any, Any] = {}
 _SHAPES: dict[Any, Any] = {}
