@@ -129,8 +129,8 @@ placement or shape inference: up to here the per-call cost of that machinery is 
 the call; at 4096 samples neither path was faster (``benchmarks/results.md``, small batches)."""
 
 _MIN_BUCKET = 64
-_MIN_ITEMS_BUCKET_SAMPLES = 4096  # fewest samples of a trajectory bucket: XLA:CPU compiles smaller
-# programs slower, and from here on its thread-pool split pays (benchmarks/results.md, S16-6)
+_MIN_ITEMS_BUCKET_SAMPLES = 4096  # fewest samples of a trajectory bucket without multi-output fusion: XLA:CPU
+# compiles smaller programs slower, and from here on its thread-pool split pays (results.md, S16-6, S16-7)
 
 
 def usable_cores() -> int:
