@@ -402,39 +402,43 @@ def main():
     print_table(results)
 
 
+def print_markdown_table(columns, rows):
+    """A Markdown table: a header of ``columns``, then one line per row of cells."""
+    print("\n| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for cells in rows:
+        print("| " + " | ".join(cells) + " |")
+
+
 def print_table(results):
+    def us(r, key):  # best / median microseconds
+        return f"{r[key + '_us']:.0f} / {r[key + '_median_us']:.0f}"
+
     if results.get("small"):
-        print("\n| N | one call [us] best / median | its program alone [us] | one call - program [us] |"
-              " chunked, same device [us] | compiled chunk alone [us] | one call [M/s] | load |")
-        print("|---|---|---|---|---|---|---|---|")
-        for r in results["small"]:
-            print(f"| {r['N']} | {r['one_call_us']:.0f} / {r['one_call_median_us']:.0f} | {r['program_us']:.0f} /"
-                  f" {r['program_median_us']:.0f} | {r['one_call_us'] - r['program_us']:.0f} | {r['chunked_us']:.0f} /"
-                  f" {r['chunked_median_us']:.0f} | {r['executable_us']:.0f} / {r['executable_median_us']:.0f} |"
-                  f" {r['one_call_Msps']:.2f} | {r['loadavg']:.1f} |")
+        print_markdown_table(
+            ["N", "one call [us] best / median", "its program alone [us]", "one call - program [us]",
+             "chunked, same device [us]", "compiled chunk alone [us]", "one call [M/s]", "load"],
+            [[f"{r['N']}", us(r, "one_call"), us(r, "program"), f"{r['one_call_us'] - r['program_us']:.0f}",
+              us(r, "chunked"), us(r, "executable"), f"{r['one_call_Msps']:.2f}", f"{r['loadavg']:.1f}"]
+             for r in results["small"]])
     if results.get("small_trajectories"):
-        print("\n| trajectories x samples | one call [us] best / median |"
-              " chunked, same device [us] best / median | chunked / one call | load |")
-        print("|---|---|---|---|---|")
-        for r in results["small_trajectories"]:
-            print(f"| {r['trajectories']} x {r['samples']} | {r['one_call_us']:.0f} /"
-                  f" {r['one_call_median_us']:.0f} | {r['chunked_us']:.0f} / {r['chunked_median_us']:.0f} |"
-                  f" {r['chunked_median_us'] / r['one_call_median_us']:.2f} | {r['loadavg']:.1f} |")
+        print_markdown_table(
+            ["trajectories x samples", "one call [us] best / median", "chunked, same device [us] best / median",
+             "chunked / one call", "load"],
+            [[f"{r['trajectories']} x {r['samples']}", us(r, "one_call"), us(r, "chunked"),
+              f"{r['chunked_median_us'] / r['one_call_median_us']:.2f}", f"{r['loadavg']:.1f}"]
+             for r in results["small_trajectories"]])
     if results.get("default"):
-        print("\n| path | N | devices | multi-output fusion | jax f64 [M/s] | cores | casadi C all cores [M/s] |"
-              " jax / C | load |")
-        print("|---|---|---|---|---|---|---|---|---|")
+        rows = []
         for r in results["default"]:
             c = r.get("casadi_c_openmp_all")
-            print(f"| {r['path']} | {r['N']:.0e} | {r['devices']} | {r['multi_output_fusion']} |"
-                  f" {r['evals_per_s'] / 1e6:.2f} | {r['cores']:.2f} | {'' if c is None else f'{c / 1e6:.2f}'} |"
-                  f" {r.get('ratio_to_casadi_all', float('nan')):.2f} | {r['loadavg']:.1f} |")
+            rows.append([r["path"], f"{r['N']:.0e}", f"{r['devices']}", f"{r['multi_output_fusion']}",
+                         f"{r['evals_per_s'] / 1e6:.2f}", f"{r['cores']:.2f}", "" if c is None else f"{c / 1e6:.2f}",
+                         f"{r.get('ratio_to_casadi_all', float('nan')):.2f}", f"{r['loadavg']:.1f}"])
+        print_markdown_table(["path", "N", "devices", "multi-output fusion", "jax f64 [M/s]", "cores",
+                              "casadi C all cores [M/s]", "jax / C", "load"], rows)
     if not results.get("throughput"):
         return
-    print("\n| N | jax fast f64 | jax fast f64 resident | jax fast f32 | jax vmap ref f64 | numpy | casadi C 1 thr |"
-          " casadi C all cores | pinocchio per sample | jax f64 / casadi 1 thr | jax f64 / casadi all |"
-          " jax f64 resident / casadi all | jax f64 / pinocchio | load |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
     def m(x):
         return "" if x is None else f"{x / 1e6:.3f}"
@@ -442,12 +446,17 @@ def print_table(results):
     def ratio(a, b, digits=2):
         return f"{a / b:.{digits}f}" if a and b else ""
 
+    rows = []
     for r in results["throughput"]:
         c1, ca, pn = r.get("casadi_c_1thread"), r.get("casadi_c_openmp_all"), r.get("pinocchio_per_sample")
         f64, resident = r["jax_fast_f64"], r.get("jax_fast_f64_resident")
-        print(f"| {r['N']:.0e} | {m(f64)} | {m(resident)} | {m(r['jax_fast_f32'])} | {m(r.get('jax_vmap_reference_f64'))}"
-              f" | {m(r.get('numpy'))} | {m(c1)} | {m(ca)} | {m(pn)} | {ratio(f64, c1)} | {ratio(f64, ca)}"
-              f" | {ratio(resident, ca)} | {ratio(f64, pn, 0)} | {r['loadavg']:.1f} |")
+        rows.append([f"{r['N']:.0e}", m(f64), m(resident), m(r["jax_fast_f32"]), m(r.get("jax_vmap_reference_f64")),
+                     m(r.get("numpy")), m(c1), m(ca), m(pn), ratio(f64, c1), ratio(f64, ca), ratio(resident, ca),
+                     ratio(f64, pn, 0), f"{r['loadavg']:.1f}"])
+    print_markdown_table(["N", "jax fast f64", "jax fast f64 resident", "jax fast f32", "jax vmap ref f64", "numpy",
+                          "casadi C 1 thr", "casadi C all cores", "pinocchio per sample", "jax f64 / casadi 1 thr",
+                          "jax f64 / casadi all", "jax f64 resident / casadi all", "jax f64 / pinocchio", "load"],
+                         rows)
     print("(M evaluations/s)")
 
 

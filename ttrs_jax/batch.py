@@ -715,9 +715,12 @@ def single_call(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] 
 
     jitted, args, n = _single_call_prepared(fn, batched, replicated, dtype, item_samples)
     out = jitted(*args)
-    if isinstance(out, jax.Array):  # one array (the forces): skips tree_map's cost
-        return np.array(np.asarray(out)[:n])
-    return jax.tree_util.tree_map(lambda x: np.array(np.asarray(x)[:n]), out)
+
+    def unpadded(x):
+        return np.array(np.asarray(x)[:n])
+
+    # One array (the forces) skips tree_map's cost.
+    return unpadded(out) if isinstance(out, jax.Array) else jax.tree_util.tree_map(unpadded, out)
 
 
 def single_call_executable(fn: Callable, batched: Sequence[Any], replicated: Sequence[Any] = (), *,
