@@ -74,8 +74,6 @@ def test_float32_values_and_gradients_finite_at_and_beyond_the_workspace_edge():
     1 / sin u (1e6) squared overflowed the forces before invalid chains were computed with a
     vertical rod (usable_rod). Both implementations, poses and robot parameters, the sum and the
     sum of squares of the forces, at rest and moving."""
-    from ttrs_jax.dynamics import multiplier_conditioning
-
     robot = tj.paper_robot().astype(jnp.float32)
     cases = [(x, z, v) for x in (0.51, 0.55, 0.6, -0.25, 1.0, -10.0, 1e3) for z in (0.45, 5.0, -3.0)
              for v in (0.0, 1.0, 10.0)]
@@ -94,11 +92,6 @@ def test_float32_values_and_gradients_finite_at_and_beyond_the_workspace_edge():
             for leaf in jax.tree_util.tree_leaves(g_robot):
                 finite &= np.isfinite(np.asarray(leaf)).reshape(len(cases), -1).all(1)
             assert finite.all(), (f, power, [c for c, ok in zip(cases, finite, strict=True) if not ok])
-    # the unit-row conditioning equals |det| / prod(row norms) where that is representable
-    jac = jnp.asarray(np.random.default_rng(0).normal(size=(3, 9)))
-    a_u = jac[:, 6:]
-    np.testing.assert_allclose(multiplier_conditioning(jac),
-                               abs(np.linalg.det(a_u)) / np.prod(np.linalg.norm(a_u, axis=1)), rtol=1e-13)
 
 
 @pytest.mark.slow  # exhaustive; CI runs it with -m slow

@@ -265,3 +265,31 @@ def test_simulating_feedforward_forces_reproduces_the_trajectory():
         assert float(jnp.max(jnp.abs(dots - expected_dots))) < 1e-4
     assert errors[1] < 1e-7
     assert errors[0] / errors[1] > 10  # at least fourth-order convergence (16x per halving)
+
+
+def test_multiplier_conditioning_is_the_scaled_determinant_and_size_free():
+    """conditioning = |det A_u| / (2 prod_k 2 l s_k) in [0, 1]; the same for a robot and poses
+    scaled by 1e-4 or 1e3 (float64 and float32), and the same validity."""
+    from ttrs_jax.closure import constraint_jacobian
+    from ttrs_jax.kinematics import platform_point_offsets
+
+    robot = asymmetric_robot()
+    rng = np.random.default_rng(3)
+    poses = np.column_stack([rng.uniform(-0.08, 0.08, (64, 2)), rng.uniform(0.3, 0.45, 64),
+                             rng.uniform(-0.3, 0.3, (64, 3))])
+    result = jax.vmap(tj.inverse_dynamics_detailed, (None, 0, 0, 0))(robot, poses, 0 * poses, 0 * poses)
+    assert np.asarray(result.valid).mean() > 0.9
+    p = np.asarray(platform_point_offsets(robot))
+    sides = np.linalg.norm(p[[1, 2, 0]] - p[[0, 1, 2]], axis=1)
+    jac = np.asarray(jax.vmap(constraint_jacobian, (None, 0))(robot, result.joint_state.joints))
+    expected = np.abs(np.linalg.det(jac[:, :, 6:])) / (2 * np.prod(2 * float(robot.rod_length) * sides))
+    conditioning = np.asarray(result.conditioning)
+    np.testing.assert_allclose(conditioning, expected, rtol=1e-12)
+    assert np.all((conditioning >= 0) & (conditioning <= 1)) and conditioning.max() > 0.2
+    for scale, dtype, tol in ((1e-4, jnp.float64, 1e-10), (1e3, jnp.float64, 1e-10), (1e-4, jnp.float32, 1e-4)):
+        small = robot.replace(base_radius=robot.base_radius * scale, rod_length=robot.rod_length * scale,
+                              platform_radius=robot.platform_radius * scale).astype(dtype)
+        scaled = (poses * np.r_[[scale] * 3, [1.0] * 3]).astype(dtype)
+        fast = tj.batch_inverse_dynamics_detailed(small, scaled, 0 * scaled, 0 * scaled)
+        np.testing.assert_allclose(fast.conditioning, conditioning, rtol=tol, atol=tol)
+        np.testing.assert_array_equal(fast.valid, np.asarray(result.valid))

@@ -243,3 +243,39 @@ def test_plain_entry_points_match_pinocchio():
             PinocchioTTRS(robot, model), state, pose, pose_dot, pose_ddot
         )
         np.testing.assert_allclose(np.asarray(forces), expected, rtol=0, atol=FORCE_TOL)
+
+
+def test_conditioning_falls_with_a_vanishing_row_as_the_forces_grow(paper):
+    """Near a pose where d_0 is normal to both rods' w_i, row 0 of A_u vanishes while its rows
+    stay far from parallel. The forces there are real (Pinocchio agrees, its loops closed) and grow
+    as 1 / offset; the conditioning must fall with them, down to invalid."""
+    from ttrs_jax.batch import batch_inverse_dynamics_detailed
+    from ttrs_jax.closure import constraint_jacobian, multiplier_row_scales
+    from ttrs_jax.dynamics import MIN_CONDITIONING
+
+    robot, oracle = paper
+    singular = jnp.array([0.34283984054678707, -0.0753081538689797, 0.4,
+                          -0.01514129299062759, -0.36853814339019436, 0.11427690293613203])
+    direction = jnp.array([1.0, 0.3, 0.0, 0.5, -0.2, 0.1])
+    rest = jnp.zeros(6)
+    peaks, conditionings = [], []
+    for offset in (1e-2, 1e-3, 1e-4):
+        pose = singular + offset * direction
+        result = _detailed(robot, pose, rest, rest)
+        a_u = np.asarray(constraint_jacobian(robot, result.joint_state.joints))[:, 6:]
+        norms = np.linalg.norm(a_u, axis=1)
+        assert abs(np.linalg.det(a_u / norms[:, None])) > 0.3  # unit rows: far from parallel
+        expected = pinocchio_actuator_forces(oracle, result.joint_state, pose, rest, rest)
+        np.testing.assert_allclose(np.asarray(result.actuator_forces), expected, rtol=1e-9)
+        peaks.append(np.abs(expected).max())
+        conditionings.append(float(result.conditioning))
+    relative_rows = norms / np.asarray(multiplier_row_scales(robot))
+    assert relative_rows[0] < 1e-2 * relative_rows[1:].min()  # the case: row 0 shrinks
+    assert peaks[-1] > 50 * peaks[0]
+    # conditioning x peak force stays within a factor 3 while both change 100-fold
+    products = np.array(peaks) * np.array(conditionings)
+    assert products.max() < 3 * products.min(), (peaks, conditionings)
+    closer = jnp.stack([singular + offset * direction for offset in (1e-7, 0.0)])
+    assert not np.any(np.asarray(jax.vmap(_detailed, (None, 0, 0, 0))(robot, closer, 0 * closer, 0 * closer).valid))
+    fast = batch_inverse_dynamics_detailed(robot, np.asarray(closer), np.zeros((2, 6)), np.zeros((2, 6)))
+    assert not fast.valid.any() and np.all(fast.conditioning < MIN_CONDITIONING)

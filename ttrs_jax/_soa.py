@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import jax.numpy as jnp
 
+from .closure import multiplier_row_scales
 from .kinematics import payload_weights
 from .robot import Robot
 
@@ -63,9 +64,10 @@ class MultiplierSystem(NamedTuple):
     A_u = [[-a0, b0, 0], [0, -a1, b1], [b2, 0, -a2]] (m^2); det: det A_u.
     unit_alpha, unit_beta, row_norms: the rows of A_u scaled to unit length and their norms;
     safe_unit_det, safe_det: the unit rows' determinant and det, 1 where not ``ok``.
-    conditioning: |det of the unit rows| (Hadamard ratio, 0..1). ok: [batch] bool, A_u usable
-    (conditioning above the dtype's eps). keep: a traced True (``isfinite(rod_length)``) for
-    :func:`ttrs_jax.fast_dynamics.materialize`.
+    conditioning: |det A_u| / (2 prod_k 2 l s_k), 0..1
+    (:func:`ttrs_jax.dynamics.multiplier_conditioning`). ok: [batch] bool, A_u usable (the unit
+    rows' |det| above the dtype's eps; the conditioning is 0 where not). keep: a traced True
+    (``isfinite(rod_length)``) for :func:`ttrs_jax.fast_dynamics.materialize`.
     """
 
     d: tuple
@@ -91,6 +93,7 @@ class RobotConstants(NamedTuple):
     base_cos, base_sin: cos d_i, sin d_i of the base angles (e_i = (cos d_i, sin d_i, 0),
     n_i = (-sin d_i, cos d_i, 0)). platform_x, platform_y: the platform points p_i in the
     platform frame [m] (p_iz = 0). weights: the payload weights w_i (o = sum_i w_i A_i).
+    row_scales: 2 l s_k of closure pair k (:func:`ttrs_jax.closure.multiplier_row_scales`) [m^2].
     """
 
     base_cos: Any
@@ -98,6 +101,7 @@ class RobotConstants(NamedTuple):
     platform_x: Any
     platform_y: Any
     weights: Any
+    row_scales: Any
 
 
 def robot_constants(robot: Robot) -> RobotConstants:
@@ -108,6 +112,7 @@ def robot_constants(robot: Robot) -> RobotConstants:
         platform_x=robot.platform_radius * jnp.cos(robot.platform_angles),
         platform_y=robot.platform_radius * jnp.sin(robot.platform_angles),
         weights=payload_weights(robot),
+        row_scales=multiplier_row_scales(robot),
     )
 
 

@@ -44,6 +44,18 @@ def guiding_point_jacobians(robot: Robot, joints) -> jax.Array:
     return jnp.stack([n, k, robot.rod_length * w], axis=2)
 
 
+def multiplier_row_scales(robot: Robot) -> jax.Array:
+    """2 l s_k [3] (m^2): the largest |entry| that row k of A_u = A[:, 6:9] can have, since its
+    entries are 2 l d_k.w_i with |d_k| = s_k (the platform's side of pair k) and |w_i| = 1. The
+    unit of :func:`ttrs_jax.dynamics.multiplier_conditioning`; 0 for coincident platform points
+    (double-where: finite gradients)."""
+    p = platform_point_offsets(robot)
+    dp = p[_PAIR_B] - p[_PAIR_A]
+    squared = jnp.sum(dp * dp, axis=1)
+    side = jnp.where(squared > 0, jnp.sqrt(jnp.where(squared > 0, squared, 1.0)), 0.0)
+    return 2.0 * robot.rod_length * side
+
+
 def constraint_jacobian(robot: Robot, joints) -> jax.Array:
     """A_kj = df_k/dq_j [3, 9] (eq. 9), hand-derived: row k holds 2 d_k^T J_b and -2 d_k^T J_a."""
     _, a = chain_points(robot, joints)

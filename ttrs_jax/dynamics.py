@@ -15,7 +15,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .closure import constraint_jacobian
+from .closure import constraint_jacobian, multiplier_row_scales
 from .kinematics import MIN_ROD_SINE, JointState, joint_kinematics
 from .linalg3 import det3, solve3
 from .lumped import lumped_generalized_forces
@@ -32,8 +32,8 @@ class InverseDynamicsResult(NamedTuple):
     multipliers: [3] lambda_k of eq. (9) [N/m].
     generalized_forces: [9] F_j, left-hand side of eq. (9) [N, N, N m].
     joint_state: :class:`JointState` of the nine coordinates.
-    conditioning: [] Hadamard ratio |det A_u| / prod_k |row_k(A_u)| in [0, 1] of the multiplier
-      system (0: singular, 1: orthogonal rows), A_u = A[:, 6:9].
+    conditioning: [] of the multiplier system, A_u = A[:, 6:9], in [0, 1] (0: singular;
+      :func:`multiplier_conditioning`).
     valid: [] bool: reachable, every sin u_i >= MIN_ROD_SINE and conditioning >= MIN_CONDITIONING.
       Where False, the other fields are finite but meaningless.
     """
@@ -62,29 +62,42 @@ def row_scaling(rows):
     return scaled / length[..., None], largest * length, usable
 
 
-def _unit_rows_and_conditioning(constraint_jac):
-    """(A_u with unit rows, its row norms, the Hadamard ratio |det| of the unit rows; 0 if a row
-    vanishes)."""
-    unit, norms, usable = row_scaling(constraint_jac[:, 6:])
-    return unit, norms, jnp.where(jnp.all(usable), jnp.abs(det3(unit)), 0.0)
+def _multiplier_rows(robot: Robot, constraint_jac):
+    """(A_u with unit rows, its row norms [m^2], solvable, the conditioning). The rows are first
+    measured in :func:`ttrs_jax.closure.multiplier_row_scales`, so that the usability floor of
+    :func:`row_scaling` does not depend on the robot's size; solvable: the unit rows' |det|
+    is above eps (where not, the conditioning is 0)."""
+    scales = multiplier_row_scales(robot)
+    has_scales = jnp.all(scales > 0)
+    scales = jnp.where(has_scales, scales, 1.0)
+    rows = constraint_jac[:, 6:] / scales[:, None]
+    unit, norms, usable = row_scaling(rows)
+    solvable = has_scales & jnp.all(usable) & (jnp.abs(det3(unit)) > jnp.finfo(rows.dtype).eps)
+    conditioning = jnp.where(solvable, jnp.minimum(0.5 * jnp.abs(det3(rows)), 1.0), 0.0)
+    return unit, norms * scales, solvable, conditioning
 
 
-def multiplier_conditioning(constraint_jac) -> jax.Array:
-    """Hadamard ratio of A_u = A[:, 6:9]: |det A_u| / prod of its row norms, in [0, 1]
-    (the |det| of A_u with unit rows; 0 if a row vanishes)."""
-    return _unit_rows_and_conditioning(constraint_jac)[2]
+def multiplier_conditioning(robot: Robot, constraint_jac) -> jax.Array:
+    """|det A_u| / (2 prod_k 2 l s_k) in [0, 1] of A_u = A[:, 6:9] (0: singular).
+
+    Each row k is measured in its largest possible entry 2 l s_k
+    (:func:`ttrs_jax.closure.multiplier_row_scales`), so the conditioning falls to 0 both where
+    rows turn parallel and where a row shrinks (d_k normal to both rods' w_i), and it does not
+    depend on the robot's size. 1 is the largest value the determinant's two terms allow.
+    """
+    return _multiplier_rows(robot, constraint_jac)[3]
 
 
-def solve_multipliers(constraint_jac, generalized_forces) -> tuple[jax.Array, jax.Array]:
-    """lambda [3] from the passive rows A_u^T lambda = F_u (eq. 13), and the conditioning.
+def solve_multipliers(robot: Robot, constraint_jac, generalized_forces) -> tuple[jax.Array, jax.Array]:
+    """lambda [3] from the passive rows A_u^T lambda = F_u (eq. 13), and the conditioning
+    (:func:`multiplier_conditioning`).
 
     Solved with unit rows (A_u = D U, D the row norms: U^T mu = F_u, lambda = mu / D), which keeps
     float32 gradients finite where A_u is tiny. NaN-free inside jit: a singular A_u is replaced by
     the identity (double-where), so the multipliers are finite but meaningless there; the
-    conditioning says so.
+    conditioning (0) says so.
     """
-    unit, norms, conditioning = _unit_rows_and_conditioning(constraint_jac)
-    ok = conditioning > jnp.finfo(constraint_jac.dtype).eps
+    unit, norms, ok, conditioning = _multiplier_rows(robot, constraint_jac)
     mu = solve3(jnp.where(ok, unit.T, jnp.eye(3, dtype=constraint_jac.dtype)), generalized_forces[6:])
     return jnp.where(ok, mu / norms, mu), conditioning
 
@@ -104,7 +117,7 @@ def friction_forces(robot: Robot, actuator_velocities) -> jax.Array:
 def complete_inverse_dynamics(robot: Robot, state: JointState, generalized_forces):
     """Multipliers and actuator forces from a joint state and the generalized forces F [9]."""
     jac = constraint_jacobian(robot, state.joints)
-    multipliers, conditioning = solve_multipliers(jac, generalized_forces)
+    multipliers, conditioning = solve_multipliers(robot, jac, generalized_forces)
     forces = generalized_forces[:6] - jac[:, :6].T @ multipliers
     forces = forces + friction_forces(robot, state.joint_velocities[:6])
     valid = (
@@ -134,7 +147,7 @@ def joint_state_from_actuated(robot: Robot, joints, actuated_velocities, actuate
     """
     jac = constraint_jacobian(robot, joints)
     a_u = jac[:, 6:]
-    ok = multiplier_conditioning(jac) > jnp.finfo(jac.dtype).eps
+    ok = multiplier_conditioning(robot, jac) > jnp.finfo(jac.dtype).eps
     a_u = jnp.where(ok, a_u, jnp.eye(3, dtype=jac.dtype))
     ud = -solve3(a_u, jac[:, :6] @ actuated_velocities)
     qd = jnp.concatenate([actuated_velocities, ud])

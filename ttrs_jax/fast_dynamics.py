@@ -39,7 +39,7 @@ class FastResult(NamedTuple):
     actuated_joints: 6-tuple of [...] q1..q6 [m].
     actuated_velocities: 6-tuple of [...] qd1..qd6 [m/s].
     rod_sines: 3-tuple of [...] sin u_i (clamped, as :class:`ttrs_jax.kinematics.JointState`).
-    conditioning: [...] Hadamard ratio of A_u (see :func:`ttrs_jax.dynamics.multiplier_conditioning`).
+    conditioning: [...] of the multiplier system, 0..1 (:func:`ttrs_jax.dynamics.multiplier_conditioning`).
     valid: [...] bool, same rule as :class:`ttrs_jax.dynamics.InverseDynamicsResult`.
     """
 
@@ -301,23 +301,32 @@ def multiplier_system_soa(robot: Robot, points, cosines, sines) -> MultiplierSys
         alpha.append(2.0 * length * d_dot_w(a))
         beta.append(2.0 * length * d_dot_w(b))
     det = beta[0] * beta[1] * beta[2] - alpha[0] * alpha[1] * alpha[2]
-    # Unit rows (as dynamics.row_scaling: scaled by the larger entry first, float32-safe):
-    # conditioning = |det| / prod(row norms) = |det of the unit rows|.
+    # Rows measured in their scales 2 l s_k, then unit rows (as dynamics.row_scaling: scaled by
+    # the larger entry first, float32-safe); conditioning as dynamics.multiplier_conditioning.
+    scales = constants.row_scales
+    has_scales = jnp.all(scales > 0)
+    scales = jnp.where(has_scales, scales, 1.0)
     floor = jnp.finfo(dtype).tiny ** 0.25
-    unit_alpha, unit_beta, row_norms, usable = [], [], [], True
+    unit_alpha, unit_beta, row_norms, usable = [], [], [], has_scales
+    scaled_alpha, scaled_beta = [], []
     for k in range(3):
-        largest = jnp.maximum(jnp.abs(alpha[k]), jnp.abs(beta[k]))
+        a, b = alpha[k] / scales[k], beta[k] / scales[k]
+        scaled_alpha.append(a)
+        scaled_beta.append(b)
+        largest = jnp.maximum(jnp.abs(a), jnp.abs(b))
         row_ok = largest > floor
         largest = jnp.where(row_ok, largest, 1.0)
-        a, b = alpha[k] / largest, beta[k] / largest
+        a, b = a / largest, b / largest
         length = jnp.sqrt(jnp.where(row_ok, a * a + b * b, 1.0))
         unit_alpha.append(a / length)
         unit_beta.append(b / length)
-        row_norms.append(largest * length)
+        row_norms.append(largest * length * scales[k])
         usable = usable & row_ok
     unit_det = unit_beta[0] * unit_beta[1] * unit_beta[2] - unit_alpha[0] * unit_alpha[1] * unit_alpha[2]
-    conditioning = jnp.where(usable, jnp.abs(unit_det), 0.0)
-    ok = conditioning > jnp.finfo(dtype).eps
+    ok = usable & (jnp.abs(unit_det) > jnp.finfo(dtype).eps)
+    scaled_det = (scaled_beta[0] * scaled_beta[1] * scaled_beta[2]
+                  - scaled_alpha[0] * scaled_alpha[1] * scaled_alpha[2])
+    conditioning = jnp.where(ok, jnp.minimum(0.5 * jnp.abs(scaled_det), 1.0), 0.0)
     return MultiplierSystem(
         d=tuple(ds), d_n_a=tuple(d_n_a), d_n_b=tuple(d_n_b), d_z=tuple(d_z), alpha=tuple(alpha),
         beta=tuple(beta), det=det, ok=ok, safe_det=jnp.where(ok, det, 1.0),
