@@ -50,6 +50,10 @@ def test_friction_table_is_optional(tmp_path):
          "masses.horizontal_sliders must be a list of 3 numbers"),
         (("coulomb = [0, 0, 0, 0, 0, 0]", "coulomb = [0, 0, 0, 0, 0, -1]"), "friction.coulomb must be >= 0"),
         (("g = 9.81", "g = = 9.81"), "not valid TOML"),
+        (("platform_angles_deg = [0, 120, 240]", "platform_angles_deg = [0, 180, 540]"),
+         "puts two platform points (nearly) on one another"),
+        (("platform_angles_deg = [0, 120, 240]", "platform_angles_deg = [0, 0.05, 120]"),
+         "puts two platform points (nearly) on one another"),
     ],
 )
 def test_bad_files_are_rejected_naming_the_key(tmp_path, edit, message):

@@ -237,6 +237,24 @@ def _check_value(path: Path, name: str, value: Any, length: int | None, kind: st
     return tuple(out) if length is not None else out[0]
 
 
+MIN_PLATFORM_AREA = 1e-3
+"""Smallest area of the platform points' triangle, as a share of the equilateral one's."""
+
+
+def _check_platform_triangle(path: Path, angles_deg) -> None:
+    """The platform points must span a triangle: with two of them (nearly) on one another the
+    payload's barycentric weights and the closure rows of that side are undefined."""
+    a = np.deg2rad(np.asarray(angles_deg, dtype=float))
+    x, y = np.cos(a), np.sin(a)
+    area = 0.5 * abs((x[1] - x[0]) * (y[2] - y[0]) - (x[2] - x[0]) * (y[1] - y[0]))
+    share = area / (3.0 * np.sqrt(3.0) / 4.0)
+    if share < MIN_PLATFORM_AREA:
+        raise RobotFileError(
+            f"{path}: geometry.platform_angles_deg = {_short(list(angles_deg))} puts two platform "
+            f"points (nearly) on one another: their triangle has {share:.2g} of the equilateral "
+            f"one's area, at least {MIN_PLATFORM_AREA:g} needed")
+
+
 def _parse(path: Path) -> tuple[dict, tuple[float, ...] | None]:
     """Validate a robot file: (keyword arguments of :func:`make_robot`, the ``[actuators]``
     torque constants or None when absent)."""
@@ -269,6 +287,7 @@ def _parse(path: Path) -> tuple[dict, tuple[float, ...] | None]:
                 continue
             raise RobotFileError(f"{path}: missing key {name}")
         kwargs[field] = _check_value(path, name, value, length, kind)
+    _check_platform_triangle(path, kwargs["platform_angles_deg"])
     constants = None
     if "torque_constants" in data.get("actuators", {}):
         length, kind = _ACTUATOR_SCHEMA["torque_constants"]
