@@ -217,7 +217,12 @@ def robust_scale(residuals: np.ndarray) -> np.ndarray:
 
 
 def _full_theta(est, offsets):
-    return np.asarray(est.theta, dtype=float) if offsets is None else np.r_[est.theta, offsets.values]
+    """The theta whose residuals the passes take: the estimate's prediction (the fitted
+    combinations; the file values of unidentifiable parameters would not reproduce them), with
+    the offsets after it."""
+    if offsets is None:
+        return np.asarray(est.prediction_theta, dtype=float)
+    return np.r_[est.theta, offsets.values]
 
 
 def _estimate(normal, prior_theta, prior_std, offsets: bool):

@@ -317,6 +317,35 @@ def test_auto_robust_leaves_a_clean_log_unchanged(clean):
         identify(log, tj.paper_robot(), robust="tukey")
 
 
+def test_robust_fit_of_a_poorly_exciting_log_uses_the_fitted_combinations():
+    """A vertical sine on an asymmetric robot: most parameters only in combinations (kept at the
+    file values). The robust passes take the residuals of the fitted combinations, so huber and
+    auto find no outlier in a clean log and agree with least squares (their residuals at the file
+    values made every sample an outlier and the sandwich singular)."""
+    truth = tj.make_robot(base_radius=0.18, rod_length=0.34, platform_radius=0.08,
+                          base_angles_deg=(10, 125, 250), platform_angles_deg=(5, 120, 245),
+                          horizontal_slider_masses=(0.8, 0.6, 0.7), vertical_slider_masses=(0.9, 1.1, 0.75),
+                          rod_mass=0.15, platform_mass=1.4, payload_mass=0.6,
+                          coulomb_friction=(1.0, 3.0, 0.5, 2.0, 4.0, 1.5),
+                          viscous_friction=(2.0, 7.0, 1.0, 3.0, 8.0, 2.5))
+    nominal = tj.make_robot(base_radius=0.18, rod_length=0.34, platform_radius=0.08,
+                            base_angles_deg=(10, 125, 250), platform_angles_deg=(5, 120, 245))
+    centre = jax.numpy.array([0.0, 0.0, 0.45, 0.0, 0.0, 0.0])
+    rise = jax.numpy.array([0.0, 0.0, 0.03, 0.0, 0.0, 0.0])
+    log = simulate_log(truth, np.arange(3000) / 1000.0, force_noise=0.2, seed=1,
+                       trajectory=lambda t: centre + rise * jax.numpy.sin(3 * jax.numpy.pi * t))
+    plain = identify(log, nominal, robust="none")
+    assert 0 < plain.estimate.identifiable.sum() < 21
+    for method in ("auto", "huber"):
+        result = identify(log, nominal, robust=method)
+        assert result.robust is None or not result.robust.outliers, method
+        np.testing.assert_array_equal(result.estimate.identifiable, plain.estimate.identifiable)
+        ident = plain.estimate.identifiable
+        np.testing.assert_allclose(result.estimate.theta[ident], plain.estimate.theta[ident],
+                                   atol=0, rtol=0.05)
+        np.testing.assert_allclose(result.validation_rms, 0.2, rtol=0.15)
+
+
 def test_outlier_threshold_keeps_the_false_alarm_rate_of_a_whole_log():
     from scipy.stats import norm
 
