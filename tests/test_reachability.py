@@ -262,6 +262,34 @@ def test_friction_matches_the_ipopt_local_solution(robot):
     assert out.peak((1, 2, 3)) < 8.0 * (1 + 2e-3)
 
 
+def test_strong_friction_converges_and_stays_near_ipopt():
+    """Coulomb 1.5-3 N and viscous 3-6 N s/m (identification's test robot): b's fixed point can
+    keep a 1e-8 two-cycle at a near-degenerate stage while the friction no longer changes; the
+    iteration stops on the friction's own consistency (it ran into its iteration cap, and the
+    minimum peak, with a frictionless first guess of the peak, found no feasible candidate)."""
+    from identification import true_test_robot
+
+    rough = true_test_robot()
+    for limit in (10.0, 12.0):
+        fast = to.minimize_time(rough, HELIX, [limit] * 3, nodes=200)
+        ref = to.minimize_time(rough, HELIX, [limit] * 3, nodes=200, method="ipopt")
+        assert fast.iterations < 20 and fast.peak <= limit * (1 + 1e-6)
+        assert ref.duration <= fast.duration <= ref.duration * 1.01
+        out = sample_solution(rough, HELIX, fast)
+        assert out.peak((1, 2, 3)) < limit * (1 + 1e-3)
+    peak = to.minimize_peak(rough, HELIX, float(tj.HELIX_DURATION), nodes=200)
+    ref = to.minimize_peak(rough, HELIX, float(tj.HELIX_DURATION), nodes=200, method="ipopt")
+    assert ref.peak <= peak.peak <= ref.peak * 1.02
+    assert sample_solution(rough, HELIX, peak).peak((1, 2, 3)) == pytest.approx(peak.peak, rel=1e-3)
+    paths = [to.spline_path(_waypoints(i)) for i in range(2)]
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
+    batch = to.batch_minimize_time(rough, stacked, [[12.0] * 3, [0.3] * 3], nodes=200)
+    assert batch.feasible.tolist() == [True, False] and batch.reasons()[0] == "ok"
+    assert "controllable set is empty" in batch.reasons()[1]  # not the friction iteration's
+    single = to.minimize_time(rough, paths[0], [12.0] * 3, nodes=200)
+    assert batch.duration[0] == pytest.approx(single.duration, rel=1e-9)
+
+
 def _coefficients(robot, path, nodes=40):
     s = jnp.linspace(0.0, 1.0, 2 * nodes + 1)
     dyn = jax.vmap(path_dynamics, (None, None, 0))(robot, path, s)

@@ -33,20 +33,19 @@ from .reachability import (
 from .timing import resolve_exact
 
 
-def _path_problem(valid, first_invalid, converged, iterations, nodes: int) -> str | None:
-    """The reason shared by both problems, or None: the path is invalid or friction diverged."""
+def _path_problem(valid, first_invalid, nodes: int) -> str | None:
+    """The reason shared by both problems, or None: the path is invalid."""
     if not valid:
         return (f"the path leaves the workspace or meets a singularity at s = "
                 f"{int(first_invalid) / (2 * nodes):.4g}")
-    if not converged:
-        return f"the friction iteration did not converge in {int(iterations)} iterations"
     return None
 
 
 class BatchTiming(NamedTuple):
     """Result of :func:`batch_minimize_time` for n paths (NumPy arrays, leading axis n).
 
-    duration: [n] minimum time [s] (inf where infeasible). feasible: [n] bool. failed_stage: [n]
+    duration: [n] minimum time [s] (inf where infeasible). feasible: [n] bool (the limits admit a
+    motion and, with friction, its iteration converged). failed_stage: [n]
     the node whose controllable set is empty (-1: none). valid: [n] bool, every point of the path
     in the workspace and away from singularities; first_invalid: [n] index of the first invalid
     point of the 2N + 1 (-1: none). converged: [n] the friction iteration converged (True without
@@ -70,12 +69,14 @@ class BatchTiming(NamedTuple):
         nodes = self.a.shape[1]
         out = []
         for i in range(self.duration.shape[0]):
-            problem = _path_problem(self.valid[i], self.first_invalid[i], self.converged[i],
-                                    self.iterations[i], nodes)
-            if problem is None and not self.feasible[i]:
-                k = int(self.failed_stage[i])
+            problem = _path_problem(self.valid[i], self.first_invalid[i], nodes)
+            k = int(self.failed_stage[i])
+            if problem is None and k >= 0:
                 problem = (f"the force limits admit no motion: the controllable set is empty at "
                            f"node {k} (s = {k / nodes:.4g})")
+            elif problem is None and not self.converged[i]:
+                problem = (f"the friction iteration did not converge in {int(self.iterations[i])} "
+                           "iterations")
             out.append(problem or "ok")
         return out
 
@@ -109,7 +110,7 @@ class BatchPeak(NamedTuple):
         nodes = self.a.shape[1]
         out = []
         for i in range(self.peak.shape[0]):
-            problem = _path_problem(self.valid[i], self.first_invalid[i], True, 0, nodes)
+            problem = _path_problem(self.valid[i], self.first_invalid[i], nodes)
             if problem is None and not self.feasible[i]:
                 t = float(self.duration_at_limits[i])
                 problem = ("the duration is too short for the force limits"
@@ -181,7 +182,8 @@ def _solve_time(m, c, g, fr, cap, valid, limits, exact):
     else:
         out = time_optimal_scaling_with_friction(m, c, g, -limits, limits, fr, cap)
     ok = valid.all()
-    return BatchTiming(jnp.where(ok, out.duration, jnp.inf), out.feasible & ok, out.failed_stage,
+    feasible = out.feasible & out.converged & ok
+    return BatchTiming(jnp.where(feasible, out.duration, jnp.inf), feasible, out.failed_stage,
                        ok, jnp.where(ok, -1, jnp.argmin(valid)), out.converged, out.iterations,
                        out.b, out.a, profile_forces(m, c, g, out.b, out.a, fr).max())
 

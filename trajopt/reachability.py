@@ -387,17 +387,22 @@ def friction_tangent(friction: Friction, speeds):
 
 def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction, speed_cap=None,
                                        b_start=0.0, b_end=0.0, max_iterations: int = 100,
-                                       tolerance: float = 1e-12) -> Reachability:
+                                       tolerance: float = 1e-12,
+                                       force_tolerance: float = 1e-6) -> Reachability:
     """:func:`time_optimal_scaling` with friction, by fixed-point iteration on the speed profile.
 
     Friction is not affine in (a, b): at every check it is linearised in b at the previous
     profile's speed (:func:`friction_tangent`; starting from the frictionless profile), its
     slope added to c and its offset moved into the bounds, and the profile solved again, at most
-    ``max_iterations`` times, until b changes by at most ``tolerance`` times its maximum
-    (``converged``). At the fixed point the linearisation is exact at the profile's own speeds,
-    so it meets the force limits with its own friction. Where dq_j/ds changes sign on an
-    interval the Coulomb term is the bound +-spread. Gradients flow through the last solve only
-    (the friction held at the converged speeds).
+    ``max_iterations`` times. It stops (``converged``) when b changes by at most ``tolerance``
+    times its maximum, or when the linearised friction equals the friction at the new profile's
+    own speeds to ``force_tolerance`` times the largest friction force: the profile then meets
+    the force limits with its own friction, to that tolerance. (The second test ends the cycles of
+    b, 1e-8 of its maximum, that rounding keeps up at a near-degenerate stage: the friction at the
+    checks near rest, where its tanh is steep, then moves by about 1e-6 of its largest value.)
+    Where dq_j/ds
+    changes sign on an interval the Coulomb term is the bound +-spread. Gradients flow through
+    the last solve only (the friction held at the converged speeds).
     """
     ds = 1.0 / ((m.shape[0] - 1) // 2)
     lower = lower + friction.spread
@@ -406,31 +411,39 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
         speed_cap = jnp.full((m.shape[0],), B_CAP, dtype=m.dtype)
 
     def solve(data, b, a):
+        """The profile linearised at (b, a), and whether its friction is the linearised one."""
         m, c, g, lower, upper, friction, speed_cap, b_start, b_end = data
         speeds = check_speeds(b, a, ds)
         f, slope = friction_tangent(friction, speeds)
         offset = f - slope * (speeds**2)[..., None]  # f(b) ~ f(b_i) + slope (b - b_i)
-        return time_optimal_scaling(m, c, g, lower - offset, upper - offset, speed_cap, b_start,
-                                    b_end, slope)
+        out = time_optimal_scaling(m, c, g, lower - offset, upper - offset, speed_cap, b_start,
+                                   b_end, slope)
+        new = check_speeds(out.b, out.a, ds)
+        actual = friction_forces(friction, new)
+        error = jnp.max(jnp.abs(actual - (offset + slope * (new**2)[..., None])))
+        exact = error <= force_tolerance * jnp.maximum(jnp.max(jnp.abs(actual)),
+                                                       jnp.finfo(m.dtype).tiny)
+        return out, exact & out.feasible
 
     data = (m, c, g, lower, upper, friction, speed_cap, b_start, b_end)
     fixed = jax.lax.stop_gradient(data)  # the loop is not differentiated (while_loop)
     start = time_optimal_scaling(*fixed[:5], *fixed[6:])
 
     def cond(state):
-        _, _, it, change, ok = state
-        return (it < max_iterations) & (change > tolerance) & ok
+        _, _, it, done, ok = state
+        return (it < max_iterations) & ~done & ok
 
     def body(state):
         b, a, it, _, _ = state
-        out = solve(fixed, b, a)
+        out, exact = solve(fixed, b, a)
         change = jnp.max(jnp.abs(out.b - b)) / jnp.maximum(jnp.max(out.b), 1e-300)
-        return out.b, out.a, it + 1, change, out.feasible
+        return out.b, out.a, it + 1, (change <= tolerance) | exact, out.feasible
 
-    init = (start.b, start.a, jnp.asarray(0), jnp.asarray(jnp.inf, dtype=m.dtype), start.feasible)
-    b, a, it, change, _ = jax.lax.while_loop(cond, body, init)
-    out = solve(data, b, a)
-    return out._replace(iterations=it + 1, converged=change <= tolerance)
+    init = (start.b, start.a, jnp.asarray(0), jnp.asarray(False), start.feasible)
+    b, a, it, _, _ = jax.lax.while_loop(cond, body, init)
+    out, exact = solve(data, b, a)
+    change = jnp.max(jnp.abs(out.b - b)) / jnp.maximum(jnp.max(out.b), 1e-300)
+    return out._replace(iterations=it + 1, converged=exact | (change <= tolerance))
 
 
 def profile_forces(m, c, g, b, a, friction: Friction | None = None):
@@ -495,8 +508,8 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
 
     m, c, g: [2N + 1, n] (see :func:`stage_rows`). weights: [n] > 0. q_max: [n] force limits
     (inf: none). duration: [] T > 0. z_start: [] > 0, an upper estimate of the peak, e.g. that
-    of any profile of this duration (None: the frictionless peak of s(t) = (1 - cos(pi t / T)) /
-    2). speed_cap, friction: see :func:`time_optimal_scaling` and
+    of any profile of this duration (None: the peak of s(t) = (1 - cos(pi t / T)) / 2, friction
+    included). speed_cap, friction: see :func:`time_optimal_scaling` and
     :func:`time_optimal_scaling_with_friction`. exact (static): every minimum time is the convex
     optimum (:func:`polish_profile`; without friction only). candidates (static): fractions f of
     the first round (see :data:`PEAK_CANDIDATES`; ``(1.0,)`` solves once at z_start). Stops when
@@ -574,7 +587,8 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
         guess, usable = next_guess(near_z, near_f, z_cur)
         fast = jnp.abs(f_cur) <= 0.1 * jnp.abs(f_prev)
         settled = usable & fast & (jnp.abs(guess - z_cur) <= rtol * z_cur)
-        return (jnp.abs(f_cur) <= rtol) | (z_hi - z_lo <= rtol * z_hi) | settled
+        narrow = jnp.isfinite(z_hi) & (z_hi - z_lo <= rtol * z_hi)  # no feasible z yet: not narrow
+        return (jnp.abs(f_cur) <= rtol) | narrow | settled
 
     def cond(state):
         z_cur, f_cur, rounds = state[4], state[5], state[9]
@@ -598,7 +612,7 @@ def minimum_peak_scaling(m, c, g, weights, q_max, duration, z_start=None, speed_
         s = jnp.linspace(0.0, 1.0, n_nodes + 1, dtype=dtype)
         b_sine = (jnp.pi / duration) ** 2 * s * (1 - s)
         a_sine = jnp.diff(b_sine) * n_nodes / 2
-        z_start = (profile_forces(m, c, g, b_sine, a_sine) / weights).max()
+        z_start = (profile_forces(m, c, g, b_sine, a_sine, friction) / weights).max()
     # Below the static peak no motion exists (phi = -1): the bracket's lower end.
     rest = jnp.abs(per_check(g)) + (0.0 if friction is None else friction.spread)
     z_rest = (rest / weights).max()

@@ -159,10 +159,16 @@ def sample_paper_profile(robot, path, duration: float, rate: float = 1000.0) -> 
     return sample_path_motion(robot, path, t, s, sdot, sddot, "paper's profile")
 
 
+SAMPLED_FORCE_RTOL = 1e-6
+"""The sampled output respects a force limit Q_max when |Q| <= (1 + SAMPLED_FORCE_RTOL) Q_max:
+the friction iteration meets its own limits only to about 1e-6 of the friction forces."""
+
+
 def solve_within_limits(solve, robot, path, actuators, force_limits, rate: float = 1000.0,
                         rounds: int = 4):
     """Run ``solve(limits)`` (a :func:`minimize_time` or :func:`minimize_peak` with force limits)
-    until the sampled output respects ``force_limits`` [N] on ``actuators``: the limits given to
+    until the sampled output respects ``force_limits`` [N] on ``actuators`` (to
+    :data:`SAMPLED_FORCE_RTOL`): the limits given to
     the solver are lowered by 1.5 times the excess found between the nodes (O(ds^2)).
 
     Returns (solution, sampled trajectory, limits used by the last solve).
@@ -174,7 +180,7 @@ def solve_within_limits(solve, robot, path, actuators, force_limits, rate: float
         sol = solve(used)
         traj = sample_solution(robot, path, sol, rate)
         excess = np.max(np.abs(traj.forces[:, idx]), axis=0) - limits
-        if np.all(excess <= 0):
+        if np.all(excess <= SAMPLED_FORCE_RTOL * limits):
             return sol, traj, used
         used = used - 1.5 * np.maximum(excess, 0.0)
     from ttrs_jax.errors import TimingError
