@@ -166,3 +166,54 @@ def test_simulate_rejects_a_rate_that_is_not_finite_and_positive(tmp_path, capsy
     err = capsys.readouterr().err.strip()
     assert code == 1 and err.startswith("ttrs: error: --rate must be finite and > 0") and "\n" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv, words", [
+    (["simulate", "--rate", "abc"], ["argument --rate: invalid float value: 'abc'", "ttrs simulate --help"]),
+    (["frob"], ["invalid choice: 'frob'", "ttrs --help"]),
+    ([], ["required: command"]),
+])
+def test_option_errors_are_one_line_with_status_1(argv, words, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 1
+    assert len(err.splitlines()) == 1 and err.startswith("ttrs: error: ") and "usage" not in err, err
+    for word in words:
+        assert word in err, (word, err)
+
+
+def test_plot_file_type_checked_before_any_work(tmp_path, capsys):
+    out = tmp_path / "forces.csv"
+    for name in ("p.xyz", "plotfile"):
+        assert main(["simulate", "--out", str(out), "--plot", str(tmp_path / name)]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(f"ttrs: error: {tmp_path / name}: a figure must end in .png") and err.count("\n") == 1
+    assert sorted(tmp_path.iterdir()) == []
+
+
+def test_an_error_exits_with_status_1_from_the_command_line(tmp_path):
+    """From the console script the run ends without the interpreter's shutdown, which Arrow's and
+    XLA's threads could abort (status 134 after the error line, in about half of the runs)."""
+    path = tmp_path / "three.csv"
+    path.write_text("t,X,Y,Z,psi,theta,phi\n" + "".join(f"{0.01 * k},0,0,0.45,0,0,0\n" for k in range(3)))
+    for _ in range(4):
+        proc = subprocess.run([sys.executable, "-m", "ttrs_jax.cli", "simulate", "--trajectory", str(path),
+                               "--out", str(tmp_path / "x.csv")], capture_output=True, text=True)
+        assert proc.returncode == 1, proc.stderr
+        assert proc.stderr == f"ttrs: error: {path}: needs at least 4 samples, got 3\n"
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_sweep_grid_sizes_are_limited(tmp_path):
+    from ttrs_jax.distributed import load_grid
+    from ttrs_jax.limits import MAX_GRID_VARIANTS
+
+    grid = tmp_path / "grid.toml"
+    grid.write_text("[masses]\npayload = { start = 0.0, stop = 2.0, num = 100000000 }\n")
+    with pytest.raises(tj.InputError, match=f"num must be an integer from 1 to {MAX_GRID_VARIANTS:,}"):
+        load_grid(grid)
+    grid.write_text("[geometry]\nrod_length = { start = 0.28, stop = 0.3, num = 2000 }\n"
+                    "[masses]\npayload = { start = 0.0, stop = 2.0, num = 1000 }\n")
+    with pytest.raises(tj.InputError, match="the grid has 2,000,000 robot variants"):
+        load_grid(grid)

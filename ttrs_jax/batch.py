@@ -48,7 +48,8 @@ round-off). On CPUs a program of fewer than 4096 samples is compiled with
 hand-offs cost more than they gain at these sizes.
 
 Precision: float32 robots (``robot.astype(jnp.float32)``) compute in float32; forces then agree
-with float64 to about 3e-7 of the largest force (``tests/test_batch.py`` checks 1e-6). The inputs
+with float64 to about 3e-7 of the largest force along the paper's helix (``tests/test_batch.py``
+checks 1e-6; near a singularity the error grows as the conditioning falls). The inputs
 are cast to the robot's dtype (:attr:`ttrs_jax.Robot.dtype`).
 """
 

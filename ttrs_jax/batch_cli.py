@@ -192,7 +192,8 @@ def _batch(args) -> int:
 
         return run_batch(args)
     if args.out is None:
-        raise InputError("--out (one .npz file) or --out-dir (a folder or glob of .npz shards) is required")
+        raise InputError("--out (a CSV or Parquet file, for one .npz input) or --out-dir (for a "
+                         "folder or glob of .npz shards) is required")
 
     from .checks import check_range
     from .cli import singularity_warning

@@ -24,6 +24,21 @@ FORCE_COLUMNS = tuple(f"Q{j}" for j in range(1, 7))
 """Actuator forces Q1..Q6 [N]."""
 
 
+FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".svgz", ".eps", ".ps", ".jpg", ".jpeg", ".tif", ".tiff",
+                   ".webp")
+"""The ``--plot`` file types (matplotlib's writers, with Pillow for the raster ones)."""
+
+
+def check_figure_path(path) -> None:
+    """Raise :class:`InputError` (before any work) unless ``path`` ends in a
+    :data:`FIGURE_SUFFIXES` suffix (matplotlib picks the format from it)."""
+    from pathlib import Path
+
+    if Path(path).suffix.lower() not in FIGURE_SUFFIXES:
+        raise InputError(f"{path}: a figure must end in {', '.join(FIGURE_SUFFIXES)} "
+                         f"(the format is taken from it)")
+
+
 def check_range(name: str, value, low: float, high: float = np.inf, *, above: bool = False):
     """``value`` (a number or a sequence) unchanged if every entry is finite and in [low, high]
     (``above``: low excluded), else :class:`InputError` naming ``name``."""

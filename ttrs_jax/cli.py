@@ -14,7 +14,7 @@ from importlib.metadata import entry_points
 
 import numpy as np
 
-from .checks import POSE_COLUMNS, add_robot_option, robot_from_args
+from .checks import POSE_COLUMNS, add_robot_option, check_figure_path, robot_from_args
 from .errors import InputError
 from .interrupts import (  # no JAX: signals from the start
     Interrupted,
@@ -231,8 +231,17 @@ def add_singularity_options(parser) -> None:
                         help="a sample below --min-conditioning is an error, not a warning")
 
 
+class CommandParser(argparse.ArgumentParser):
+    """argparse with the ``ttrs`` error contract: a bad option is one ``ttrs: error:`` line that
+    names it, and exit status 1 (argparse's own: a usage block and 2). Sub-parsers inherit it."""
+
+    def error(self, message: str):
+        print(f"ttrs: error: {' '.join(message.split())} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(1)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ttrs", description="3-TTRS parallel robot dynamics")
+    parser = CommandParser(prog="ttrs", description="3-TTRS parallel robot dynamics")
     parser.add_argument("--float32", action="store_true", help="compute in float32 (default float64)")
     parser.add_argument("--no-cache", action="store_true",
                         help="do not use the compilation cache (also: TTRS_NO_CACHE=1); see "
@@ -302,6 +311,8 @@ def _run_guarded(args) -> int:
             enable_compilation_cache(getattr(args, "no_cache", False))
             check_output_paths(*(getattr(args, a, None) for a in _OUTPUT_OPTIONS),
                                inputs=_input_files(args))
+            if getattr(args, "plot", None) is not None:
+                check_figure_path(args.plot)
             status = args.func(args)
         except Interrupted as e:
             settle()
@@ -332,16 +343,18 @@ def _run_guarded(args) -> int:
 
 
 def main(argv=None) -> int:
-    """``ttrs`` with ``argv`` (default ``sys.argv[1:]``). From the command line (``argv`` None) an
-    interrupted run ends at once with its status, without the interpreter's shutdown (XLA
-    threads still running there could crash it)."""
+    """``ttrs`` with ``argv`` (default ``sys.argv[1:]``). From the command line (``argv`` None) the
+    run ends at once with its status, without the interpreter's shutdown: XLA's and Arrow's
+    threads still running there could abort it (status 134 after an error line), and a signal
+    during the exit handlers could print a traceback. Every output is complete (atomic writes)
+    before this point."""
     try:
         with handle_signals():  # held from parsing to the end: no moment without the handlers
             status = run_command(build_parser().parse_args(argv))
     except Interrupted as e:
         print("ttrs: interrupted", file=sys.stderr)
         status = e.exit_status
-    if argv is None and status in (130, 143):
+    if argv is None:
         import os
 
         sys.stdout.flush()

@@ -60,6 +60,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from .errors import InputError
+from .limits import MAX_GRID_VARIANTS
 
 MANIFEST = "manifest.json"
 MANIFEST_FORMAT = "ttrs-manifest/1"
@@ -511,8 +512,9 @@ def _grid_values(path: Path, key: str, spec, length: int | None, kind: str) -> l
         if set(spec) != {"start", "stop", "num"}:
             raise InputError(f"{path}: {key}: a range needs exactly start, stop, num, got {sorted(spec)}")
         num = spec["num"]
-        if isinstance(num, bool) or not isinstance(num, int) or num < 1:
-            raise InputError(f"{path}: {key}.num must be an integer >= 1, got {num!r}")
+        if isinstance(num, bool) or not isinstance(num, int) or not 1 <= num <= MAX_GRID_VARIANTS:
+            raise InputError(f"{path}: {key}.num must be an integer from 1 to {MAX_GRID_VARIANTS:,}, "
+                             f"got {num!r}")
         for end in ("start", "stop"):
             if isinstance(spec[end], bool) or not isinstance(spec[end], (int, float)):
                 raise InputError(f"{path}: {key}.{end} must be a number, got {spec[end]!r}")
@@ -591,6 +593,10 @@ def load_grid(path: str | os.PathLike) -> tuple[Variants, int | None]:
                              "[geometry], [masses], [friction])")
     if not axes:
         raise InputError(f"{path}: no parameters to vary")
+    count = math.prod(len(values) for _, values in axes)
+    if count > MAX_GRID_VARIANTS:
+        raise InputError(f"{path}: the grid has {count:,} robot variants (the product of its keys' "
+                         f"value counts), at most {MAX_GRID_VARIANTS:,}")
     base = _numpy_robot(base)
     robots, names = [], []
     columns: dict[str, list] = {}

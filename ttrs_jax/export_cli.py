@@ -21,6 +21,9 @@ def _export_c(args) -> int:
                          "float code, or drop the global flag for double")
     fk = DEFAULT_FK_ITERATIONS if args.fk_iterations is None else args.fk_iterations
     warm = DEFAULT_WARM_ITERATIONS if args.warm_iterations is None else args.warm_iterations
+    for option, n in (("--fk-iterations", fk), ("--warm-iterations", warm)):
+        if n < 1:  # export_c's own check names its parameters
+            raise InputError(f"{option} must be an integer >= 1, got {n}")
     paths = export_c(args.robot, args.out_dir, prefix=args.prefix, float32=args.c_float32,
                      fk_iterations=fk, warm_iterations=warm)
     for path in paths:

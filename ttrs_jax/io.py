@@ -420,8 +420,8 @@ def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | Non
     big = np.flatnonzero(~(np.abs(t) <= MAX_TIME))
     if big.size:
         where = f"sample {big[0]}" if first_line is None else f"line {big[0] + first_line}"
-        raise InputError(f"{path}: time t = {t[big[0]]!r} s at {where} is beyond {MAX_TIME:g} s; "
-                         "t must be in seconds")
+        raise InputError(f"{path}: time t = {float(t[big[0]]):.10g} s at {where} is beyond "
+                         f"{MAX_TIME:g} s; t must be in seconds")
     with np.errstate(all="ignore"):
         steps = np.diff(t)
     bad = np.flatnonzero(~(steps >= MIN_TIME_STEP))
@@ -429,10 +429,12 @@ def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | Non
         i = bad[0]
         where = f"sample {i + 1}" if first_line is None else f"line {i + 1 + first_line}"
         if steps[i] > 0:
-            raise InputError(f"{path}: time step {steps[i]:.3g} s at {where} (t = {t[i + 1]!r} "
-                             f"after {t[i]!r}) is below {MIN_TIME_STEP:g} s; t must be in seconds")
+            raise InputError(f"{path}: time step {steps[i]:.3g} s at {where} (t = "
+                             f"{float(t[i + 1]):.10g} after {float(t[i]):.10g}) is below "
+                             f"{MIN_TIME_STEP:g} s; t must be in seconds")
         what = "duplicated" if steps[i] == 0 else "decreasing"
-        raise InputError(f"{path}: time is not increasing at {where} ({what}: t = {t[i + 1]} after {t[i]})")
+        raise InputError(f"{path}: time is not increasing at {where} ({what}: t = "
+                         f"{float(t[i + 1]):.10g} after {float(t[i]):.10g})")
 
 
 def check_finite_output(source, columns: dict[str, np.ndarray], cause: str = "") -> None:

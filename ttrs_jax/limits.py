@@ -26,6 +26,8 @@ MAX_GRAVITY = 1e3
 """Largest |g| [m/s^2] in a robot file."""
 MAX_FRICTION = 1e7
 """Largest Coulomb friction [N] or viscous coefficient [N s/m] in a robot file."""
+MAX_GRID_VARIANTS = 1_000_000
+"""Most robot variants a ``ttrs sweep`` grid file may define (its keys' value counts multiplied)."""
 
 
 def available_memory() -> int:
