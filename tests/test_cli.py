@@ -217,3 +217,19 @@ def test_sweep_grid_sizes_are_limited(tmp_path):
                     "[masses]\npayload = { start = 0.0, stop = 2.0, num = 1000 }\n")
     with pytest.raises(tj.InputError, match="the grid has 2,000,000 robot variants"):
         load_grid(grid)
+
+
+def test_batch_strict_refuses_trajectories_that_leave_the_workspace(tmp_path, capsys):
+    t = np.linspace(0.0, 1.0, 50)
+    poses = np.tile([0.0, 0.0, 0.45, 0.0, 0.0, 0.0], (2, 50, 1))
+    poses[1, 30:, 0] = 5.0  # far out of reach from sample 30 on
+    path = tmp_path / "tr.npz"
+    np.savez(path, t=t, poses=poses)
+    out = tmp_path / "m.csv"
+    assert main(["batch", str(path), "--out", str(out)]) == 0  # counted, not refused
+    capsys.readouterr()
+    out.unlink()
+    assert main(["batch", str(path), "--out", str(out), "--strict"]) == 1
+    err = capsys.readouterr().err
+    assert "trajectory 1 leaves the workspace or meets a singularity at sample 30" in err, err
+    assert not out.exists()

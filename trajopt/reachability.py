@@ -397,12 +397,10 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
     ``max_iterations`` times. It stops (``converged``) when b changes by at most ``tolerance``
     times its maximum, or when the linearised friction equals the friction at the new profile's
     own speeds to ``force_tolerance`` times the largest friction force: the profile then meets
-    the force limits with its own friction, to that tolerance. (The second test ends the cycles of
-    b, 1e-8 of its maximum, that rounding keeps up at a near-degenerate stage: the friction at the
-    checks near rest, where its tanh is steep, then moves by about 1e-6 of its largest value.)
-    Where dq_j/ds
-    changes sign on an interval the Coulomb term is the bound +-spread. Gradients flow through
-    the last solve only (the friction held at the converged speeds).
+    the force limits with its own friction, to that tolerance. (The second test ends the small
+    cycles of b that rounding can keep up at a near-degenerate stage while the friction no longer
+    changes.) Where dq_j/ds changes sign on an interval the Coulomb term is the bound +-spread.
+    Gradients flow through the last solve only (the friction held at the converged speeds).
     """
     ds = 1.0 / ((m.shape[0] - 1) // 2)
     lower = lower + friction.spread

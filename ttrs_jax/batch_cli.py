@@ -24,7 +24,7 @@ import zlib
 import numpy as np
 
 from .checks import add_robot_option, robot_from_args
-from .errors import InputError
+from .errors import InputError, WorkspaceError
 from .io import check_times, npz_member
 from .limits import MAX_ACCELERATION, MAX_POSITION, MAX_SPEED
 
@@ -224,6 +224,12 @@ def _batch(args) -> int:
     columns = metrics_columns(metrics)
     check_finite_output(args.trajectories, {k: v for k, v in columns.items() if k != "t"},
                         "the inputs (derivatives, masses or geometry) overflow double precision")
+    invalid = np.flatnonzero(~metrics.all_valid)
+    if args.strict and invalid.size:  # without --strict they are counted in the summary
+        i = int(invalid[0])
+        raise WorkspaceError(f"{args.trajectories}: trajectory {i} leaves the workspace or meets a "
+                             f"singularity at sample {int(metrics.first_invalid[i])}; "
+                             f"{invalid.size} trajectory(s) with invalid samples (--strict)")
     # trajectories without a valid sample have conditioning 0 and are counted in the summary
     singularity_warning(args.trajectories, np.where(metrics.valid_samples > 0, metrics.min_conditioning,
                                                     np.inf),

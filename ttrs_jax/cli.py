@@ -228,7 +228,8 @@ def add_singularity_options(parser) -> None:
                         help="warn when a sample's multiplier-system conditioning (0..1) is below "
                         f"this (default {DEFAULT_MIN_CONDITIONING:g}; singular at 0)")
     parser.add_argument("--strict", action="store_true",
-                        help="a sample below --min-conditioning is an error, not a warning")
+                        help="a sample below --min-conditioning (ttrs batch: or out of reach, "
+                        "singular) is an error, not a warning")
 
 
 class CommandParser(argparse.ArgumentParser):
