@@ -21,7 +21,7 @@ import numpy as np
 
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
 from ttrs_jax.errors import InputError
-from ttrs_jax.io import check_times, is_parquet, npz_member, read_table_columns
+from ttrs_jax.io import check_times, is_parquet, npz_load_problem, npz_member, read_table_columns
 from ttrs_jax.limits import MAX_FORCE, MAX_POSITION
 
 from .rowblocks import map_row_blocks
@@ -110,10 +110,7 @@ def _read_npz(path: Path) -> dict[str, np.ndarray]:
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder, expected a log file") from None
     except (OSError, ValueError, zipfile.BadZipFile, zlib.error) as e:
-        why = " ".join(str(e).split())
-        if "pickle" in why:
-            why = "a pickle: refused, only numeric .npz archives are read"
-        raise InputError(f"{path}: cannot read as .npz ({why})") from None
+        raise InputError(f"{path}: cannot read as .npz ({npz_load_problem(path, e)})") from None
     if not isinstance(data, np.lib.npyio.NpzFile):
         raise InputError(f"{path}: not an .npz archive but a single .npy array; save the columns "
                          "with numpy.savez(path, t=..., q1=..., ..., Q6=...)")

@@ -25,7 +25,7 @@ import numpy as np
 
 from .checks import add_robot_option, robot_from_args
 from .errors import InputError, WorkspaceError
-from .io import check_times, npz_member
+from .io import check_times, npz_load_problem, npz_member
 from .limits import MAX_ACCELERATION, MAX_POSITION, MAX_SPEED
 
 _KEYS = ("t", "poses", "pose_dots", "pose_ddots")
@@ -85,10 +85,7 @@ def load_trajectories(path):
     except IsADirectoryError:
         raise InputError(f"{path}: is a folder, expected an .npz file") from None
     except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error) as e:
-        why = " ".join(str(e).split())
-        if "pickle" in why:
-            why = "a pickle: refused, only numeric .npz archives are read"
-        raise InputError(f"{path}: not a readable .npz file ({why})") from None
+        raise InputError(f"{path}: not a readable .npz file ({npz_load_problem(path, e)})") from None
     if not isinstance(archive, np.lib.npyio.NpzFile):
         raise InputError(f"{path}: not an .npz archive (a single .npy array?)")
     with archive:

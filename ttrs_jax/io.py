@@ -541,6 +541,22 @@ def write_table(path: str | os.PathLike, columns: dict[str, Sequence]) -> None:
             pcsv.write_csv(table, f, write_options=pcsv.WriteOptions(include_header=False))
 
 
+def npz_load_problem(path, error: Exception) -> str:
+    """Why ``np.load(path, allow_pickle=False)`` raised ``error``, in words: NumPy takes any file
+    that is neither a zip archive nor a .npy array for a pickle, so the file's first bytes say
+    which it is."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(6)
+    except OSError:
+        head = b""
+    if head[:1] == b"\x80":  # a pickle's protocol opcode
+        return "a pickle: refused, only numeric .npz archives are read"
+    if not head.startswith((b"PK", b"\x93NUMPY")):
+        return "not a zip archive of NumPy arrays"
+    return " ".join(str(error).split())
+
+
 def npz_member(path, archive, key: str, word: str = "array") -> np.ndarray:
     """Member ``key`` of the open .npz ``archive`` (read from ``path``) as an array. Raises
     :class:`InputError` naming the file and the member (``word`` and ``key``) for a member larger
