@@ -430,7 +430,7 @@ def test_cli_export_c(tmp_path, capsys):
         (["--robot", str(tmp_path / "missing.toml"), "--out-dir", str(tmp_path / "x")], "no such robot file"),
         (["--robot", str(robot_file), "--out-dir", str(tmp_path / "x"), "--prefix", "a-b"], "not a C identifier"),
         (["--robot", str(robot_file), "--out-dir", str(out / "README")], "is a file"),
-        (["--robot", str(robot_file), "--out-dir", str(tmp_path / "x"), "--fk-iterations", "0"], "fk_iterations"),
+        (["--robot", str(robot_file), "--out-dir", str(tmp_path / "x"), "--fk-iterations", "0"], "--fk-iterations"),
     ):
         assert main(["export", "c", *bad]) == 1
         err = capsys.readouterr().err
