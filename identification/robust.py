@@ -52,7 +52,7 @@ import numpy as np
 
 from ttrs_jax.batch import host_chunks, usable_cores
 from ttrs_jax.checks import FORCE_COLUMNS
-from ttrs_jax.errors import InputError
+from ttrs_jax.errors import ExcitationError, InputError
 from ttrs_jax.parameters import N_PARAMETERS
 
 from .rowblocks import map_row_blocks
@@ -62,6 +62,10 @@ OUTLIER_THRESHOLD = 5.0
 """Smallest |residual| / robust scale above which a sample's channel is an outlier."""
 OUTLIER_FALSE_ALARM = 0.01
 """Chance that a log of clean Gaussian noise shows an outlier (:func:`outlier_threshold`)."""
+SCALE_FLOOR = 1e-6
+"""Smallest robust noise scale, as a share of the actuator's RMS force. A noise-free (simulated)
+log's residuals are round-off and spline error, whose MAD would spread the Huber weights over
+many decades and leave the weighted normal equations singular."""
 MAX_ITERATIONS = 20
 TOLERANCE = 1e-3
 """IRLS stops when no parameter moves by more than this fraction of its std."""
@@ -302,7 +306,7 @@ def pilot_theta(fit_arrays, robot, prior_theta, *, offsets: bool, prior_std=None
     accelerations, forces [N, 6]); None when there are fewer than ``PILOT_MIN_CHUNKS`` chunks of
     samples or the pilot fails (a bad sample, which the least-squares pass then names; too
     little excitation)."""
-    from ttrs_jax.errors import ExcitationError, WorkspaceError
+    from ttrs_jax.errors import WorkspaceError
 
     from .offsets import accumulate_kept
 
@@ -361,6 +365,11 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
     chunk_fn = _chunk_fn(offsets)
     theta = _full_theta(est, offsets)
     res = _all_residuals(chunk_fn, robot, parts, theta, chunk_size)
+    squares = sum(np.einsum("ij,ij->j", *[np.asarray(p.arrays[3], dtype=float)] * 2) for p in parts)
+    floor = SCALE_FLOOR * np.sqrt(squares / max(sum(len(p.index) for p in parts), 1))
+
+    def scale_of(res):
+        return np.maximum(robust_scale(np.concatenate(res)), floor)
 
     def passes(theta, scale):
         out = [_pass(chunk_fn, robot, p.arrays, _shifted(theta, p.added), scale, chunk_size)
@@ -371,9 +380,13 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
 
     iterations = 0
     for iterations in range(1, MAX_ITERATIONS + 1):  # noqa: B007
-        scale = robust_scale(np.concatenate(res))
+        scale = scale_of(res)
         normal, _, _ = passes(theta, scale)
-        est, offsets = _estimate(normal, prior_theta, prior_std, use_offsets)
+        try:
+            est, offsets = _estimate(normal, prior_theta, prior_std, use_offsets)
+        except np.linalg.LinAlgError as e:  # scipy's is a subclass
+            raise ExcitationError(f"the robust (Huber) fit's weighted normal equations are singular "
+                                  f"({' '.join(str(e).split())}); use --robust none") from None
         new = _full_theta(est, offsets)
         std = np.r_[est.std, offsets.std] if use_offsets else est.std
         moved = np.abs(new - theta) / np.where(np.isfinite(std) & (std > 0), std, np.inf)
@@ -381,7 +394,7 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
         res = _all_residuals(chunk_fn, robot, parts, theta, chunk_size)
         if np.max(moved) < TOLERANCE:
             break
-    scale = robust_scale(np.concatenate(res))
+    scale = scale_of(res)
     _, a, b = passes(theta, scale)
     # sandwich on the base-independent lumped columns and the identifiable offsets
     cols = list(est.base.independent)

@@ -346,6 +346,28 @@ def test_robust_fit_of_a_poorly_exciting_log_uses_the_fitted_combinations():
         np.testing.assert_allclose(result.validation_rms, 0.2, rtol=0.15)
 
 
+def test_robust_fit_of_a_noise_free_log(tmp_path, capsys):
+    """``ttrs simulate``'s output identified with --robust auto (the default) and huber: no noise,
+    so the residuals are round-off and spline error. The robust scale is floored (SCALE_FLOOR of
+    the RMS force) instead of giving Huber weights over many decades and singular normal
+    equations, and the passes take the fitted combinations' residuals (the helix excites few
+    parameters)."""
+    from pathlib import Path
+
+    from ttrs_jax.cli import main
+
+    log, out = tmp_path / "log.csv", tmp_path / "identified.toml"
+    robot_file = Path(tj.__file__).parent / "data" / "paper_robot.toml"
+    assert main(["simulate", "--trajectory", "helix", "--rate", "500", "--out", str(log)]) == 0
+    capsys.readouterr()
+    for method in ("auto", "huber"):
+        assert main(["identify", str(log), "--robot", str(robot_file), "--out", str(out),
+                     "--robust", method, "--no-progress"]) == 0
+        printed = capsys.readouterr().out
+        rms = printed.split("held-out force RMS per actuator [N]:")[1].splitlines()[0].split()
+        assert max(map(float, rms)) < 1e-3, printed
+
+
 def test_outlier_threshold_keeps_the_false_alarm_rate_of_a_whole_log():
     from scipy.stats import norm
 
