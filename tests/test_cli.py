@@ -233,3 +233,19 @@ def test_batch_strict_refuses_trajectories_that_leave_the_workspace(tmp_path, ca
     err = capsys.readouterr().err
     assert "trajectory 1 leaves the workspace or meets a singularity at sample 30" in err, err
     assert not out.exists()
+
+
+def test_small_option_checks(tmp_path, capsys):
+    """--hessian needs --method ipopt; ttrs workspace takes at most 12 slices; a robot file with
+    a UTF-8 BOM is read like one without."""
+    from pathlib import Path
+
+    assert main(["optimize", "timing", "--path", "helix", "--duration", "4", "--hessian",
+                 "limited-memory", "--out", str(tmp_path / "t.csv")]) == 1
+    assert "--hessian is IPOPT's option: it needs --method ipopt" in capsys.readouterr().err
+    assert main(["workspace", "--out", str(tmp_path / "ws.png"), "--angles-deg", *["0,0,0"] * 13]) == 1
+    assert "--angles-deg: at most 12 slices, got 13" in capsys.readouterr().err
+    bom = tmp_path / "bom.toml"
+    bom.write_bytes(b"\xef\xbb\xbf" + (Path(tj.__file__).parent / "data" / "paper_robot.toml").read_bytes())
+    assert tj.load_robot(bom).rod_length == tj.paper_robot().rod_length
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bom.toml"]

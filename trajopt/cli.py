@@ -249,6 +249,8 @@ def _timing_options(args):
     velocity = _positive(_six(args.max_velocity, "--max-velocity"), "--max-velocity")
     if velocity is not None and args.method != "reachability":
         raise InputError("--max-velocity needs --method reachability")
+    if args.hessian != "exact" and args.method != "ipopt":
+        raise InputError("--hessian is IPOPT's option: it needs --method ipopt")
     return actuators, weights, limits, velocity
 
 

@@ -138,6 +138,10 @@ def workspace_slices(robot, axis, slices):
     return conditioning, margin
 
 
+MAX_WORKSPACE_SLICES = 12
+"""Most ``--angles-deg`` slices of ``ttrs workspace`` (one figure column each)."""
+
+
 def _workspace(args) -> int:
     import numpy as np
 
@@ -149,6 +153,8 @@ def _workspace(args) -> int:
     check_range("--grid", args.grid, 11, 801)
     size = parse_size(args.size)
     slices = [parse_angles(a) for a in args.angles_deg or ("0,0,0", "0,20,0", "30,0,0")]
+    if len(slices) > MAX_WORKSPACE_SLICES:  # one figure column each
+        raise InputError(f"--angles-deg: at most {MAX_WORKSPACE_SLICES} slices, got {len(slices)}")
     check_range("--min-conditioning", args.min_conditioning, 0.0, 1.0)
     robot = robot_from_args(args)
     reach = float(robot.rod_length) + float(robot.platform_radius)

@@ -195,7 +195,8 @@ def _load_toml(path: Path) -> dict:
         import tomli as tomllib
     try:
         with open(path, "rb") as f:
-            return tomllib.load(f)
+            text = f.read().removeprefix(b"\xef\xbb\xbf")  # a UTF-8 BOM, as the CSV readers take it
+        return tomllib.loads(text.decode("utf-8"))
     except FileNotFoundError:
         raise RobotFileError(f"{path}: no such robot file") from None
     except IsADirectoryError:
