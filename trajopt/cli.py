@@ -265,7 +265,7 @@ def _batch_within_limits(robot, paths, args, actuators, weights, limits, velocit
 
     from .batch_timing import batch_minimize_peak, batch_minimize_time
     from .path_dynamics import has_friction
-    from .sampling import SAMPLED_FORCE_RTOL, sample_solution
+    from .sampling import respects_limits, sample_solution
     from .timing import TimingSolution
 
     stacked = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *paths)
@@ -299,7 +299,7 @@ def _batch_within_limits(robot, paths, args, actuators, weights, limits, velocit
             trajectories[int(i)] = sample_solution(robot, paths[i], sol, args.rate)
             if limits is not None:
                 excess[i] = np.max(np.abs(trajectories[int(i)].forces[:, idx]), axis=0) - limits
-        over = np.any(excess > (0.0 if limits is None else SAMPLED_FORCE_RTOL * np.asarray(limits)), axis=1)
+        over = np.zeros(n, dtype=bool) if limits is None else ~respects_limits(excess, limits)
         if not over.any():
             break
         used[over] -= 1.5 * np.maximum(excess[over], 0.0)

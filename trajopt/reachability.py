@@ -427,6 +427,10 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
     fixed = jax.lax.stop_gradient(data)  # the loop is not differentiated (while_loop)
     start = time_optimal_scaling(*fixed[:5], *fixed[6:])
 
+    def settled(out, b):
+        """b changed by at most ``tolerance`` of its maximum."""
+        return jnp.max(jnp.abs(out.b - b)) <= tolerance * jnp.maximum(jnp.max(out.b), 1e-300)
+
     def cond(state):
         _, _, it, done, ok = state
         return (it < max_iterations) & ~done & ok
@@ -434,14 +438,12 @@ def time_optimal_scaling_with_friction(m, c, g, lower, upper, friction: Friction
     def body(state):
         b, a, it, _, _ = state
         out, exact = solve(fixed, b, a)
-        change = jnp.max(jnp.abs(out.b - b)) / jnp.maximum(jnp.max(out.b), 1e-300)
-        return out.b, out.a, it + 1, (change <= tolerance) | exact, out.feasible
+        return out.b, out.a, it + 1, settled(out, b) | exact, out.feasible
 
     init = (start.b, start.a, jnp.asarray(0), jnp.asarray(False), start.feasible)
     b, a, it, _, _ = jax.lax.while_loop(cond, body, init)
     out, exact = solve(data, b, a)
-    change = jnp.max(jnp.abs(out.b - b)) / jnp.maximum(jnp.max(out.b), 1e-300)
-    return out._replace(iterations=it + 1, converged=exact | (change <= tolerance))
+    return out._replace(iterations=it + 1, converged=exact | settled(out, b))
 
 
 def profile_forces(m, c, g, b, a, friction: Friction | None = None):

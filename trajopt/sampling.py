@@ -164,6 +164,12 @@ SAMPLED_FORCE_RTOL = 1e-6
 the friction iteration meets its own limits only to about 1e-6 of the friction forces."""
 
 
+def respects_limits(excess, limits) -> np.ndarray:
+    """Whether sampled forces whose largest |Q_j| exceeds Q_max_j by ``excess`` [..., n] respect
+    the limits ``limits`` [n] (to :data:`SAMPLED_FORCE_RTOL`); reduced over the last axis."""
+    return np.all(excess <= SAMPLED_FORCE_RTOL * np.asarray(limits), axis=-1)
+
+
 def solve_within_limits(solve, robot, path, actuators, force_limits, rate: float = 1000.0,
                         rounds: int = 4):
     """Run ``solve(limits)`` (a :func:`minimize_time` or :func:`minimize_peak` with force limits)
@@ -180,7 +186,7 @@ def solve_within_limits(solve, robot, path, actuators, force_limits, rate: float
         sol = solve(used)
         traj = sample_solution(robot, path, sol, rate)
         excess = np.max(np.abs(traj.forces[:, idx]), axis=0) - limits
-        if np.all(excess <= SAMPLED_FORCE_RTOL * limits):
+        if respects_limits(excess, limits):
             return sol, traj, used
         used = used - 1.5 * np.maximum(excess, 0.0)
     from ttrs_jax.errors import TimingError

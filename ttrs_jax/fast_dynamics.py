@@ -306,13 +306,11 @@ def multiplier_system_soa(robot: Robot, points, cosines, sines) -> MultiplierSys
     scales = constants.row_scales
     has_scales = jnp.all(scales > 0)
     scales = jnp.where(has_scales, scales, 1.0)
+    inverse_scales = 1.0 / scales  # per robot: one multiply per entry, not a divide
     floor = jnp.finfo(dtype).tiny ** 0.25
-    unit_alpha, unit_beta, row_norms, usable = [], [], [], has_scales
-    scaled_alpha, scaled_beta = [], []
+    unit_alpha, unit_beta, scaled_norms, usable = [], [], [], has_scales
     for k in range(3):
-        a, b = alpha[k] / scales[k], beta[k] / scales[k]
-        scaled_alpha.append(a)
-        scaled_beta.append(b)
+        a, b = alpha[k] * inverse_scales[k], beta[k] * inverse_scales[k]
         largest = jnp.maximum(jnp.abs(a), jnp.abs(b))
         row_ok = largest > floor
         largest = jnp.where(row_ok, largest, 1.0)
@@ -320,13 +318,14 @@ def multiplier_system_soa(robot: Robot, points, cosines, sines) -> MultiplierSys
         length = jnp.sqrt(jnp.where(row_ok, a * a + b * b, 1.0))
         unit_alpha.append(a / length)
         unit_beta.append(b / length)
-        row_norms.append(largest * length * scales[k])
+        scaled_norms.append(largest * length)
         usable = usable & row_ok
     unit_det = unit_beta[0] * unit_beta[1] * unit_beta[2] - unit_alpha[0] * unit_alpha[1] * unit_alpha[2]
     ok = usable & (jnp.abs(unit_det) > jnp.finfo(dtype).eps)
-    scaled_det = (scaled_beta[0] * scaled_beta[1] * scaled_beta[2]
-                  - scaled_alpha[0] * scaled_alpha[1] * scaled_alpha[2])
+    # det of the scaled rows = det of the unit rows times their norms
+    scaled_det = unit_det * scaled_norms[0] * scaled_norms[1] * scaled_norms[2]
     conditioning = jnp.where(ok, jnp.minimum(0.5 * jnp.abs(scaled_det), 1.0), 0.0)
+    row_norms = [n * scales[k] for k, n in enumerate(scaled_norms)]
     return MultiplierSystem(
         d=tuple(ds), d_n_a=tuple(d_n_a), d_n_b=tuple(d_n_b), d_z=tuple(d_z), alpha=tuple(alpha),
         beta=tuple(beta), det=det, ok=ok, safe_det=jnp.where(ok, det, 1.0),
