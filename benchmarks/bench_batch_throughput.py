@@ -5,13 +5,15 @@ peers computing the same lumped model in the same run on the same machine.
     python benchmarks/bench_batch_throughput.py [--sizes 1e3,1e4,1e5,1e6] [--devices N]
         [--max-peer-size 1e6] [--max-pinocchio-size 1e4]
         [--skip throughput,small,default,workload,gradient,chunks] [--default-size 2e6] [--json out.json]
+        [--xla-default] [--synchronous]
 
 ``--devices N`` sets the number of JAX CPU devices through
 ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` before JAX starts (an ``XLA_FLAGS``
 already in the environment wins); the default is JAX's default, one CPU device. Like ``ttrs
 batch`` and the README's batch example, the script calls ``ttrs_jax.use_multi_output_fusion()``
 before JAX starts (XLA:CPU multi-output loop fusion, which enables the blocked batch path);
-``--xla-default`` leaves XLA's defaults instead. Rows:
+``--xla-default`` leaves XLA's defaults instead; ``--synchronous`` also calls
+``ttrs_jax.use_synchronous_dispatch()``. Rows:
 
 - jax fast f64 / f32: ``ttrs_jax.batch_inverse_dynamics`` end to end (host NumPy in, host NumPy
   out, chunked and sharded over all devices), closed-form SoA formulation;
@@ -31,8 +33,9 @@ it; with the script's multi-output fusion unless ``--xla-default``, which gives 
 script's numbers) for N = 1 .. 4096: the path it takes by itself (one call, ``batch.single_call``, up to
 ``batch.SMALL_BATCH``; chunked above), the one call's program alone on arguments already on the
 device (``batch.single_call_executable``; the rest is the per-call overhead), the chunked path on
-the same device (``devices=``) and its compiled chunk alone (``resident_inverse_dynamics``); and
-of ``trajectory_metrics`` for a few trajectories, its one call against the chunked path on the
+the same device (``devices=``) and its compiled chunk alone (``resident_inverse_dynamics``), the
+wake-ups of XLA's thread pool per call (Linux, from /proc) and the CasADi C loop over the same N
+samples on one thread (unless ``--skip peers``); and of ``trajectory_metrics`` for a few trajectories, its one call against the chunked path on the
 same device. Section ``default``: a plain
 script (a fresh process, no ``XLA_FLAGS``, no set-up calls) and the README's set-up
 (``use_multi_output_fusion()``, ``use_all_cpu_cores()``) at N = ``--default-size``, against the C
@@ -65,6 +68,8 @@ def _parse():
     p.add_argument("--json", help="write all results to this JSON file")
     p.add_argument("--xla-default", action="store_true",
                    help="do not call ttrs_jax.use_multi_output_fusion() (XLA's default fusion)")
+    p.add_argument("--synchronous", action="store_true",
+                   help="call ttrs_jax.use_synchronous_dispatch() (single-device calls on this thread)")
     return p.parse_args()
 
 
@@ -77,6 +82,10 @@ if ARGS is not None and not ARGS.xla_default:
     import ttrs_jax  # noqa: E402  (importing does not start the backend)
 
     ttrs_jax.use_multi_output_fusion()  # os.environ: the workload subprocess inherits it
+if ARGS is not None and ARGS.synchronous:
+    import ttrs_jax  # noqa: E402
+
+    ttrs_jax.use_synchronous_dispatch()
 
 import json  # noqa: E402
 import subprocess  # noqa: E402
@@ -181,13 +190,45 @@ def per_call_us(fn, calls=200, repeats=5):
     return min(rounds), float(np.median(rounds))
 
 
-def small_batches(sizes=(1, 100, 1000, 4096)):
+def _pool_thread_switches() -> int | None:
+    """Voluntary context switches so far of XLA's intra-op pool threads (``tf_XLAEigen*``), from
+    /proc (Linux; None elsewhere)."""
+    total = 0
+    try:
+        for task in os.listdir("/proc/self/task"):
+            with open(f"/proc/self/task/{task}/comm") as f:
+                if not f.read().startswith("tf_XLAEigen"):
+                    continue
+            with open(f"/proc/self/task/{task}/status") as f:
+                total += int(f.read().split("voluntary_ctxt_switches:")[1].split()[0])
+    except (OSError, IndexError, ValueError):
+        return None
+    return total
+
+
+def pool_wakeups_per_call(fn, calls=200) -> float | None:
+    """XLA pool threads' context switches per call of fn(): about one per hand-off of work to the
+    pool (a cross-core wake-up, the costly part of a small call on a VM)."""
+    fn()
+    before = _pool_thread_switches()
+    for _ in range(calls):
+        fn()
+    after = _pool_thread_switches()
+    return None if before is None or after is None else (after - before) / calls
+
+
+def small_batches(sizes=(1, 100, 1000, 4096), with_peers=True):
     """Per-call time of batch_inverse_dynamics for small N: the one-call path (the default up to
-    batch.SMALL_BATCH), the chunked path on the same device, and the compiled chunk alone."""
+    batch.SMALL_BATCH), the chunked path on the same device, the compiled chunk alone, and the
+    CasADi C loop over the same N samples on one thread (its loop alone, timed in C)."""
     from ttrs_jax import batch
     from ttrs_jax.batch import resident_inverse_dynamics
 
     robot = tj.paper_robot()
+    if with_peers:
+        import casadi_peer
+
+        bins = casadi_peer.build(robot)
     device = jax.devices()[:1]
     rows = []
     for n in sizes:
@@ -206,6 +247,12 @@ def small_batches(sizes=(1, 100, 1000, 4096)):
         row["program_us"], row["program_median_us"] = per_call_us(
             lambda: jax.block_until_ready(program(*program_args)), calls)
         row["one_call_Msps"] = n / row["one_call_us"]
+        row["pool_wakeups_per_call"] = pool_wakeups_per_call(
+            lambda: batch_inverse_dynamics(robot, poses, dots, ddots), calls)
+        if with_peers:
+            rate, _ = casadi_peer.run(bins["serial"], np.concatenate([poses, dots, ddots], axis=1), 1,
+                                      reps=max(3, 200_000 // n))
+            row["casadi_c_1thread_us"] = n / rate * 1e6
         row["max_abs_diff"] = float(np.max(np.abs(batch_inverse_dynamics(robot, poses, dots, ddots)
                                                   - batch_inverse_dynamics(robot, poses, dots, ddots, devices=device))))
         row["loadavg"] = os.getloadavg()[0]
@@ -379,14 +426,15 @@ def main():
     args = ARGS
     skip = set(filter(None, args.skip.split(",")))
     results = {"machine": machine_description(), "argv": sys.argv[1:], "xla_flags": os.environ.get("XLA_FLAGS", ""),
-               "multi_output_fusion": tj.batch.multi_output_fusion_active()}
+               "multi_output_fusion": tj.batch.multi_output_fusion_active(),
+               "async_dispatch": jax.config.values.get("jax_cpu_enable_async_dispatch")}
     print(json.dumps(results["machine"]), flush=True)
     sizes = [int(float(s)) for s in args.sizes.split(",")]
     if "throughput" not in skip:
         results["throughput"] = throughput(sizes, args.max_peer_size, args.max_reference_size, "peers" not in skip,
                                            args.max_pinocchio_size, args.max_numpy_size)
     if "small" not in skip:
-        results["small"] = small_batches()
+        results["small"] = small_batches(with_peers="peers" not in skip)
         results["small_trajectories"] = small_trajectory_batches()
     if "default" not in skip:
         results["default"] = default_path(int(args.default_size), "peers" not in skip)
@@ -417,9 +465,14 @@ def print_table(results):
     if results.get("small"):
         print_markdown_table(
             ["N", "one call [us] best / median", "its program alone [us]", "one call - program [us]",
-             "chunked, same device [us]", "compiled chunk alone [us]", "one call [M/s]", "load"],
+             "chunked, same device [us]", "compiled chunk alone [us]", "one call [M/s]",
+             "pool wake-ups per call", "C loop, 1 thread [us]", "one call / C loop", "load"],
             [[f"{r['N']}", us(r, "one_call"), us(r, "program"), f"{r['one_call_us'] - r['program_us']:.0f}",
-              us(r, "chunked"), us(r, "executable"), f"{r['one_call_Msps']:.2f}", f"{r['loadavg']:.1f}"]
+              us(r, "chunked"), us(r, "executable"), f"{r['one_call_Msps']:.2f}",
+              "" if r["pool_wakeups_per_call"] is None else f"{r['pool_wakeups_per_call']:.2f}",
+              f"{r['casadi_c_1thread_us']:.1f}" if "casadi_c_1thread_us" in r else "",
+              f"{r['one_call_median_us'] / r['casadi_c_1thread_us']:.1f}" if "casadi_c_1thread_us" in r else "",
+              f"{r['loadavg']:.1f}"]
              for r in results["small"]])
     if results.get("small_trajectories"):
         print_markdown_table(

@@ -28,14 +28,14 @@ def single_sample_jaxpr(robot):
 
     Two tricks aimed at XLA's CPU backend are traced without: the Euler-angle sines and cosines
     are plain ``sin`` / ``cos`` (each peer uses its own: libm in NumPy and in the generated C, not
-    the polynomial ``ttrs_jax.trig.sincos``), and stored values are not packed two per complex
+    the polynomial ``ttrs_jax.trig.sincos_each``), and stored values are not packed two per complex
     number (``fast_dynamics.materialize_pairs``).
     """
 
     def forces(*x):
         return tuple(inverse_dynamics_soa(robot, x[0:6], x[6:12], x[12:18]).actuator_forces)
 
-    patched = {"sincos": lambda a: (jax.numpy.sin(a), jax.numpy.cos(a)),
+    patched = {"sincos_each": lambda angles: tuple((jax.numpy.sin(a), jax.numpy.cos(a)) for a in angles),
                "materialize_pairs": fast_dynamics.materialize}
     saved = {name: getattr(fast_dynamics, name) for name in patched}
     for name, value in patched.items():

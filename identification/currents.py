@@ -127,7 +127,8 @@ def read_current_log(path: str | os.PathLike, torque_constants, *, max_jitter=No
 
         columns = read_csv_columns(path, ("t",) + JOINT_COLUMNS)
     columns = forces_from_currents(columns, k, source)
-    return validate_columns(columns, source, max_jitter=max_jitter, max_gap=max_gap)
+    return validate_columns(columns, source, max_jitter=max_jitter, max_gap=max_gap,
+                            first_line=None if path.suffix.lower() == ".npz" else 2)
 
 
 # Force constants identified jointly with the masses (several logs, some with a known added

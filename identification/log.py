@@ -21,7 +21,14 @@ import numpy as np
 
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
 from ttrs_jax.errors import InputError
-from ttrs_jax.io import check_times, is_parquet, npz_load_problem, npz_member, read_table_columns
+from ttrs_jax.io import (
+    check_times,
+    is_parquet,
+    npz_load_problem,
+    npz_member,
+    read_table_columns,
+    sample_location,
+)
 from ttrs_jax.limits import MAX_FORCE, MAX_POSITION
 
 from .rowblocks import map_row_blocks
@@ -45,13 +52,15 @@ sample (no slider moves at 100 m/s), named by its line before the filter spreads
 @dataclasses.dataclass(frozen=True)
 class MotionLog:
     """A validated log. times [N] s, joints [N, 6] (q1..q6, m), forces [N, 6] (Q1..Q6, N),
-    poses [N, 6] or None (measured X, Y, Z [m], psi, theta, phi [rad]); source names the file."""
+    poses [N, 6] or None (measured X, Y, Z [m], psi, theta, phi [rad]); source names the file,
+    first_line is the file line of sample 0 (None: a file without lines, .npz or Parquet)."""
 
     times: np.ndarray
     joints: np.ndarray
     forces: np.ndarray
     poses: np.ndarray | None
     source: str
+    first_line: int | None = 2
 
     @property
     def sample_rate(self) -> float:
@@ -75,11 +84,12 @@ def check_joint_jumps(log: MotionLog) -> None:
 
     jumps = [k for k in map_row_blocks(first_jump, len(t) - 1) if k is not None]
     if jumps:
-        k = jumps[0]  # the jump from sample k (line k + 2) to sample k + 1
+        k = jumps[0]  # the jump from sample k to sample k + 1
         speed = np.abs(q[k + 1] - q[k]) / (t[k + 1] - t[k])
         j = int(np.argmax(speed))
+        where = f"{sample_location(k + 1, log.first_line)}, " if log.first_line is not None else ""
         raise InputError(
-            f"{log.source}: line {k + 3}, sample {k + 1} (t = {log.times[k + 1]:.6g} s), column "
+            f"{log.source}: {where}sample {k + 1} (t = {log.times[k + 1]:.6g} s), column "
             f"{JOINT_COLUMNS[j]}: jumps from {log.joints[k, j]:.6g} to {log.joints[k + 1, j]:.6g} m "
             f"in one sample ({speed[j]:.3g} m/s, more than {MAX_JOINT_STEP_SPEED:g} m/s): a bad "
             "sample")
@@ -156,7 +166,8 @@ def _finite_and_within_limits(arrays: dict[str, np.ndarray], n: int) -> bool:
     return all(map_row_blocks(clean, n))
 
 
-def _raise_first_bad_value(arrays: dict[str, np.ndarray], names: list, n: int, source: str) -> None:
+def _raise_first_bad_value(arrays: dict[str, np.ndarray], names: list, n: int, source: str,
+                           first_line: int | None) -> None:
     """Raise :class:`InputError` for the first column (in ``names`` order) of another length than
     t or with a NaN/inf, else the first joint or force column beyond its limit."""
     for c in names:
@@ -164,17 +175,20 @@ def _raise_first_bad_value(arrays: dict[str, np.ndarray], names: list, n: int, s
             raise InputError(f"{source}: column {c} has {arrays[c].size} values, t has {n}")
         bad = np.flatnonzero(~np.isfinite(arrays[c]))
         if bad.size:
-            raise InputError(f"{source}: line {bad[0] + 2}, column {c}: value is {arrays[c][bad[0]]}")
+            raise InputError(f"{source}: {sample_location(int(bad[0]), first_line)}, column {c}: value is "
+                             f"{arrays[c][bad[0]]}")
     for cols, limit, what in _LIMITS:
         for c in cols:
             big = np.flatnonzero(np.abs(arrays[c]) > limit)
             if big.size:
-                raise InputError(f"{source}: line {big[0] + 2}, column {c}: {arrays[c][big[0]]:.6g} "
+                raise InputError(f"{source}: {sample_location(int(big[0]), first_line)}, column {c}: "
+                                 f"{arrays[c][big[0]]:.6g} "
                                  f"is beyond {limit:g} {what}")
 
 
 def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
-                     max_jitter: float | None = None, max_gap: float | None = None) -> MotionLog:
+                     max_jitter: float | None = None, max_gap: float | None = None,
+                     first_line: int | None = 2) -> MotionLog:
     """Check a {column: array} table and build a :class:`MotionLog`.
 
     Errors (one line each): missing column, only some of the pose columns, unequal lengths,
@@ -184,8 +198,9 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
     :data:`.segments.DEFAULT_MAX_JITTER`) off the median step that is not a gap (a step above
     ``max_gap`` [s], default 3 median steps: :func:`.segments.check_sampling`), a rate below
     :data:`MIN_SAMPLE_RATE` (t in ms?), joints or forces beyond
-    :data:`ttrs_jax.limits.MAX_POSITION` / ``MAX_FORCE``. Lines are counted as in a CSV file
-    (line 2 is the first sample).
+    :data:`ttrs_jax.limits.MAX_POSITION` / ``MAX_FORCE``. Errors name the file line of a sample
+    (``first_line``: that of sample 0, 2 in a CSV file) or, with ``first_line=None`` (.npz,
+    Parquet), its 0-based index.
     """
     missing = [c for c in REQUIRED_COLUMNS if c not in columns]
     if missing:
@@ -202,15 +217,15 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
     arrays = {c: np.asarray(columns[c], dtype=float).reshape(-1) for c in names}
     n = arrays["t"].size
     if not _finite_and_within_limits(arrays, n):  # then the first error, column by column:
-        _raise_first_bad_value(arrays, names, n, source)
+        _raise_first_bad_value(arrays, names, n, source, first_line)
     t = arrays["t"]
     if n < MIN_SAMPLES:
         raise InputError(f"{source}: log too short: {n} samples, at least {MIN_SAMPLES} needed")
     for c in FORCE_COLUMNS:
         if np.all(arrays[c] == arrays[c][0]):
-            raise InputError(f"{source}: column {c} is constant ({arrays[c][0]:g} N on every line): "
+            raise InputError(f"{source}: column {c} is constant ({arrays[c][0]:g} N in every sample): "
                              "a dead or unconnected force channel; log the actuator forces")
-    check_times(source, t, min_samples=MIN_SAMPLES)
+    check_times(source, t, min_samples=MIN_SAMPLES, first_line=first_line)
     steps = np.diff(t)
     median = np.median(steps)
     if 1.0 / median < MIN_SAMPLE_RATE:
@@ -222,7 +237,7 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
 
     # jitter up to max_jitter and gaps (steps above max_gap) are accepted (.segments)
     check_sampling(source, t, DEFAULT_MAX_JITTER if max_jitter is None else max_jitter, max_gap,
-                   median_step=median)
+                   first_line=first_line, median_step=median)
 
     def stack(cols):  # [n, k] C-contiguous, filled in row blocks
         out = np.empty((n, len(cols)))
@@ -239,13 +254,16 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
         forces=stack(FORCE_COLUMNS),
         poses=stack(POSE_COLUMNS) if has_pose else None,
         source=source,
+        first_line=first_line,
     )
 
 
 def read_log(path: str | os.PathLike, *, max_jitter: float | None = None,
              max_gap: float | None = None) -> MotionLog:
     """Read and validate a log file (.csv, .npz, .parquet); see :func:`validate_columns`."""
-    return validate_columns(read_columns(path), str(path), max_jitter=max_jitter, max_gap=max_gap)
+    first_line = None if Path(path).suffix.lower() == ".npz" or is_parquet(path) else 2  # no lines there
+    return validate_columns(read_columns(path), str(path), max_jitter=max_jitter, max_gap=max_gap,
+                            first_line=first_line)
 
 
 def write_log_npz(path: str | os.PathLike, log: MotionLog) -> None:

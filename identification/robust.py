@@ -350,6 +350,13 @@ def huber_fit(fit_arrays, robot, prior_theta, est, offsets, *, prior_std=None, c
                            offsets, prior_std=prior_std, chunk_size=chunk_size, val_parts=val)
 
 
+def _singular_weighted_system(parts, error: Exception) -> ExcitationError:
+    sources = ", ".join(dict.fromkeys(p.source for p in parts if p.source))
+    return ExcitationError(f"{sources + ': ' if sources else ''}the robust (Huber) fit's weighted "
+                           f"normal equations are singular ({' '.join(str(error).split())}); use "
+                           "--robust none")
+
+
 def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, chunk_size,
                     val_parts=()):
     """:func:`huber_fit` on several logs' samples (:class:`Part` each; the fit of
@@ -385,8 +392,7 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
         try:
             est, offsets = _estimate(normal, prior_theta, prior_std, use_offsets)
         except np.linalg.LinAlgError as e:  # scipy's is a subclass
-            raise ExcitationError(f"the robust (Huber) fit's weighted normal equations are singular "
-                                  f"({' '.join(str(e).split())}); use --robust none") from None
+            raise _singular_weighted_system(parts, e) from None
         new = _full_theta(est, offsets)
         std = np.r_[est.std, offsets.std] if use_offsets else est.std
         moved = np.abs(new - theta) / np.where(np.isfinite(std) & (std > 0), std, np.inf)
@@ -401,7 +407,10 @@ def huber_fit_parts(parts, robot, prior_theta, est, offsets, *, prior_std=None, 
     if use_offsets:
         cols += [N_PARAMETERS + j for j in np.flatnonzero(offsets.identifiable)]
     cols = np.asarray(cols)
-    a_inv = np.linalg.inv(a[np.ix_(cols, cols)])
+    try:
+        a_inv = np.linalg.inv(a[np.ix_(cols, cols)])
+    except np.linalg.LinAlgError as e:  # every weight of some column's samples is 0
+        raise _singular_weighted_system(parts, e) from None
     cov_c = a_inv @ b[np.ix_(cols, cols)] @ a_inv
     p = theta.size
     cov = np.zeros((p, p))

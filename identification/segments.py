@@ -31,6 +31,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ttrs_jax.errors import InputError
+from ttrs_jax.io import sample_location
 
 from .filtering import central_derivatives, default_cutoff, differentiate, lowpass, trim_samples
 
@@ -95,12 +96,13 @@ def gap_threshold(times: np.ndarray, max_gap: float | None, source: str = "log",
 
 
 def check_sampling(source: str, times: np.ndarray, max_jitter: float = DEFAULT_MAX_JITTER,
-                   max_gap: float | None = None, first_line: int = 2,
+                   max_gap: float | None = None, first_line: int | None = 2,
                    median_step: float | None = None) -> np.ndarray:
     """Check the steps of strictly increasing times [N] against the rules of the module doc and
     return the gap positions: indices k [G] such that a gap lies between samples k and k + 1.
-    Raises :class:`InputError` naming the line (``first_line``: that of sample 0) of the first
-    step that is neither within h (1 +- max_jitter) nor a gap, or a bad parameter.
+    Raises :class:`InputError` naming the line (``first_line``: that of sample 0; None: the
+    sample index) of the first step that is neither within h (1 +- max_jitter) nor a gap, or a
+    bad parameter.
     ``median_step`` [s]: the median step of ``times``, if already known."""
     if not (np.isfinite(max_jitter) and 0 < max_jitter < 1):
         raise InputError(f"jitter tolerance {max_jitter} must lie in (0, 1) (relative to the "
@@ -113,7 +115,7 @@ def check_sampling(source: str, times: np.ndarray, max_jitter: float = DEFAULT_M
     worst = int(np.argmax(jitter))
     if jitter[worst] > max_jitter:
         raise InputError(
-            f"{source}: non-uniform sampling at line {worst + first_line + 1} (step "
+            f"{source}: non-uniform sampling at {sample_location(worst + 1, first_line)} (step "
             f"{steps[worst]:.6g} s, median {median:.6g} s): more than {100 * max_jitter:g} % off "
             f"the median step and not a gap (steps above {threshold:.6g} s); raise the jitter "
             "tolerance (--max-jitter), lower the gap threshold (--max-gap) to split there, or "

@@ -112,6 +112,15 @@ def test_arrow_and_careful_reader_agree(tmp_path, case):
             np.testing.assert_array_equal(arrow[name], careful[name])
 
 
+@pytest.mark.parametrize("case", ["underscores (Python's float reads them)", "unicode digits",
+                                  "non-breaking space"])
+def test_numbers_python_reads_but_no_csv_writer_emits_are_refused(tmp_path, case):
+    data, required = CASES[case]
+    (tmp_path / "c.csv").write_bytes(data)
+    with pytest.raises(InputError, match=r"c.csv: line 2, column X: not a number"):
+        read_table_columns(tmp_path / "c.csv", required)
+
+
 def test_non_finite_values_are_worded_without_the_careful_reader(tmp_path, monkeypatch):
     """A NaN in a long log (a logger's dropout) is named from Arrow's arrays when the rows are
     one per line; the message is the careful reader's (compared above)."""
@@ -289,13 +298,14 @@ def _parquet(path, columns):
 
 def test_parquet_reader_errors_are_one_line(tmp_path):
     import pyarrow as pa
+    import pyarrow.parquet as pq
 
     base = {"t": np.arange(5.0), "X": np.ones(5)}
     cases = {
         "missing": ({"t": np.arange(5.0)}, "missing column(s) X"),
         "text": ({**base, "X": ["a"] * 5}, "column X is not numeric (string)"),
-        "null": ({**base, "X": pa.array([1.0, 2.0, None, 3.0, 4.0])}, "line 4, column X: no value (null)"),
-        "nan": ({**base, "X": [1.0, 2.0, 3.0, np.nan, 4.0]}, "line 5, column X: value is nan"),
+        "null": ({**base, "X": pa.array([1.0, 2.0, None, 3.0, 4.0])}, "sample 2, column X: no value (null)"),
+        "nan": ({**base, "X": [1.0, 2.0, 3.0, np.nan, 4.0]}, "sample 3, column X: value is nan"),
         "no rows": ({"t": np.zeros(0), "X": np.zeros(0)}, "no data rows"),
     }
     for name, (columns, message) in cases.items():
@@ -303,6 +313,17 @@ def test_parquet_reader_errors_are_one_line(tmp_path):
         with pytest.raises(InputError) as info:
             read_table_columns(path, ["t", "X"])
         assert str(info.value) == f"{path}: {message}"
+    # a name given twice: the header check's message for a used column; an extra one is read
+    def twice(name):
+        table = pa.Table.from_arrays([pa.array(np.arange(5.0)), pa.array(np.ones(5)), pa.array(np.ones(5))],
+                                     names=["t", "X", name])
+        pq.write_table(table, tmp_path / "twice.parquet")
+        return tmp_path / "twice.parquet"
+
+    with pytest.raises(InputError) as info:
+        read_table_columns(twice("X"), ["t", "X"])
+    assert str(info.value) == f"{tmp_path / 'twice.parquet'}: column X appears 2 times in the header"
+    assert list(read_table_columns(twice("t"), ["X"])) == ["t", "X"]  # t: not used here
     (tmp_path / "junk.parquet").write_bytes(b"not parquet\n" * 10)
     with pytest.raises(InputError, match="junk.parquet: cannot read as Parquet"):
         read_table_columns(tmp_path / "junk.parquet", ["t"])

@@ -375,6 +375,29 @@ def test_use_all_cpu_cores_reports_truthfully():
 
 
 
+def test_use_synchronous_dispatch_reports_truthfully_and_keeps_results():
+    script = textwrap.dedent("""
+        import jax, numpy as np
+        import ttrs_jax as tj
+        first = tj.use_synchronous_dispatch()
+        jax.config.update("jax_enable_x64", True)
+        robot = tj.paper_robot()
+        poses = np.tile([0.01, -0.02, 0.35, 0.05, -0.03, 0.02], (5, 1))
+        dots = np.full((5, 6), 0.1)
+        q = tj.batch_inverse_dynamics(robot, poses, dots, dots)
+        ref = np.stack([np.asarray(tj.inverse_dynamics(robot, p, d, d))
+                        for p, d in zip(poses, dots)])
+        print(first, tj.use_synchronous_dispatch(), jax.config.values["jax_cpu_enable_async_dispatch"],
+              float(np.max(np.abs(q - ref))))
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    first, again, async_dispatch, diff = out.stdout.split()
+    # Before the backend starts it takes effect; once it is up, nothing changes and it says so.
+    assert (first, again, async_dispatch) == ("True", "False", "False"), out.stdout
+    assert float(diff) <= 1e-10
+
+
 _BLOCKS_SCRIPT = textwrap.dedent("""
     import sys
     import jax, numpy as np

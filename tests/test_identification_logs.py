@@ -70,6 +70,34 @@ def test_nan_names_line_and_column(tmp_path):
     _expect_error(tmp_path, cols, r"line 12, column q3")
 
 
+@pytest.mark.parametrize("name", ["log.npz", "log.parquet"])
+def test_files_without_lines_name_the_sample(tmp_path, name):
+    """.npz and Parquet errors name the 0-based sample (a CSV error names the file line)."""
+    def expect(cols, match):
+        if name.endswith(".parquet"):
+            pytest.importorskip("pyarrow")
+            message = _expect_file_error(tmp_path, _parquet(tmp_path, cols, name), match)
+        else:
+            message = _expect_error(tmp_path, cols, match, name)
+        assert "line" not in message.removeprefix(f"{tmp_path / name}: "), message
+
+    cols = _columns()
+    cols["q3"][10] = np.nan
+    expect(cols, r"sample 10, column q3: value is nan")
+    cols = _columns()
+    cols["Q2"][7] = 1e12
+    expect(cols, r"sample 7, column Q2: 1e\+12 is beyond")
+    cols = _columns()
+    cols["t"][300] = cols["t"][299]
+    expect(cols, r"time is not increasing at sample 300 \(duplicated")
+    cols = _columns()
+    cols["t"][301:] += 0.0006  # one step of 1.6 ms among 1 ms steps: jitter, not a gap
+    expect(cols, r"non-uniform sampling at sample 301 ")
+    cols = _columns()
+    cols["q2"][400:] += 0.5  # 0.5 m in 1 ms
+    expect(cols, r"sample 400 \(t = 0.4 s\), column q2: jumps")
+
+
 @pytest.mark.parametrize("what", ["duplicated", "decreasing"])
 def test_bad_time(tmp_path, what):
     cols = _columns()
@@ -111,6 +139,13 @@ def test_out_of_workspace_names_the_sample(tmp_path):
     match = re.search(r"sample (\d+) \(t = ([0-9.]+) s\)", message)
     assert match and float(match.group(2)) == pytest.approx(int(match.group(1)) / 1000.0)
     assert 330 < int(match.group(1)) <= 400  # the step at sample 400, smeared by the filter
+
+
+def test_forces_unrelated_to_the_motion_are_a_one_line_error(tmp_path):
+    """The format-check log's forces (cosines) do not follow its motion: the robust fit's
+    weights leave a singular system, named in one line (it was a LinAlgError traceback)."""
+    message = _expect_error(tmp_path, _columns(), "robust .Huber. fit's weighted normal equations are singular")
+    assert "--robust none" in message
 
 
 def test_static_log_is_too_poorly_excited(tmp_path):
@@ -196,7 +231,7 @@ def test_malformed_parquet_text_in_a_used_column_and_nulls(tmp_path):
     q2 = list(cols["q2"])
     q2[20] = None
     cols["q2"] = pa.array(q2, type=pa.float64())
-    with pytest.raises(InputError, match="line 22, column q2"):
+    with pytest.raises(InputError, match="sample 20, column q2: no value"):  # Parquet has no lines
         read_log(_parquet(tmp_path, cols, "nulls.parquet"))
 
 

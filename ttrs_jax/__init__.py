@@ -17,6 +17,7 @@ _EXPORTS = {
         "map_chunked",
         "use_all_cpu_cores",
         "use_multi_output_fusion",
+        "use_synchronous_dispatch",
     ),
     ".closure": (
         "ForwardKinematics",

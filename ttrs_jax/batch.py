@@ -192,6 +192,36 @@ def use_multi_output_fusion() -> bool:
     return True
 
 
+ASYNC_DISPATCH_OPTION = "jax_cpu_enable_async_dispatch"
+"""The JAX option :func:`use_synchronous_dispatch` turns off."""
+
+
+def use_synchronous_dispatch() -> bool:
+    """Run this process's single-device CPU computations on the calling thread. Returns True when
+    it took effect.
+
+    By default JAX's CPU client hands every computation to a worker thread and the caller waits
+    for it: a wake-up of another core both ways, which on a small batch can cost more than the
+    computation (``benchmarks/results.md``, S16-9). Sharded
+    computations (several CPU devices, as after :func:`use_all_cpu_cores`) stay asynchronous.
+    Python then waits for each computation, so it only helps scripts that wait for the results
+    anyway (every ``ttrs_jax`` batch function does: it returns NumPy arrays).
+
+    A process-wide setting (``jax.config``'s ``jax_cpu_enable_async_dispatch``, read when the CPU
+    backend starts): call it before the first JAX computation. Does nothing, returning False, when
+    the backend is already up or this JAX has no such option. Library functions never call it.
+    """
+    import jax
+
+    if _backends_started():
+        return False
+    try:
+        jax.config.update(ASYNC_DISPATCH_OPTION, False)
+    except (AttributeError, KeyError):  # an older JAX
+        return False
+    return True
+
+
 def _backends_started() -> bool:
     """Whether JAX's backends are up (``XLA_FLAGS`` is read once, when they start)."""
     # JAX has no public query for this; jax.config's own "set before the backend" checks use

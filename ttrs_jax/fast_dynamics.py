@@ -28,7 +28,7 @@ from ._soa import PAIRS, ChainState, MultiplierSystem, cross, guiding_point, rob
 from .dynamics import MIN_CONDITIONING
 from .kinematics import MIN_ROD_SINE, clamped_rod_sine, usable_rod
 from .robot import Robot
-from .trig import sincos
+from .trig import sincos_each
 
 
 class FastResult(NamedTuple):
@@ -111,9 +111,8 @@ def chain_kinematics_soa(robot: Robot, pose, pose_dot, pose_ddot) -> tuple[Chain
     x, y, z, psi, theta, phi = (pose[k] for k in range(6))
     dx, dy, dz, dpsi, dtheta, dphi = (pose_dot[k] for k in range(6))
     ddx, ddy, ddz, ddpsi, ddtheta, ddphi = (pose_ddot[k] for k in range(6))
-    sz, cz = sincos(psi)  # vectorised sin/cos (trig.py): libm calls were 15 % of the time
-    sy, cy = sincos(theta)
-    sx, cx = sincos(phi)
+    # Vectorised sin/cos (trig.py): libm calls were 15 % of the time.
+    (sz, cz), (sy, cy), (sx, cx) = sincos_each((psi, theta, phi))
     keep = jnp.isfinite(robot.rod_length)
     cz, sz, cy, sy, cx, sx = materialize_pairs((cz, sz, cy, sy, cx, sx), keep)
     # Rotation R = Rz Ry Rx: only the first two columns act on the planar p_i (p_iz = 0).

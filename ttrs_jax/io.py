@@ -310,6 +310,15 @@ def _raise_not_finite(path: Path, data: bytes, rows: int, name: str, values: np.
     raise InputError(f"{path}: line {i + 2}, column {name}: value is {values[i]}")
 
 
+def _cell_number(cell: str) -> float:
+    """The number in a CSV cell, as ``float`` reads it but in ASCII and without digit-group
+    underscores (``float`` also takes ``1_000``, Arabic-Indic digits and non-breaking spaces,
+    which no CSV writer emits for a number and Arrow's reader refuses)."""
+    if "_" in cell or not cell.isascii():
+        raise ValueError(cell)
+    return float(cell)
+
+
 def read_csv_careful(path: str | os.PathLike, required: Sequence[str],
                      optional: Sequence[str] = ()) -> dict[str, np.ndarray]:
     """Read a numeric CSV with a header row into {column: float64 array}, cell by cell (Python's
@@ -349,7 +358,7 @@ def read_csv_careful(path: str | os.PathLike, required: Sequence[str],
         values = np.empty(len(data))
         for i, (line, row) in enumerate(data):
             try:
-                values[i] = float(row[j])
+                values[i] = _cell_number(row[j])
             except ValueError:
                 if name in checked:
                     msg = f"{path}: line {line}, column {name}: not a number ({row[j]!r})"
@@ -382,9 +391,15 @@ def read_parquet_columns(path: str | os.PathLike, required: Sequence[str],
         raise InputError(f"{path}: reading Parquet needs the optional package pyarrow "
                          "(pip install pyarrow)") from None
     try:
-        table = pq.read_table(path)
+        if Path(path).is_dir():  # a data set: its files' schemas are merged on reading
+            table = pq.read_table(path)
+        else:  # names checked first: read_table's data-set reader refuses a name given twice
+            check_header(path, pq.read_schema(path).names, required, unique=optional)
+            table = pq.ParquetFile(path).read()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
+    except InputError:
+        raise
     except Exception as e:  # pyarrow raises its own error types
         raise InputError(f"{path}: cannot read as Parquet ({' '.join(str(e).split())})") from None
     names = table.column_names
@@ -400,14 +415,22 @@ def read_parquet_columns(path: str | os.PathLike, required: Sequence[str],
             continue
         if name in checked and column.null_count:
             row = int(np.flatnonzero(column.is_null().to_numpy(zero_copy_only=False))[0])
-            raise InputError(f"{path}: line {row + 2}, column {name}: no value (null)")
+            raise InputError(f"{path}: {sample_location(row, None)}, column {name}: no value (null)")
         values = _writable(column.to_numpy())
         if name in checked:
             bad = np.flatnonzero(~np.isfinite(values))
             if bad.size:
-                raise InputError(f"{path}: line {bad[0] + 2}, column {name}: value is {values[bad[0]]}")
+                raise InputError(f"{path}: {sample_location(int(bad[0]), None)}, column {name}: value is "
+                                 f"{values[bad[0]]}")
         columns[name] = values
     return columns
+
+
+def sample_location(index: int, first_line: int | None = 2) -> str:
+    """Where sample ``index`` (0-based) of a table is, for an error message: its file line
+    (``first_line``: the line of sample 0, 2 below a CSV header) or, with ``first_line=None``
+    (a file without lines: .npz, Parquet), "sample <index>"."""
+    return f"sample {index}" if first_line is None else f"line {index + first_line}"
 
 
 def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | None = 2) -> None:
@@ -419,7 +442,7 @@ def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | Non
         raise InputError(f"{path}: needs at least {min_samples} samples, got {t.size}")
     big = np.flatnonzero(~(np.abs(t) <= MAX_TIME))
     if big.size:
-        where = f"sample {big[0]}" if first_line is None else f"line {big[0] + first_line}"
+        where = sample_location(int(big[0]), first_line)
         raise InputError(f"{path}: time t = {float(t[big[0]]):.10g} s at {where} is beyond "
                          f"{MAX_TIME:g} s; t must be in seconds")
     with np.errstate(all="ignore"):
@@ -427,7 +450,7 @@ def check_times(path, t: np.ndarray, min_samples: int = 2, first_line: int | Non
     bad = np.flatnonzero(~(steps >= MIN_TIME_STEP))
     if bad.size:
         i = bad[0]
-        where = f"sample {i + 1}" if first_line is None else f"line {i + 1 + first_line}"
+        where = sample_location(int(i) + 1, first_line)
         if steps[i] > 0:
             raise InputError(f"{path}: time step {steps[i]:.3g} s at {where} (t = "
                              f"{float(t[i + 1]):.10g} after {float(t[i]):.10g}) is below "

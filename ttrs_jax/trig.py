@@ -8,12 +8,16 @@ on r (``k_sin.c``, ``k_cos.c``), then picks the quadrant: the same algorithm as 
 its large-argument path. Error <= 1 ulp-ish (measured max |error| 1.1e-16 against NumPy for
 |x| <= 1e5 rad, ``tests/test_trig.py``). If any |x| of the array exceeds 1e5 rad (angles of a
 pose are a few radians), the whole array goes through ``jnp.sin`` / ``jnp.cos`` instead (one
-``lax.cond``; under ``vmap`` both are evaluated). Other dtypes use ``jnp.sin`` / ``jnp.cos``
-(XLA's float32 versions are already vectorised). Derivatives are exact by construction (custom
+``lax.cond``, which :func:`sincos_each` shares among small arrays; under ``vmap`` both are
+evaluated). Other dtypes use ``jnp.sin`` / ``jnp.cos`` (XLA's float32 versions are already
+vectorised). Derivatives are exact by construction (custom
 JVP: d sin = cos dx, d cos = -sin dx). NaN and inf give NaN, as ``jnp.sin``.
 """
 
 from __future__ import annotations
+
+import functools
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -37,11 +41,6 @@ _MAX_REDUCED = 1e5
 """Largest |x| [rad] the Cody-Waite reduction is used for; beyond, jnp.sin / jnp.cos."""
 
 
-def _sincos_float64(x):
-    in_range = jnp.all((jnp.abs(x) <= _MAX_REDUCED) | ~jnp.isfinite(x))  # NaN, inf: NaN either way
-    return jax.lax.cond(in_range, _sincos_reduced, lambda a: (jnp.sin(a), jnp.cos(a)), x)
-
-
 def _sincos_reduced(x):
     j = jnp.round(x * _TWO_OVER_PI)
     r = ((x - j * _PIO2[0]) - j * _PIO2[1]) - j * _PIO2[2]
@@ -56,17 +55,49 @@ def _sincos_reduced(x):
     return jnp.where(x == 0, x, sin), cos  # sin(-0) = -0, as libm
 
 
+GROUPED_MAX_SIZE = 4096
+"""Largest array (elements) whose angles :func:`sincos_each` evaluates in one shared branch."""
+
+
+def _sincos_float64(angles: tuple) -> tuple:
+    """:func:`sincos_each` of float64 arrays of one shape in one ``lax.cond``."""
+
+    def in_range(x):  # NaN, inf: NaN either way
+        return (jnp.abs(x) <= _MAX_REDUCED) | ~jnp.isfinite(x)
+
+    if angles[0].ndim:  # one reduction over all the angles (one loop)
+        ok = jnp.all(in_range(jnp.stack([x.ravel() for x in angles])))
+    else:  # single samples (traced per sample, as by ttrs_jax.export): scalars only
+        ok = functools.reduce(operator.and_, map(in_range, angles))
+    return jax.lax.cond(ok, lambda a: tuple(map(_sincos_reduced, a)),
+                        lambda a: tuple((jnp.sin(x), jnp.cos(x)) for x in a), angles)
+
+
 @jax.custom_jvp
+def sincos_each(angles: tuple) -> tuple:
+    """((sin x, cos x) for each x) of a tuple of angle arrays [rad], same shapes and dtypes.
+
+    Float64 arrays of one shape and at most :data:`GROUPED_MAX_SIZE` elements share one range check and one
+    ``lax.cond``: every conditional adds independent loops to a compiled program, and where more
+    than 8 are ready at once XLA's thunk executor hands half of them to its thread pool, which
+    costs more than a small program's whole run (``benchmarks/results.md``, S16-9). Larger
+    arrays get one conditional each, which XLA runs concurrently.
+    """
+    angles = tuple(jnp.asarray(x) for x in angles)
+    if not all(x.dtype == jnp.float64 for x in angles):
+        return tuple((jnp.sin(x), jnp.cos(x)) for x in angles)
+    if len({x.shape for x in angles}) == 1 and angles[0].size <= GROUPED_MAX_SIZE:
+        return _sincos_float64(angles)
+    return tuple(_sincos_float64((x,))[0] for x in angles)
+
+
+@sincos_each.defjvp
+def _sincos_each_jvp(primals, tangents):
+    (angles,), (d_angles,) = primals, tangents
+    pairs = sincos_each(angles)
+    return pairs, tuple((c * dx, -s * dx) for (s, c), dx in zip(pairs, d_angles, strict=True))
+
+
 def sincos(x):
     """(sin x, cos x) for an angle array x [rad], same shape and dtype (see the module docstring)."""
-    x = jnp.asarray(x)
-    if x.dtype == jnp.float64:
-        return _sincos_float64(x)
-    return jnp.sin(x), jnp.cos(x)
-
-
-@sincos.defjvp
-def _sincos_jvp(primals, tangents):
-    (x,), (dx,) = primals, tangents
-    s, c = sincos(x)
-    return (s, c), (c * dx, -s * dx)
+    return sincos_each((x,))[0]
