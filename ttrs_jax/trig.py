@@ -10,8 +10,8 @@ its large-argument path. Error <= 1 ulp-ish (measured max |error| 1.1e-16 agains
 pose are a few radians), the whole array goes through ``jnp.sin`` / ``jnp.cos`` instead (one
 ``lax.cond``, which :func:`sincos_each` shares among small arrays; under ``vmap`` both are
 evaluated). Other dtypes use ``jnp.sin`` / ``jnp.cos`` (XLA's float32 versions are already
-vectorised). Derivatives are exact by construction (custom
-JVP: d sin = cos dx, d cos = -sin dx). NaN and inf give NaN, as ``jnp.sin``.
+vectorised). Derivatives are exact by construction (custom JVP: d sin = cos dx, d cos = -sin dx).
+NaN and inf give NaN, as ``jnp.sin``.
 """
 
 from __future__ import annotations
@@ -77,11 +77,11 @@ def _sincos_float64(angles: tuple) -> tuple:
 def sincos_each(angles: tuple) -> tuple:
     """((sin x, cos x) for each x) of a tuple of angle arrays [rad], same shapes and dtypes.
 
-    Float64 arrays of one shape and at most :data:`GROUPED_MAX_SIZE` elements share one range check and one
-    ``lax.cond``: every conditional adds independent loops to a compiled program, and where more
-    than 8 are ready at once XLA's thunk executor hands half of them to its thread pool, which
-    costs more than a small program's whole run (``benchmarks/results.md``, S16-9). Larger
-    arrays get one conditional each, which XLA runs concurrently.
+    Float64 arrays of one shape and at most :data:`GROUPED_MAX_SIZE` elements share one range
+    check and one ``lax.cond``: every conditional adds independent loops to a compiled program,
+    and where more than 8 are ready at once XLA's thunk executor hands half of them to its thread
+    pool, which costs more than a small program's whole run (``benchmarks/results.md``, S16-9).
+    Larger arrays get one conditional each, which XLA runs concurrently.
     """
     angles = tuple(jnp.asarray(x) for x in angles)
     if not all(x.dtype == jnp.float64 for x in angles):
