@@ -21,6 +21,7 @@ import numpy as np
 from ttrs_jax.batch import host_chunks
 from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS
 from ttrs_jax.errors import InputError
+from ttrs_jax.io import first_sample_line
 
 from .log import MotionLog, validate_columns
 
@@ -128,7 +129,7 @@ def read_current_log(path: str | os.PathLike, torque_constants, *, max_jitter=No
         columns = read_csv_columns(path, ("t",) + JOINT_COLUMNS)
     columns = forces_from_currents(columns, k, source)
     return validate_columns(columns, source, max_jitter=max_jitter, max_gap=max_gap,
-                            first_line=None if path.suffix.lower() == ".npz" else 2)
+                            first_line=first_sample_line(path))
 
 
 # Force constants identified jointly with the masses (several logs, some with a known added

@@ -23,6 +23,7 @@ from ttrs_jax.checks import FORCE_COLUMNS, JOINT_COLUMNS, POSE_COLUMNS
 from ttrs_jax.errors import InputError
 from ttrs_jax.io import (
     check_times,
+    first_sample_line,
     is_parquet,
     npz_load_problem,
     npz_member,
@@ -261,9 +262,8 @@ def validate_columns(columns: dict[str, np.ndarray], source: str = "log", *,
 def read_log(path: str | os.PathLike, *, max_jitter: float | None = None,
              max_gap: float | None = None) -> MotionLog:
     """Read and validate a log file (.csv, .npz, .parquet); see :func:`validate_columns`."""
-    first_line = None if Path(path).suffix.lower() == ".npz" or is_parquet(path) else 2  # no lines there
     return validate_columns(read_columns(path), str(path), max_jitter=max_jitter, max_gap=max_gap,
-                            first_line=first_line)
+                            first_line=first_sample_line(path))
 
 
 def write_log_npz(path: str | os.PathLike, log: MotionLog) -> None:

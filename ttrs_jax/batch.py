@@ -192,18 +192,14 @@ def use_multi_output_fusion() -> bool:
     return True
 
 
-ASYNC_DISPATCH_OPTION = "jax_cpu_enable_async_dispatch"
-"""The JAX option :func:`use_synchronous_dispatch` turns off."""
-
-
 def use_synchronous_dispatch() -> bool:
     """Run this process's single-device CPU computations on the calling thread. Returns True when
     it took effect.
 
     By default JAX's CPU client hands every computation to a worker thread and the caller waits
     for it: a wake-up of another core both ways, which on a small batch can cost more than the
-    computation (``benchmarks/results.md``, S16-9). Sharded
-    computations (several CPU devices, as after :func:`use_all_cpu_cores`) stay asynchronous.
+    computation (``benchmarks/results.md``, S16-9). Sharded computations (several CPU devices, as
+    after :func:`use_all_cpu_cores`) stay asynchronous.
     Python then waits for each computation, so it only helps scripts that wait for the results
     anyway (every ``ttrs_jax`` batch function does: it returns NumPy arrays).
 
@@ -216,7 +212,7 @@ def use_synchronous_dispatch() -> bool:
     if _backends_started():
         return False
     try:
-        jax.config.update(ASYNC_DISPATCH_OPTION, False)
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
     except (AttributeError, KeyError):  # an older JAX
         return False
     return True

@@ -391,15 +391,11 @@ def read_parquet_columns(path: str | os.PathLike, required: Sequence[str],
         raise InputError(f"{path}: reading Parquet needs the optional package pyarrow "
                          "(pip install pyarrow)") from None
     try:
-        if Path(path).is_dir():  # a data set: its files' schemas are merged on reading
-            table = pq.read_table(path)
-        else:  # names checked first: read_table's data-set reader refuses a name given twice
-            check_header(path, pq.read_schema(path).names, required, unique=optional)
-            table = pq.ParquetFile(path).read()
+        # a file: ParquetFile, since read_table's data-set reader refuses a name given twice
+        # (check_header below words that); a folder is a data set
+        table = pq.read_table(path) if Path(path).is_dir() else pq.ParquetFile(path).read()
     except FileNotFoundError:
         raise InputError(f"{path}: no such file") from None
-    except InputError:
-        raise
     except Exception as e:  # pyarrow raises its own error types
         raise InputError(f"{path}: cannot read as Parquet ({' '.join(str(e).split())})") from None
     names = table.column_names
@@ -424,6 +420,12 @@ def read_parquet_columns(path: str | os.PathLike, required: Sequence[str],
                                  f"{values[bad[0]]}")
         columns[name] = values
     return columns
+
+
+def first_sample_line(path: str | os.PathLike) -> int | None:
+    """The file line of a table's sample 0: 2 in a CSV file (below its header), None in a file
+    without lines (.npz, Parquet), for :func:`sample_location`."""
+    return None if Path(path).suffix.lower() == ".npz" or is_parquet(path) else 2
 
 
 def sample_location(index: int, first_line: int | None = 2) -> str:
